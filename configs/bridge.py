@@ -1,0 +1,18 @@
+"""The paper's model and recipe on BridgeData V2 (SPEC §1.8):
+DINOv2-L/14-reg4 + SigLIP-So400m/14 + LLaMA-2-7B + 2 x DiT-B, AdamW 2e-5, batch 256."""
+
+from damvla_jax import config as cfg
+
+
+def get_config():
+  c = cfg.base_config()
+  c.name = "bridge"
+  c.num_steps = 135_000
+  c.batch_size = 256
+  c.checkpoint_every = 5000
+  c.log_every = 50
+  c.mesh.update(data=1, fsdp=-1, tensor=1)
+  c.data.name = "bridge"
+  c.data.data_dir = "~/tensorflow_datasets"
+  c.data.shuffle_buffer = 100_000
+  return c

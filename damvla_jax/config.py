@@ -1,0 +1,239 @@
+"""Configs: Python files in `configs/` picked by name, with typed command-line overrides.
+
+`load_config("debug", ["--config.batch_size=8"])` imports `configs/debug.py`, calls its
+`get_config()` and applies the overrides. Configs are locked `ml_collections.ConfigDict`s,
+so a typo in an override is an error that names the key.
+
+This module is the ground floor: it imports nothing of ours, and `configs/*.py` import
+only this module (for `base_config()` and the size presets).
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import importlib.util
+import os
+import sys
+from typing import Any, Sequence
+
+import ml_collections
+
+ConfigDict = ml_collections.ConfigDict
+
+CONFIGS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
+
+
+# ----------------------------------------------------------------------------------------
+# Size presets (SPEC §1.1, §1.2, §1.4).
+# ----------------------------------------------------------------------------------------
+def vit_dinov2_reg(size: str = "L") -> dict:
+  """DINOv2-with-registers ViT/14: CLS + 4 registers, LayerScale, exact GELU."""
+  width, depth, heads = {"S": (384, 12, 6), "B": (768, 12, 12), "L": (1024, 24, 16),
+                         "g": (1536, 40, 24)}[size]
+  return dict(width=width, depth=depth, heads=heads, mlp_dim=4 * width, patch_size=14,
+              cls_token=True, num_registers=4, layerscale=True, act="gelu", norm_eps=1e-6,
+              mean=(0.485, 0.456, 0.406), std=(0.229, 0.224, 0.225))
+
+
+def vit_siglip(size: str = "So400m") -> dict:
+  """SigLIP ViT/14: no CLS token, tanh-GELU, MAP head unused."""
+  width, depth, heads, mlp = {"B": (768, 12, 12, 3072), "L": (1024, 24, 16, 4096),
+                              "So400m": (1152, 27, 16, 4304)}[size]
+  return dict(width=width, depth=depth, heads=heads, mlp_dim=mlp, patch_size=14,
+              cls_token=False, num_registers=0, layerscale=False, act="gelu_tanh",
+              norm_eps=1e-6, mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5))
+
+
+def llama(size: str = "7B") -> dict:
+  """LLaMA-2 decoder sizes (vocab padded to 32064 for <PAD>)."""
+  width, depth, heads, kv_heads, mlp = {
+      "7B": (4096, 32, 32, 32, 11008),
+      "13B": (5120, 40, 40, 40, 13824),
+      "1B": (2048, 16, 16, 16, 5632),  # TinyLlama-like width, MHA
+  }[size]
+  return dict(vocab_size=32064, width=width, depth=depth, heads=heads, kv_heads=kv_heads,
+              mlp_dim=mlp, rope_theta=10000.0, norm_eps=1e-5, reasoning_layer=2)
+
+
+def dit(size: str = "B") -> dict:
+  """CogACT DiT action-head sizes (SPEC §1.4)."""
+  width, depth, heads = {"S": (384, 6, 4), "B": (768, 12, 12), "L": (1024, 24, 16)}[size]
+  return dict(width=width, depth=depth, heads=heads, mlp_ratio=4)
+
+
+def base_config() -> ConfigDict:
+  """Every field with the paper's default (SPEC §1). Configs start from this."""
+  c = ConfigDict()
+  c.name = "base"
+  c.seed = 0
+  # Loop.
+  c.num_steps = 1000
+  c.batch_size = 256  # global
+  c.log_every = 10
+  c.checkpoint_every = 1000
+  c.keep_checkpoints = 3
+  c.eval_every = 0  # 0 = off
+  c.eval_episodes = 8
+  c.init_from = ""  # orbax params directory written by `python -m damvla_jax.convert`
+  c.mesh = ConfigDict(dict(data=-1, fsdp=1, tensor=1))
+
+  # Model.
+  m = c.model = ConfigDict()
+  m.image_size = 224
+  m.dino = vit_dinov2_reg("L")
+  m.siglip = vit_siglip("So400m")
+  m.vision_feature_layer = -2  # patch features from the second-to-last block
+  m.projector_hidden = (8704, 4096)  # fused MLP 2176 -> 8704 -> 4096 -> llm width
+  m.llm = llama("7B")
+  m.head = dit("B")
+  m.action_dim = 7
+  m.horizon = 16  # current action + 15 future ones
+  m.router_layernorm = False
+  m.dtype = "bfloat16"  # compute dtype; params and optimizer state stay float32
+  m.scan_layers = True
+  m.remat = "nothing_saveable"  # none | nothing_saveable | dots | qkv_proj_out
+  m.attention = "xla"  # xla | cudnn
+  m.diffusion = ConfigDict(dict(
+      train_steps=100, schedule="squaredcos_cap_v2", repeated_steps=4, cfg_dropout=0.1,
+      cfg_scale=1.5, ddim_steps=10, clip_denoised=False))
+
+  # Ablation switches (the paper's Table 6).
+  c.ablation = ConfigDict(dict(
+      vt=True,   # visual tokens f_cls / f_reg into the heads
+      acw=True,  # action-chunk weights (off: gamma = 1)
+      tw=True,   # trajectory weights (off: both heads weighted by w_a alone)
+      dam=True,  # two heads + router (off: one head, the CogACT baseline)
+      dl=True,   # dual latents (off: the router reads f_cog instead of f_rea)
+  ))
+
+  # Dual-scale weights and losses (SPEC §1.5, §1.6).
+  c.weights = ConfigDict(dict(sigma_l=6.0, sigma_r=2.0, gamma=0.8))
+  c.loss = ConfigDict(dict(move=1.0, mani=1.0, router=1e-4, mask_padded_actions=False))
+
+  # Optimiser (SPEC §1.8).
+  c.optim = ConfigDict(dict(lr=2e-5, weight_decay=0.0, b1=0.9, b2=0.999, eps=1e-8,
+                            grad_clip=1.0, warmup_steps=0, freeze=""))
+
+  # Data (SPEC §2).
+  d = c.data = ConfigDict()
+  d.name = "bridge"  # a mixture name or a single dataset name
+  d.data_dir = ""
+  d.split = "train"
+  d.max_text_len = 48  # BOS + prompt tokens, right padded
+  d.tokenizer = ""  # path to a SentencePiece model; "" = built from the corpus
+  d.shuffle_buffer = 10000
+  d.augment = True
+  d.num_workers = 0
+  d.stats_path = ""
+  return c
+
+
+# ----------------------------------------------------------------------------------------
+# Loading by name and overrides.
+# ----------------------------------------------------------------------------------------
+def available_configs() -> list[str]:
+  return sorted(f[:-3] for f in os.listdir(CONFIGS_DIR)
+                if f.endswith(".py") and not f.startswith("_"))
+
+
+def get_config(name: str) -> ConfigDict:
+  """Imports `configs/<name>.py` (or a path to a .py file) and calls `get_config()`."""
+  if name.endswith(".py") and os.path.exists(name):
+    path = name
+  else:
+    path = os.path.join(CONFIGS_DIR, f"{name}.py")
+    if not os.path.exists(path):
+      raise ValueError(f"Unknown config {name!r}: no file {path}. "
+                       f"Available: {', '.join(available_configs())}")
+  spec = importlib.util.spec_from_file_location(f"damvla_configs.{os.path.basename(path)[:-3]}", path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  if not hasattr(module, "get_config"):
+    raise ValueError(f"Config file {path} has no get_config() function")
+  config = module.get_config()
+  config.lock()
+  return config
+
+
+def _parse_value(text: str, current: Any, key: str) -> Any:
+  """Parses `text` into the type of the field's current value."""
+  if isinstance(current, bool):
+    low = text.lower()
+    if low in ("true", "1", "yes"):
+      return True
+    if low in ("false", "0", "no"):
+      return False
+    raise ValueError(f"--config.{key}: expected a bool (true/false), got {text!r}")
+  if isinstance(current, int):
+    try:
+      return int(text)
+    except ValueError:
+      raise ValueError(f"--config.{key}: expected an int, got {text!r}") from None
+  if isinstance(current, float):
+    try:
+      return float(text)
+    except ValueError:
+      raise ValueError(f"--config.{key}: expected a float, got {text!r}") from None
+  if isinstance(current, str):
+    return text
+  if isinstance(current, (tuple, list)):
+    try:
+      value = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+      value = tuple(v.strip() for v in text.split(",") if v.strip())
+    if not isinstance(value, (tuple, list)):
+      value = (value,)
+    return type(current)(value)
+  try:
+    return ast.literal_eval(text)
+  except (ValueError, SyntaxError):
+    return text
+
+
+def apply_overrides(config: ConfigDict, overrides: Sequence[str]) -> ConfigDict:
+  """Applies `--config.a.b=value` (or `a.b=value`) overrides to a locked config."""
+  for item in overrides:
+    arg = item[2:] if item.startswith("--") else item
+    if arg.startswith("config."):
+      arg = arg[len("config."):]
+    if "=" not in arg:
+      raise ValueError(f"Override {item!r} must look like --config.key=value")
+    key, text = arg.split("=", 1)
+    parts = key.split(".")
+    node = config
+    for i, part in enumerate(parts[:-1]):
+      if part not in node or not isinstance(node[part], ConfigDict):
+        raise KeyError(f"Unknown config key {key!r}: {'.'.join(parts[:i + 1])!r} is not a "
+                       f"config section. Sections here: {sorted(k for k in node.keys() if isinstance(node[k], ConfigDict))}")
+      node = node[part]
+    leaf = parts[-1]
+    if leaf not in node:
+      raise KeyError(f"Unknown config key {key!r}. Known keys in this section: {sorted(node.keys())}")
+    node[leaf] = _parse_value(text, node[leaf], key)
+  return config
+
+
+def load_config(name: str, overrides: Sequence[str] = ()) -> ConfigDict:
+  return apply_overrides(get_config(name), overrides)
+
+
+def split_argv(argv: Sequence[str]) -> tuple[str | None, list[str], list[str]]:
+  """Splits argv into (config name, --config.* overrides, other args)."""
+  name, overrides, rest = None, [], []
+  for a in argv:
+    if a.startswith("--config="):
+      name = a.split("=", 1)[1]
+    elif a.startswith("--config."):
+      overrides.append(a)
+    else:
+      rest.append(a)
+  return name, overrides, rest
+
+
+def to_dict(config: ConfigDict) -> dict:
+  return config.to_dict()
+
+
+if __name__ == "__main__":  # python -m damvla_jax.config NAME [--config.x=y]
+  print(load_config(sys.argv[1], sys.argv[2:]))
