@@ -1,0 +1,235 @@
+"""The transformer block shared by every tower: ViT (DINOv2, SigLIP), LLaMA, DiT.
+
+One `Block` class with switches (norm type, MLP type, LayerScale, RoPE, causal, biases), and
+one `Stack` that runs `depth` blocks, scanned over a `layers` axis with a rematerialisation
+policy. Parameters carry logical axis names (see sharding.py).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+from jax.ad_checkpoint import checkpoint_name
+
+from damvla_jax import sharding
+
+Dtype = Any
+
+default_kernel_init = nn.initializers.lecun_normal()
+
+
+def _dtype(name: str | Dtype) -> Dtype:
+  return jnp.dtype(name) if isinstance(name, str) else name
+
+
+def partitioned(init: Callable, axes: tuple) -> Callable:
+  return nn.with_logical_partitioning(init, axes)
+
+
+class Dense(nn.Module):
+  """DenseGeneral with logical partitioning. kernel: [*in_shape, *features]."""
+  features: int | tuple[int, ...]
+  axis: int | tuple[int, ...] = -1
+  kernel_axes: tuple = ()
+  use_bias: bool = True
+  dtype: Dtype = jnp.float32
+  kernel_init: Callable = default_kernel_init
+
+  @nn.compact
+  def __call__(self, x):
+    features = (self.features,) if isinstance(self.features, int) else tuple(self.features)
+    bias_axes = self.kernel_axes[-len(features):] if self.kernel_axes else ()
+    return nn.DenseGeneral(
+        features=features, axis=self.axis, use_bias=self.use_bias, dtype=self.dtype,
+        param_dtype=jnp.float32,
+        kernel_init=partitioned(self.kernel_init, self.kernel_axes),
+        bias_init=partitioned(nn.initializers.zeros_init(), bias_axes),
+        name="dense")(x)
+
+
+class Norm(nn.Module):
+  """LayerNorm (affine or not) or RMSNorm, computed in float32."""
+  kind: str = "layernorm"  # layernorm | layernorm_noaffine | rmsnorm
+  eps: float = 1e-6
+  dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    d = x.shape[-1]
+    xf = x.astype(jnp.float32)
+    if self.kind == "rmsnorm":
+      y = xf * jax.lax.rsqrt(jnp.mean(xf * xf, axis=-1, keepdims=True) + self.eps)
+      scale = self.param("scale", partitioned(nn.initializers.ones_init(), ("norm",)), (d,))
+      return (y * scale).astype(self.dtype)
+    mean = jnp.mean(xf, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(xf - mean), axis=-1, keepdims=True)
+    y = (xf - mean) * jax.lax.rsqrt(var + self.eps)
+    if self.kind == "layernorm":
+      scale = self.param("scale", partitioned(nn.initializers.ones_init(), ("norm",)), (d,))
+      bias = self.param("bias", partitioned(nn.initializers.zeros_init(), ("norm",)), (d,))
+      y = y * scale + bias
+    elif self.kind != "layernorm_noaffine":
+      raise ValueError(f"unknown norm kind {self.kind!r}")
+    return y.astype(self.dtype)
+
+
+def rope(x: jax.Array, positions: jax.Array, theta: float) -> jax.Array:
+  """Rotary embedding, LLaMA/HF layout (rotate_half). x: [B, S, N, D], positions: [B, S]."""
+  d = x.shape[-1]
+  freqs = 1.0 / (theta ** (jnp.arange(0, d, 2, dtype=jnp.float32) / d))  # [D/2]
+  angles = positions.astype(jnp.float32)[..., None] * freqs  # [B, S, D/2]
+  angles = jnp.concatenate([angles, angles], axis=-1)[:, :, None, :]  # [B, S, 1, D]
+  cos, sin = jnp.cos(angles), jnp.sin(angles)
+  xf = x.astype(jnp.float32)
+  x1, x2 = xf[..., : d // 2], xf[..., d // 2:]
+  rotated = jnp.concatenate([-x2, x1], axis=-1)
+  return (xf * cos + rotated * sin).astype(x.dtype)
+
+
+def attention_op(q, k, v, *, causal: bool, implementation: str | None):
+  """[B, T, N, H] x [B, S, K, H] -> [B, T, N, H]; GQA when K < N. cuDNN fused on GPU."""
+  impl = None if implementation in (None, "xla") else implementation
+  if impl == "cudnn" and q.dtype not in (jnp.bfloat16, jnp.float16):
+    impl = None
+  return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation=impl)
+
+
+class Attention(nn.Module):
+  num_heads: int
+  num_kv_heads: int
+  head_dim: int
+  use_bias: bool = True
+  use_rope: bool = False
+  rope_theta: float = 10000.0
+  causal: bool = False
+  implementation: str = "xla"
+  dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, positions=None):
+    d = x.shape[-1]
+    dense = functools.partial(Dense, use_bias=self.use_bias, dtype=self.dtype)
+    q = dense((self.num_heads, self.head_dim), kernel_axes=("embed", "heads", "head_dim"), name="q")(x)
+    k = dense((self.num_kv_heads, self.head_dim), kernel_axes=("embed", "kv_heads", "head_dim"), name="k")(x)
+    v = dense((self.num_kv_heads, self.head_dim), kernel_axes=("embed", "kv_heads", "head_dim"), name="v")(x)
+    q, k, v = (checkpoint_name(t, "qkv") for t in (q, k, v))
+    if self.use_rope:
+      q, k = rope(q, positions, self.rope_theta), rope(k, positions, self.rope_theta)
+    q = sharding.constrain(q, ("batch", "length", "act_heads", None))
+    out = attention_op(q, k, v, causal=self.causal, implementation=self.implementation)
+    out = dense(d, axis=(-2, -1), kernel_axes=("heads", "head_dim", "embed"), name="o")(out)
+    return checkpoint_name(out, "attn_out")
+
+
+class Mlp(nn.Module):
+  hidden: int
+  kind: str = "gelu"  # gelu | gelu_tanh | swiglu
+  use_bias: bool = True
+  dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    d = x.shape[-1]
+    dense = functools.partial(Dense, use_bias=self.use_bias, dtype=self.dtype)
+    if self.kind == "swiglu":
+      h = nn.silu(dense(self.hidden, kernel_axes=("embed", "mlp"), name="gate")(x))
+      h = h * dense(self.hidden, kernel_axes=("embed", "mlp"), name="up")(x)
+    else:
+      h = dense(self.hidden, kernel_axes=("embed", "mlp"), name="up")(x)
+      h = nn.gelu(h, approximate=(self.kind == "gelu_tanh"))
+    h = sharding.constrain(h, ("batch", "length", "act_mlp"))
+    out = dense(d, kernel_axes=("mlp", "embed"), name="down")(h)
+    return checkpoint_name(out, "mlp_out")
+
+
+class Block(nn.Module):
+  """Pre-norm transformer block: x + ls1 * attn(norm1(x)); x + ls2 * mlp(norm2(x))."""
+  num_heads: int
+  mlp_dim: int
+  num_kv_heads: int | None = None
+  norm: str = "layernorm"
+  norm_eps: float = 1e-6
+  mlp: str = "gelu"
+  use_bias: bool = True
+  layerscale: bool = False
+  use_rope: bool = False
+  rope_theta: float = 10000.0
+  causal: bool = False
+  attention: str = "xla"
+  dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, positions=None):
+    d = x.shape[-1]
+    x = sharding.constrain(x, ("batch", "length", "act_embed"))
+    norm = functools.partial(Norm, kind=self.norm, eps=self.norm_eps, dtype=self.dtype)
+    h = Attention(num_heads=self.num_heads, num_kv_heads=self.num_kv_heads or self.num_heads,
+                  head_dim=d // self.num_heads, use_bias=self.use_bias, use_rope=self.use_rope,
+                  rope_theta=self.rope_theta, causal=self.causal, implementation=self.attention,
+                  dtype=self.dtype, name="attn")(norm(name="norm1")(x), positions)
+    if self.layerscale:
+      h = h * self.param("ls1", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
+    x = x + h
+    h = Mlp(self.mlp_dim, kind=self.mlp, use_bias=self.use_bias, dtype=self.dtype,
+            name="mlp")(norm(name="norm2")(x))
+    if self.layerscale:
+      h = h * self.param("ls2", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
+    return x + h
+
+
+REMAT_POLICIES = {
+    "nothing_saveable": jax.checkpoint_policies.nothing_saveable,
+    "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
+    "qkv_proj_out": jax.checkpoint_policies.save_only_these_names("qkv", "attn_out", "mlp_out"),
+    "everything_saveable": jax.checkpoint_policies.everything_saveable,
+}
+
+
+class _ScanBody(nn.Module):
+  """One scanned layer: applies the block and gathers its output at `collect_at`."""
+  block: dict
+
+  @nn.compact
+  def __call__(self, x, positions, collect_at):
+    x = Block(**self.block, name="block")(x, positions)
+    gathered = None
+    if collect_at is not None:
+      gathered = jnp.take_along_axis(x, collect_at[:, None, None], axis=1)[:, 0]
+    return x, gathered
+
+
+class Stack(nn.Module):
+  """`depth` Blocks, scanned (params stacked on a leading `layers` axis) or unrolled.
+
+  Returns (x, per_layer) where per_layer[l] = output of layer l gathered at `collect_at`
+  ([depth, B, D]) when `collect_at` ([B] positions) is given, else None.
+  """
+  depth: int
+  block: dict
+  scan: bool = True
+  remat: str = "none"
+
+  @nn.compact
+  def __call__(self, x, positions=None, collect_at=None):
+    body = _ScanBody
+    if self.remat != "none":
+      if self.remat not in REMAT_POLICIES:
+        raise ValueError(f"model.remat={self.remat!r}; expected one of none, {', '.join(REMAT_POLICIES)}")
+      body = nn.remat(body, policy=REMAT_POLICIES[self.remat], prevent_cse=not self.scan)
+    if self.scan:
+      def step(module, carry, _):
+        y, g = module(carry, positions, collect_at)
+        return y, g
+      scanned = nn.scan(step, variable_axes={"params": 0}, split_rngs={"params": True},
+                        length=self.depth, metadata_params={nn.PARTITION_NAME: "layers"})
+      x, per_layer = scanned(body(self.block, name="layers"), x, None)
+      return x, per_layer
+    outs = []
+    for i in range(self.depth):
+      x, g = body(self.block, name=f"layers_{i}")(x, positions, collect_at)
+      outs.append(g)
+    return x, (jnp.stack(outs) if collect_at is not None else None)

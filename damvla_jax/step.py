@@ -1,0 +1,137 @@
+"""Train state, optimiser, sharded init and the jitted train step.
+
+openpi/MaxText pattern: `jax.eval_shape(init)` -> logical specs -> NamedShardings ->
+`jax.jit(init, out_shardings=...)`; the step is jitted with explicit in/out shardings and
+the state donated. train.py and the benchmarks call exactly these functions.
+"""
+
+from __future__ import annotations
+
+import functools
+import re
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import flax
+import flax.linen as nn
+import optax
+from jax.sharding import NamedSharding, PartitionSpec as P
+
+from damvla_jax import batch as batch_lib
+from damvla_jax import losses, sharding
+from damvla_jax.model import damvla
+
+
+@flax.struct.dataclass
+class TrainState:
+  step: jax.Array
+  params: Any
+  opt_state: Any
+
+
+def learning_rate(config):
+  o = config.optim
+  if o.warmup_steps > 0:
+    return optax.linear_schedule(0.0, o.lr, o.warmup_steps)
+  return optax.constant_schedule(o.lr)
+
+
+def path_str(path) -> str:
+  return "/".join(str(getattr(k, "key", getattr(k, "name", k))) for k in path)
+
+
+def trainable_mask(params, freeze: str):
+  """True where a parameter trains; `freeze` is a regex over '/'-joined param paths."""
+  if not freeze:
+    return jax.tree.map(lambda _: True, params)
+  pat = re.compile(freeze)
+  return jax.tree_util.tree_map_with_path(lambda p, _: pat.search(path_str(p)) is None, params)
+
+
+def make_optimizer(config) -> optax.GradientTransformation:
+  """AdamW (constant lr 2e-5, wd 0) after global-norm clipping at 1.0; frozen params get 0."""
+  o = config.optim
+  tx = optax.chain(
+      optax.clip_by_global_norm(o.grad_clip),
+      optax.adamw(learning_rate(config), b1=o.b1, b2=o.b2, eps=o.eps, weight_decay=o.weight_decay))
+  if o.freeze:
+    tx = optax.chain(optax.masked(optax.set_to_zero(),
+                                  lambda p: jax.tree.map(lambda m: not m, trainable_mask(p, o.freeze))),
+                     optax.masked(tx, lambda p: trainable_mask(p, o.freeze)))
+  return tx
+
+
+class Trainer:
+  """Holds the model, optimiser, mesh and the jitted init / train step for one config."""
+
+  def __init__(self, config, mesh):
+    self.config, self.mesh = config, mesh
+    self.model = damvla.build_model(config)
+    self.tx = make_optimizer(config)
+    with sharding.use_mesh(mesh):
+      abstract = jax.eval_shape(self._init_boxed, jax.random.key(0))
+    logical = nn.get_partition_spec(abstract)
+    self.state_shardings = nn.logical_to_mesh_sharding(logical, mesh, sharding.RULES)
+    self.abstract_state = nn.meta.unbox(abstract)
+    self.batch_sharding = sharding.batch_sharding(mesh)
+    self.init = jax.jit(self._init, out_shardings=self.state_shardings)
+    self.train_step = jax.jit(self._train_step,
+                              in_shardings=(self.state_shardings, self.batch_sharding),
+                              out_shardings=(self.state_shardings, sharding.replicated(mesh)),
+                              donate_argnums=(0,))
+
+  # -- init -------------------------------------------------------------------------------
+  def _init_boxed(self, rng):
+    params = self.model.init(rng, *damvla.init_inputs(self.config, 1))["params"]
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=self.tx.init(params))
+
+  def _init(self, rng):
+    with sharding.use_mesh(self.mesh):
+      return nn.meta.unbox(self._init_boxed(rng))
+
+  def init_from_params(self, params):
+    """A fresh state (step 0, new optimiser state) around given params (e.g. converted weights)."""
+    fn = lambda p: TrainState(step=jnp.zeros((), jnp.int32), params=p, opt_state=self.tx.init(p))
+    return jax.jit(fn, in_shardings=(self.state_shardings.params,),
+                   out_shardings=self.state_shardings)(params)
+
+  # -- step -------------------------------------------------------------------------------
+  def loss_and_grads(self, params, batch, rng):
+    grad_fn = jax.value_and_grad(functools.partial(losses.compute_loss, self.model), has_aux=True)
+    (_, metrics), grads = grad_fn(params, batch, rng, self.config)
+    return metrics, grads
+
+  def _train_step(self, state: TrainState, batch):
+    with sharding.use_mesh(self.mesh):
+      rng = jax.random.fold_in(jax.random.key(self.config.seed), state.step)
+      metrics, grads = self.loss_and_grads(state.params, batch, rng)
+      updates, opt_state = self.tx.update(grads, state.opt_state, state.params)
+      params = optax.apply_updates(state.params, updates)
+      metrics["grad_norm"] = optax.global_norm(grads)
+      metrics["lr"] = learning_rate(self.config)(state.step)
+      return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+  def put_batch(self, batch: dict):
+    """Single-process: places a host batch onto the mesh, batch axis over (data, fsdp)."""
+    return {k: jax.device_put(v, self.batch_sharding) for k, v in batch.items()}
+
+
+def count_params(tree) -> int:
+  return int(sum(x.size for x in jax.tree.leaves(tree)))
+
+
+def param_counts(config) -> dict[str, int]:
+  """Parameter counts per top-level module from an abstract init (no memory)."""
+  model = damvla.build_model(config)
+  shapes = jax.eval_shape(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(config, 1))["params"]),
+                          jax.random.key(0))
+  counts = {}
+  for name, sub in shapes.items():
+    if name == "vision":
+      for tower, t in sub.items():
+        counts[f"vision/{tower}"] = count_params(t)
+    else:
+      counts[name] = count_params(sub)
+  counts["total"] = count_params(shapes)
+  return counts
