@@ -126,6 +126,8 @@ def base_config() -> ConfigDict:
   d.augment = True
   d.num_workers = 0
   d.stats_path = ""
+  d.cache_dir = ""  # statistics / index / tokenizer cache; "" = $DAMVLA_CACHE or ~/.cache/damvla_jax
+  d.tokenizer_vocab_size = 512  # corpus-trained tokenizer (when d.tokenizer == ""), <= llm vocab
   return c
 
 

@@ -454,3 +454,56 @@ def write_rlds_dataset(out_root: str | os.PathLike, name: str, episodes: Iterabl
     shutil.rmtree(tmp, ignore_errors=True)
     raise
   return final
+
+
+# ----------------------------------------------------------------------------------------
+# TFRecord -> ArrayRecord conversion (what `tfds convert_format` does, without TF or Beam).
+# ----------------------------------------------------------------------------------------
+def convert_to_array_record(src_dir: str | os.PathLike, out_root: str | os.PathLike,
+                            splits: Sequence[str] | None = None) -> Path:
+  """Copies every record of a TFRecord RLDS directory into ArrayRecord shards (group_size 1).
+
+  `src_dir` is `<root>/<name>/<version>`; the result is `<out_root>/<name>/<version>` with the
+  same features.json, the same shard count and names with `.array_record-`, and dataset_info.json
+  with `"fileFormat": "array_record"`. Records are copied byte for byte (CRCs checked), so the
+  decoded episodes are identical. Atomic like `write_rlds_dataset`.
+  """
+  from damvla_jax.data import rlds  # the reader; imported here to keep this module low level
+  src_dir = Path(src_dir)
+  info = json.loads((src_dir / "dataset_info.json").read_text())
+  if info.get("fileFormat", "tfrecord") != "tfrecord":
+    raise ValueError(f"{src_dir}: fileFormat is {info.get('fileFormat')!r}, expected 'tfrecord'")
+  name, version = info.get("name", src_dir.parent.name), info.get("version", src_dir.name)
+  final = Path(out_root) / name / version
+  final.parent.mkdir(parents=True, exist_ok=True)
+  tmp = Path(tempfile.mkdtemp(prefix=f".{version}.tmp-", dir=final.parent))
+  try:
+    new_splits = []
+    for s in info["splits"]:
+      if splits is not None and s["name"] not in splits:
+        continue
+      ds = rlds.open_rlds(src_dir, name, s["name"])
+      source = ds.source
+      num_bytes = 0
+      n = len(ds.shard_paths)
+      start = 0
+      for i, length in enumerate(ds.shard_lengths):
+        recs = (source[start + j] for j in range(length))
+        num_bytes += write_array_record_file(
+            tmp / shard_filename(name, s["name"], "array_record", i, n), recs)
+        start += length
+      new_splits.append(dict(s, numBytes=str(num_bytes)))
+    shutil.copy2(src_dir / "features.json", tmp / "features.json")
+    (tmp / "dataset_info.json").write_text(
+        json.dumps(dict(info, fileFormat="array_record", splits=new_splits), indent=2))
+    if final.exists():
+      trash = final.parent / f".{version}.old-{uuid.uuid4().hex[:8]}"
+      os.rename(final, trash)
+      os.rename(tmp, final)
+      shutil.rmtree(trash, ignore_errors=True)
+    else:
+      os.rename(tmp, final)
+  except BaseException:
+    shutil.rmtree(tmp, ignore_errors=True)
+    raise
+  return final

@@ -1,0 +1,86 @@
+"""Images (SPEC §2): JPEG decode, resize to model.image_size, seeded training augmentation.
+
+Augmentation as in Octo/OpenVLA: a random square crop of 90% of the area resized back, then
+brightness +-0.2 (additive, on [0, 1]), contrast 0.8-1.2 (around the image mean), saturation
+0.8-1.2 (blend with the grey image) and hue +-0.05 (a turn of the chroma plane by 0.05 * 2 pi in
+YIQ space: the linear stand-in for an HSV hue shift), in that order, clipped to [0, 1]. Every
+random number comes from the `np.random.Generator` passed in, which Grain derives from the
+pipeline seed and the element index, so a run is reproducible and a resumed run continues
+with the same augmentations.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import simplejpeg
+from PIL import Image
+
+_RESAMPLE = {"lanczos": Image.LANCZOS, "bicubic": Image.BICUBIC, "bilinear": Image.BILINEAR}
+
+# RGB <-> YIQ.
+_RGB2YIQ = np.array([[0.299, 0.587, 0.114],
+                     [0.595716, -0.274453, -0.321263],
+                     [0.211456, -0.522591, 0.311135]], np.float32)
+_YIQ2RGB = np.linalg.inv(_RGB2YIQ).astype(np.float32)
+
+
+def decode_jpeg(data: bytes, where: str = "image") -> np.ndarray:
+  """JPEG bytes -> uint8[H, W, 3] RGB."""
+  try:
+    return simplejpeg.decode_jpeg(bytes(data), colorspace="rgb")
+  except Exception as e:  # simplejpeg raises ValueError with little context
+    raise ValueError(f"{where}: cannot decode JPEG ({len(data)} bytes): {e}") from e
+
+
+def resize(image: np.ndarray, size: int, method: str = "lanczos",
+           box: tuple[float, float, float, float] | None = None) -> np.ndarray:
+  """uint8[H, W, 3] -> uint8[size, size, 3] (antialiased); `box` = (x0, y0, x1, y1) crop first."""
+  if box is None and image.shape[:2] == (size, size):
+    return image
+  im = Image.fromarray(image)
+  return np.asarray(im.resize((size, size), _RESAMPLE[method], box=box))
+
+
+def random_crop_box(h: int, w: int, rng: np.random.Generator, area: float = 0.9) -> tuple[float, float, float, float]:
+  """A square of `area` of the image's area (capped by the short side) at a random position."""
+  side = min(np.sqrt(area * h * w), h, w)
+  x0 = rng.uniform(0, w - side)
+  y0 = rng.uniform(0, h - side)
+  return (x0, y0, x0 + side, y0 + side)
+
+
+def color_jitter(image: np.ndarray, rng: np.random.Generator, brightness: float = 0.2,
+                 contrast: tuple[float, float] = (0.8, 1.2), saturation: tuple[float, float] = (0.8, 1.2),
+                 hue: float = 0.05) -> np.ndarray:
+  """uint8[H, W, 3] -> uint8[H, W, 3]: brightness, contrast, saturation, hue (module doc)."""
+  x = image.astype(np.float32) * (1.0 / 255.0)
+  x += rng.uniform(-brightness, brightness)
+  c = rng.uniform(*contrast)
+  x = (x - x.mean()) * c + x.mean()
+  s = rng.uniform(*saturation)
+  theta = rng.uniform(-hue, hue) * 2.0 * np.pi
+  cos, sin = np.cos(theta), np.sin(theta)
+  # Saturation scales the chroma (I, Q); hue turns it. One 3x3 matrix in RGB.
+  chroma = np.array([[1, 0, 0], [0, s * cos, -s * sin], [0, s * sin, s * cos]], np.float32)
+  m = _YIQ2RGB @ chroma @ _RGB2YIQ
+  x = x @ m.T
+  return (np.clip(x, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def preprocess(data: bytes, size: int, rng: np.random.Generator | None = None, *, augment: bool = False,
+               expected_shape: tuple[int, ...] | None = None, where: str = "image") -> np.ndarray:
+  """JPEG bytes -> uint8[size, size, 3]: decode, (crop,) resize, (jitter).
+
+  Training (augment=True) resizes with lanczos, evaluation with bicubic (SPEC §2, §1.1).
+  `expected_shape` (from features.json) is checked after decoding.
+  """
+  img = decode_jpeg(data, where)
+  if expected_shape is not None and tuple(img.shape) != tuple(expected_shape):
+    raise ValueError(f"{where}: decoded image has shape {list(img.shape)}, features.json says "
+                     f"{list(expected_shape)}")
+  if not augment:
+    return resize(img, size, "bicubic")
+  if rng is None:
+    raise ValueError("preprocess(augment=True) needs an rng")
+  box = random_crop_box(img.shape[0], img.shape[1], rng)
+  return color_jitter(resize(img, size, "lanczos", box=box), rng)
