@@ -73,7 +73,8 @@ class Tokenizer:
             sentence_iterator=iter(corpus), model_writer=buf, vocab_size=size, model_type="bpe",
             character_coverage=1.0, unk_id=0, bos_id=1, eos_id=2, pad_id=3, num_threads=1,
             shuffle_input_sentence=False, input_sentence_size=0, hard_vocab_limit=True,
-            split_digits=True, byte_fallback=False, minloglevel=2)
+            split_digits=True, byte_fallback=False, normalization_rule_name="identity",
+            remove_extra_whitespaces=False, user_defined_symbols=["\n"], minloglevel=2)
         break
       except RuntimeError as e:
         m = re.search(r"value <= (\d+)", str(e))
