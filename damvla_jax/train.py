@@ -1,0 +1,279 @@
+"""Trains DAM-VLA (SPEC §1.8): `python -m damvla_jax.train --config=NAME --workdir=DIR [--config.k=v]`.
+
+Read top to bottom: mesh -> data -> model -> shardings -> step -> checkpoint -> loop.
+Re-running the same command resumes from the latest checkpoint (data iterator included).
+Multi-host: started by SLURM / Open MPI / a TPU pod, or with --coordinator=HOST:PORT
+--num-processes=N --process-id=I (see launch/ and docs/training.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import sys
+from typing import Sequence
+
+import numpy as np
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import multihost_utils
+
+from damvla_jax import checkpoints as ckpt_lib
+from damvla_jax import config as config_lib
+from damvla_jax import distributed, logging_utils, sharding
+from damvla_jax import step as step_lib
+
+# Fields that may change between runs in one workdir (loop length, logging, the mesh layout:
+# orbax restores onto any mesh). Anything else differing means "another experiment".
+MAY_DIFFER = ("num_steps", "log_every", "checkpoint_every", "keep_checkpoints", "eval_every",
+              "eval_episodes", "mesh", "data.num_workers", "init_from")
+
+
+class NonFiniteError(FloatingPointError):
+  """The loss or gradients became NaN/Inf; raised before that state is checkpointed."""
+
+
+class WorkdirConflict(RuntimeError):
+  """The workdir was written by a different config and --overwrite was not given."""
+
+
+def parse_args(argv: Sequence[str]):
+  name, overrides, rest = config_lib.split_argv(argv)
+  p = argparse.ArgumentParser(prog="python -m damvla_jax.train",
+                              description="Train DAM-VLA. Config overrides: --config.KEY=VALUE.")
+  p.add_argument("--workdir", required=True, help="checkpoints, metrics.jsonl, tensorboard/")
+  p.add_argument("--overwrite", action="store_true",
+                 help="delete this workdir's checkpoints and logs if its config differs")
+  p.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (multi-host fallback)")
+  p.add_argument("--num-processes", type=int, default=None)
+  p.add_argument("--process-id", type=int, default=None)
+  args = p.parse_args(rest)
+  if name is None:
+    p.error(f"--config=NAME is required; available: {', '.join(config_lib.available_configs())}")
+  return name, overrides, args
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+  name, overrides, args = parse_args(sys.argv[1:] if argv is None else argv)
+  distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+  config = config_lib.load_config(name, overrides)
+  try:
+    train(config, args.workdir, overwrite=args.overwrite)
+  except (NonFiniteError, WorkdirConflict) as e:
+    raise SystemExit(f"damvla_jax.train: {e}") from None
+
+
+def train(config, workdir: str, *, overwrite: bool = False) -> dict:
+  """Runs (or resumes) training; returns the last step's metrics."""
+  workdir = os.path.abspath(os.path.expanduser(workdir))
+  is_main = jax.process_index() == 0
+  prepare_workdir(workdir, config, overwrite=overwrite, is_main=is_main)
+  if jax.process_count() > 1:
+    multihost_utils.sync_global_devices("damvla_jax.train: workdir ready")
+
+  # ======================================================================================
+  # Mesh: axes (data, fsdp, tensor) over every device of every process.
+  # ======================================================================================
+  mesh = sharding.make_mesh(config.mesh)
+  batch_sharding = sharding.batch_sharding(mesh)
+  n_batch_shards = mesh.shape["data"] * mesh.shape["fsdp"]
+  if config.batch_size % n_batch_shards or config.batch_size % jax.process_count():
+    raise ValueError(f"config.batch_size={config.batch_size} must divide by data*fsdp="
+                     f"{n_batch_shards} and by the {jax.process_count()} processes")
+
+  # ======================================================================================
+  # Data: each process produces its own rows of the global batch (numpy), then
+  # make_array_from_process_local_data assembles the global jax.Array.
+  # ======================================================================================
+  data_iter, dataset_statistics = make_data(config, batch_sharding)
+  global_shape = lambda v: (config.batch_size,) + v.shape[1:]
+  put_batch = lambda b: {k: jax.make_array_from_process_local_data(batch_sharding, v, global_shape(v))
+                         for k, v in b.items()}
+
+  # ======================================================================================
+  # Model, shardings and the train step: all in step.Trainer (eval_shape -> logical specs ->
+  # NamedShardings; train_step jitted with in/out shardings, state donated).
+  # ======================================================================================
+  trainer = step_lib.Trainer(config, mesh)
+  abstract_state = ckpt_lib.abstract_with_shardings(trainer.abstract_state, trainer.state_shardings)
+  all_finite = jax.jit(lambda t: jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(t)])),
+                       out_shardings=sharding.replicated(mesh))
+
+  # ======================================================================================
+  # Checkpoint: resume from the latest complete one, else init (or --config.init_from).
+  # ======================================================================================
+  ckpt = ckpt_lib.Checkpointer(workdir, keep=config.keep_checkpoints)
+  assets = ckpt_lib.make_assets(config.to_dict(), dataset_statistics, config.data.tokenizer)
+  start = ckpt.latest_step()
+  log = logging_utils.MetricsLogger(workdir, num_steps=config.num_steps, start_step=start or 0,
+                                    enabled=is_main)
+  log.info(f"damvla_jax.train: config={config.name} workdir={workdir} mesh={dict(mesh.shape)} "
+           f"{distributed.describe()}")
+  if start is not None:
+    state, data_state = ckpt.restore(start, abstract_state)
+    data_iter.set_state(data_state)
+    log.info(f"resumed from {ckpt.directory}/{start} (data iterator at {_short(data_state)})")
+  elif config.init_from:
+    params = load_init_params(config.init_from, abstract_state.params)
+    state = trainer.init_from_params(params)
+    log.info(f"initialised params from {config.init_from}; optimizer state fresh")
+  else:
+    state = trainer.init(jax.random.key(config.seed))
+  start = start or 0
+  log.info(f"params: {step_lib.count_params(state.params):,}; training steps {start + 1}..{config.num_steps}")
+  evaluator = make_evaluator(config, dataset_statistics, log)
+
+  # ======================================================================================
+  # Loop.
+  # ======================================================================================
+  host = lambda x: np.asarray(x.addressable_data(0))  # replicated scalars, any process
+  speed = logging_utils.Throughput(config.batch_size)
+  last = {}
+  try:
+    for step in range(start + 1, config.num_steps + 1):
+      state, metrics = trainer.train_step(state, put_batch(next(data_iter)))
+      # Waiting on every step's result is required on CPU (ENV-NOTES trap 1) and is what
+      # lets us stop on the first non-finite step.
+      last = {k: float(host(v)) for k, v in metrics.items()}
+      speed.tick()
+      log.advance()
+      if not (math.isfinite(last["loss"]) and math.isfinite(last["grad_norm"])):
+        raise NonFiniteError(
+            f"step {step}: non-finite loss={last['loss']} grad_norm={last['grad_norm']}; stopped "
+            f"before checkpointing this state (last checkpoint: step {ckpt.latest_step()})")
+      if step % config.log_every == 0 or step == config.num_steps or step == start + 1:
+        log.log(step, {**last, **speed.rate()})
+      if config.eval_every and step % config.eval_every == 0 and evaluator is not None:
+        log.log(step, {f"eval/{k}": v for k, v in evaluator(state.params, step).items()})
+      if step % config.checkpoint_every == 0 or step == config.num_steps:
+        if not bool(host(all_finite(state.params))):
+          raise NonFiniteError(f"step {step}: parameters contain NaN/Inf; not checkpointed "
+                               f"(last checkpoint: step {ckpt.latest_step()})")
+        ckpt.save(step, state, data_state=data_iter.get_state(), assets=assets)
+  finally:
+    ckpt.close()  # waits for the in-flight async save
+    log.close()
+  return last
+
+
+# ----------------------------------------------------------------------------------------
+# Helpers (kept out of the main flow).
+# ----------------------------------------------------------------------------------------
+def _flat(d: dict, prefix: str = "") -> dict:
+  out = {}
+  for k, v in d.items():
+    key = f"{prefix}{k}"
+    if isinstance(v, dict):
+      out.update(_flat(v, key + "."))
+    else:
+      out[key] = list(v) if isinstance(v, tuple) else v
+  return out
+
+
+def config_differences(old: dict, new: dict) -> list[str]:
+  """Dotted keys whose values differ, ignoring MAY_DIFFER."""
+  a, b = _flat(old), _flat(new)
+  keep = lambda k: not any(k == p or k.startswith(p + ".") for p in MAY_DIFFER)
+  return sorted(k for k in set(a) | set(b) if keep(k) and a.get(k, "<absent>") != b.get(k, "<absent>"))
+
+
+def prepare_workdir(workdir: str, config, *, overwrite: bool, is_main: bool) -> None:
+  """Refuses a workdir of another config (unless overwrite); records this run's config."""
+  path = os.path.join(workdir, "config.json")
+  new = json.loads(json.dumps(config.to_dict()))
+  if os.path.exists(path):
+    with open(path) as f:
+      old = json.load(f)
+    diff = config_differences(old, new)
+    if diff and not overwrite:
+      shown = ", ".join(f"{k}: {_flat(old).get(k, '<absent>')!r} -> {_flat(new).get(k, '<absent>')!r}"
+                        for k in diff[:8])
+      raise WorkdirConflict(f"{workdir} holds a run of a different config ({shown}"
+                            f"{', ...' if len(diff) > 8 else ''}). Use another --workdir, or pass "
+                            "--overwrite to delete its checkpoints and logs.")
+    if diff and is_main:
+      for name in ("checkpoints", "tensorboard"):
+        shutil.rmtree(os.path.join(workdir, name), ignore_errors=True)
+      for name in ("metrics.jsonl", "config.json"):
+        if os.path.exists(os.path.join(workdir, name)):
+          os.remove(os.path.join(workdir, name))
+  if is_main:
+    os.makedirs(workdir, exist_ok=True)
+    with open(path + ".tmp", "w") as f:
+      json.dump(new, f, indent=2, sort_keys=True)
+    os.replace(path + ".tmp", path)
+
+
+def local_rows(batch_sharding, batch_size: int) -> np.ndarray:
+  """Global batch rows held by this process's devices (what it must feed), in order."""
+  idx = batch_sharding.addressable_devices_indices_map((batch_size,))
+  rows = sorted({r for sl in idx.values() for r in range(*sl[0].indices(batch_size))})
+  return np.asarray(rows)
+
+
+def make_data(config, batch_sharding):
+  """(iterator of this process's numpy batches with get_state/set_state, dataset statistics)."""
+  if config.data.name == "synthetic":
+    from damvla_jax.data import synthetic
+    it = synthetic.SyntheticDataset(config, rows=local_rows(batch_sharding, config.batch_size),
+                                    seed=config.seed)
+    return it, it.statistics()
+  try:
+    from damvla_jax.data import pipeline
+  except ImportError as e:
+    raise SystemExit(f"config.data.name={config.data.name!r} needs damvla_jax.data.pipeline, which "
+                     f"is not available ({e}); train on --config.data.name=synthetic meanwhile") from None
+  it = pipeline.make_dataset(config, split=config.data.split, process_index=jax.process_index(),
+                             process_count=jax.process_count(), seed=config.seed)
+  stats = getattr(it, "statistics", None)
+  stats = stats() if callable(stats) else stats
+  if stats is None and config.data.stats_path:
+    with open(os.path.expanduser(config.data.stats_path)) as f:
+      stats = json.load(f)
+  return it, stats
+
+
+def load_init_params(path: str, abstract_params):
+  """Params for --config.init_from: a damvla-jax checkpoint, else converted weights (convert.py)."""
+  if ckpt_lib.is_checkpoint(path):
+    return ckpt_lib.load_inference_params(path, abstract_params=abstract_params)
+  try:
+    from damvla_jax import convert
+  except ImportError as e:
+    raise SystemExit(f"--config.init_from={path!r}: not a damvla-jax checkpoint, and "
+                     f"damvla_jax.convert (converted weights) is not available: {e}") from None
+  return convert.load_params(path, abstract_params)
+
+
+def make_evaluator(config, dataset_statistics, log):
+  """In-loop MJX validation (the simulation issue), or None with a log line saying why."""
+  if not config.eval_every:
+    return None
+  try:
+    from damvla_jax import evaluate as eval_lib
+    from damvla_jax import policy as policy_lib
+    from damvla_jax.sim import rollout, tasks as sim_tasks
+  except ImportError as e:
+    log.info(f"in-loop validation skipped: the MJX evaluation is not available yet ({e})")
+    return None
+
+  def run(params, step: int) -> dict:
+    policy = policy_lib.Policy.from_params(config, params, dataset_statistics)
+    out = eval_lib.evaluate(policy, tuple(t.name for t in sim_tasks.TASKS), config.eval_episodes,
+                            jax.random.fold_in(jax.random.key(config.seed + 1), step),
+                            config.model.image_size, rollout.MAX_STEPS)
+    return {k: float(v) for k, v in out.items() if np.ndim(v) == 0}
+  return run
+
+
+def _short(x) -> str:
+  s = json.dumps(x, default=str) if not isinstance(x, bytes) else f"<{len(x)} bytes>"
+  return s if len(s) < 120 else s[:117] + "..."
+
+
+if __name__ == "__main__":
+  main()
