@@ -1,0 +1,40 @@
+"""Configs by name with typed, locked command-line overrides."""
+
+import pytest
+
+from damvla_jax import config as C
+
+
+def test_configs_load_by_name():
+  names = C.available_configs()
+  for n in ("debug", "bridge", "vla_1b"):
+    assert n in names
+    assert C.get_config(n).name == n
+
+
+def test_overrides_are_typed():
+  c = C.load_config("debug", ["--config.batch_size=4", "--config.optim.lr=3e-4",
+                              "--config.ablation.dam=false", "--config.mesh.fsdp=2",
+                              "--config.model.remat=dots", "--config.model.projector_hidden=(8,4)"])
+  assert c.batch_size == 4 and isinstance(c.batch_size, int)
+  assert c.optim.lr == pytest.approx(3e-4)
+  assert c.ablation.dam is False
+  assert c.mesh.fsdp == 2
+  assert c.model.remat == "dots"
+  assert tuple(c.model.projector_hidden) == (8, 4)
+
+
+def test_unknown_key_is_an_error_naming_it():
+  with pytest.raises(KeyError, match="batchsize"):
+    C.load_config("debug", ["--config.batchsize=4"])
+  with pytest.raises(KeyError, match="optim.lrr"):
+    C.load_config("debug", ["--config.optim.lrr=1"])
+  with pytest.raises(ValueError, match="expected an int"):
+    C.load_config("debug", ["--config.batch_size=four"])
+  with pytest.raises(ValueError, match="Unknown config 'nope'"):
+    C.get_config("nope")
+
+
+def test_split_argv():
+  name, ov, rest = C.split_argv(["--config=debug", "--config.seed=3", "--workdir=/tmp/x"])
+  assert name == "debug" and ov == ["--config.seed=3"] and rest == ["--workdir=/tmp/x"]

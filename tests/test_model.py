@@ -1,0 +1,191 @@
+"""Model structure, latents, routing and the ablation switches (SPEC §1.1-1.4, §1.9)."""
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+from damvla_jax import batch as B, config as C, losses, step
+from damvla_jax.model import damvla, llm, router
+
+
+def make(overrides=()):
+  cfg = C.load_config("debug", list(overrides))
+  model = damvla.build_model(cfg)
+  params = nn.meta.unbox(model.init(jax.random.key(0), *damvla.init_inputs(cfg, 1))["params"])
+  return cfg, model, params
+
+
+@pytest.fixture(scope="module")
+def debug():
+  return make()
+
+
+def test_bridge_config_has_the_papers_parameter_counts():
+  counts = step.param_counts(C.get_config("bridge"))
+  print({k: f"{v / 1e6:.1f}M" for k, v in counts.items()})
+  # LLaMA-2-7B without the LM head, vocab padded to 32064: 6.607B.
+  assert counts["llm"] == 32064 * 4096 + 32 * (4 * 4096 * 4096 + 3 * 4096 * 11008 + 2 * 4096) + 4096 + 2 * 4096
+  # DINOv2-L/14-reg4 (23 of 24 blocks used: features from the second-to-last block)
+  assert 290e6 < counts["vision/dino"] < 292e6
+  # SigLIP So400m/14 (26 of 27 blocks)
+  assert 396e6 < counts["vision/siglip"] < 399e6
+  assert counts["vision/projector"] == 2176 * 8704 + 8704 + 8704 * 4096 + 4096 + 4096 * 4096 + 4096
+  assert counts["arm_head"] == counts["gripper_head"] - 3 * 768  # 1 vs 4 visual-token positions
+  assert 89e6 < counts["arm_head"] < 91e6  # DiT-B
+  assert 7.5e9 < counts["total"] < 7.6e9
+
+
+def test_latent_shapes_and_visual_tokens(debug):
+  cfg, model, params = debug
+  batch = B.fake_batch(cfg, batch_size=3)
+  lat = model.apply({"params": params}, batch["image"], batch["tokens"], batch["token_mask"],
+                    method=damvla.DAMVLA.encode)
+  d, dv = cfg.model.llm.width, cfg.model.dino.width
+  assert lat["f_rea"].shape == (3, d) and lat["f_cog"].shape == (3, d)
+  assert lat["f_cls"].shape == (3, 1, dv) and lat["f_reg"].shape == (3, 4, dv)
+  assert lat["router_logit"].shape == (3,)
+  # The arm head is conditioned on f_cls (1 token), the gripper head on f_reg (4 tokens).
+  assert params["arm_head"]["pos_embed"].shape[1] == 1 + 1 + 16
+  assert params["gripper_head"]["pos_embed"].shape[1] == 1 + 4 + 16
+
+
+def test_latents_gathered_at_each_examples_own_position(debug):
+  """Right padding: an example's latents do not depend on its padding or its batch mates."""
+  cfg, model, params = debug
+  batch = B.fake_batch(cfg, batch_size=4, seed=3)
+  enc = lambda b: model.apply({"params": params}, b["image"], b["tokens"], b["token_mask"],
+                              method=damvla.DAMVLA.encode)
+  full = enc(batch)
+  n0 = int(batch["token_mask"][0].sum())
+  single = {k: v[:1, :n0 + 1] if k in ("tokens", "token_mask") else v[:1] for k, v in batch.items()}
+  one = enc(single)
+  for k in ("f_rea", "f_cog", "router_logit"):
+    np.testing.assert_allclose(np.asarray(full[k][0]), np.asarray(one[k][0]), atol=2e-5, rtol=2e-5)
+
+
+def test_multimodal_sequence_positions():
+  text = jnp.arange(2 * 5 * 1, dtype=jnp.float32).reshape(2, 5, 1) + 100
+  mask = jnp.array([[1, 1, 1, 0, 0], [1, 1, 1, 1, 1]], bool)
+  vis = jnp.zeros((2, 3, 1))
+  seq, p_rea, p_cog = llm.multimodal_sequence(text, mask, vis, jnp.array([-1.0]), jnp.array([-2.0]))
+  assert seq.shape == (2, 1 + 3 + 4 + 2, 1)
+  np.testing.assert_array_equal(p_rea, [6, 8])
+  np.testing.assert_array_equal(p_cog, [7, 9])
+  np.testing.assert_array_equal(seq[0, :, 0], [100, 0, 0, 0, 101, 102, -1, -2, 0, 0])
+  np.testing.assert_array_equal(seq[1, :, 0], [105, 0, 0, 0, 106, 107, 108, 109, -1, -2])
+
+
+def _with_router_bias(params, bias):
+  p = jax.tree.map(lambda x: x, params)
+  p["router"]["fc"]["dense"]["kernel"] = jnp.zeros_like(p["router"]["fc"]["dense"]["kernel"])
+  p["router"]["fc"]["dense"]["bias"] = jnp.full_like(p["router"]["fc"]["dense"]["bias"], bias)
+  return p
+
+
+@pytest.mark.parametrize("batch_size", [1, 3])
+def test_router_sends_w_below_half_to_arm_head(debug, batch_size):
+  cfg, model, params = debug
+  batch = B.fake_batch(cfg, batch_size=batch_size)
+  key = jax.random.key(5)
+  obs = (batch["image"], batch["tokens"], batch["token_mask"])
+  for bias, head, expected in ((-2.0, damvla.ARM_HEAD, router.ARM), (2.0, damvla.GRIPPER_HEAD, router.GRIPPER)):
+    p = _with_router_bias(params, bias)
+    # Make the heads distinguishable: give each a different final projection bias.
+    p["arm_head"]["final_proj"]["dense"]["bias"] = jnp.full((7,), 0.1)
+    p["gripper_head"]["final_proj"]["dense"]["bias"] = jnp.full((7,), -0.1)
+    out = jax.jit(lambda p, k: damvla.predict(model, p, *obs, k, cfg))(p, key)
+    w = np.asarray(out["router_weight"])
+    assert np.all((w < 0.5) == (bias < 0))
+    np.testing.assert_array_equal(np.asarray(out["head"]), expected)
+    lat = model.apply({"params": p}, *obs, method=damvla.DAMVLA.encode)
+    x_init = jax.random.normal(key, (batch_size, 16, 7))
+    ref = damvla.sample_head(model, p, head, lat, key, cfg, x_init=x_init)
+    np.testing.assert_allclose(np.asarray(out["actions"]), np.asarray(ref), atol=1e-5)
+    assert np.all(np.abs(np.asarray(out["actions"])) <= 1.0)
+
+
+def _loss(cfg, model, params, batch):
+  return jax.jit(lambda p: losses.compute_loss(model, p, batch, jax.random.key(1), cfg))(params)
+
+
+def test_ablation_vt_removes_visual_tokens():
+  cfg, model, params = make(["--config.ablation.vt=false"])
+  assert "vis_proj" not in params["arm_head"] and "vis_proj" not in params["gripper_head"]
+  assert params["arm_head"]["pos_embed"].shape[1] == 1 + 16
+  _, _, full = make()
+  assert "vis_proj" in full["arm_head"]
+  # Everything outside the heads is untouched.
+  assert jax.tree.structure(params["llm"]) == jax.tree.structure(full["llm"])
+
+
+def test_ablation_dam_is_the_single_head_baseline():
+  cfg, model, params = make(["--config.ablation.dam=false"])
+  assert "action_head" in params and "arm_head" not in params and "gripper_head" not in params
+  assert params["action_head"]["pos_embed"].shape[1] == 1 + 5 + 16  # f_cls + f_reg with VT on
+  _, metrics = _loss(cfg, model, params, B.fake_batch(cfg))
+  assert "loss_class" not in metrics and "loss_mani" not in metrics
+  np.testing.assert_allclose(metrics["loss"], metrics["loss_move"], rtol=1e-6)
+
+
+def test_ablation_acw_and_tw_change_only_the_weights():
+  base = C.load_config("debug")
+  batch = {k: jnp.asarray(v) for k, v in B.fake_batch(base).items()}
+  w = losses.head_loss_weights(batch, base)
+  w_a = 0.8 ** np.arange(16)
+  np.testing.assert_allclose(w["arm"], (1 - batch["traj_weight"]) * w_a, rtol=1e-6)
+  np.testing.assert_allclose(w["gripper"], batch["traj_weight"] * w_a, rtol=1e-6)
+  acw = losses.head_loss_weights(batch, C.load_config("debug", ["--config.ablation.acw=false"]))
+  np.testing.assert_allclose(acw["arm"], 1 - batch["traj_weight"], rtol=1e-6)
+  np.testing.assert_allclose(acw["gripper"], batch["traj_weight"], rtol=1e-6)
+  tw = losses.head_loss_weights(batch, C.load_config("debug", ["--config.ablation.tw=false"]))
+  np.testing.assert_allclose(tw["arm"], np.broadcast_to(w_a, (8, 16)), rtol=1e-6)
+  np.testing.assert_allclose(tw["gripper"], np.broadcast_to(w_a, (8, 16)), rtol=1e-6)
+
+
+def test_ablation_dl_router_reads_cognition_latent(debug):
+  cfg, model, params = debug
+  batch = B.fake_batch(cfg, batch_size=2)
+  obs = (batch["image"], batch["tokens"], batch["token_mask"])
+  cfg_dl = C.load_config("debug", ["--config.ablation.dl=false"])
+  model_dl = damvla.build_model(cfg_dl)
+  p = jax.tree.map(lambda x: x, params)
+  p["router"]["fc"]["dense"]["kernel"] = jax.random.normal(jax.random.key(2), p["router"]["fc"]["dense"]["kernel"].shape)
+  lat = model.apply({"params": p}, *obs, method=damvla.DAMVLA.encode)
+  lat_dl = model_dl.apply({"params": p}, *obs, method=damvla.DAMVLA.encode)
+  r = router.Router()
+  np.testing.assert_allclose(lat["router_logit"], r.apply({"params": p["router"]}, lat["f_rea"]), rtol=1e-5)
+  np.testing.assert_allclose(lat_dl["router_logit"], r.apply({"params": p["router"]}, lat["f_cog"]), rtol=1e-5)
+  np.testing.assert_allclose(lat_dl["f_cog"], lat["f_cog"])  # nothing else moved
+
+
+def test_reasoning_latent_is_taken_after_the_configured_layer():
+  cfg2, model2, params = make(["--config.model.llm.reasoning_layer=2"])
+  cfg3 = C.load_config("debug", ["--config.model.llm.reasoning_layer=3"])
+  model3 = damvla.build_model(cfg3)
+  batch = B.fake_batch(cfg2, batch_size=2)
+  obs = (batch["image"], batch["tokens"], batch["token_mask"])
+  l2 = model2.apply({"params": params}, *obs, method=damvla.DAMVLA.encode)
+  l3 = model3.apply({"params": params}, *obs, method=damvla.DAMVLA.encode)
+  assert not np.allclose(l2["f_rea"], l3["f_rea"])
+  np.testing.assert_allclose(l2["f_cog"], l3["f_cog"])
+  with pytest.raises(ValueError, match="reasoning_layer"):
+    cfg9 = C.load_config("debug", ["--config.model.llm.reasoning_layer=9"])
+    damvla.build_model(cfg9).apply({"params": params}, *obs, method=damvla.DAMVLA.encode)
+
+
+def test_cfg_dropout_uses_the_null_vector(debug):
+  cfg, model, params = debug
+  x = jax.random.normal(jax.random.key(0), (2, 16, 7))
+  t = jnp.array([3, 50])
+  f_cog = jax.random.normal(jax.random.key(1), (2, cfg.model.llm.width))
+  vis = jax.random.normal(jax.random.key(2), (2, 1, cfg.model.dino.width))
+  p = jax.tree.map(lambda a: a, params)
+  p["arm_head"]["final_proj"]["dense"]["kernel"] = jax.random.normal(jax.random.key(3), p["arm_head"]["final_proj"]["dense"]["kernel"].shape)
+  run = lambda f, drop: model.apply({"params": p}, "arm", x, t, f, vis, drop, method=damvla.DAMVLA.denoise)
+  dropped = run(f_cog, jnp.array([True, True]))
+  null = jnp.broadcast_to(p["arm_head"]["null_cond"], f_cog.shape)
+  np.testing.assert_allclose(dropped, run(null, jnp.array([False, False])), rtol=1e-5, atol=1e-6)
+  assert not np.allclose(dropped, run(f_cog, jnp.array([False, False])))

@@ -1,0 +1,75 @@
+"""The debug train step gives the same loss and gradients on every mesh layout (8 fake CPU devices)."""
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from damvla_jax import batch as B, config as C, sharding, step
+
+MESHES = [dict(data=2, fsdp=4, tensor=1), dict(data=8, fsdp=1, tensor=1), dict(data=2, fsdp=2, tensor=2)]
+
+
+def _loss_and_grads(trainer, params, batch):
+  fn = jax.jit(lambda p, b: trainer.loss_and_grads(p, b, jax.random.key(7)),
+               in_shardings=(trainer.state_shardings.params, trainer.batch_sharding))
+  with sharding.use_mesh(trainer.mesh):
+    metrics, grads = fn(params, trainer.put_batch(batch))
+  jax.block_until_ready(grads)
+  return jax.device_get(metrics), jax.device_get(grads)
+
+
+@pytest.fixture(scope="module")
+def reference():
+  assert jax.device_count() == 8, "tests/conftest.py sets 8 fake CPU devices"
+  cfg = C.load_config("debug")
+  trainer = step.Trainer(cfg, sharding.make_mesh(dict(data=1, fsdp=1, tensor=1), jax.devices()[:1]))
+  state = trainer.init(jax.random.key(0))
+  params = jax.device_get(state.params)
+  batch = B.fake_batch(cfg, seed=11)
+  return cfg, params, batch, _loss_and_grads(trainer, params, batch)
+
+
+@pytest.mark.parametrize("shape", MESHES, ids=lambda s: "x".join(f"{k}{v}" for k, v in s.items()))
+def test_same_loss_and_grads_on_every_mesh(reference, shape):
+  cfg, params, batch, (ref_metrics, ref_grads) = reference
+  trainer = step.Trainer(cfg, sharding.make_mesh(shape))
+  sharded = jax.device_put(params, trainer.state_shardings.params)
+  # Parameters really are sharded where the rules say so.
+  kernel = sharded["llm"]["layers"]["layers"]["block"]["mlp"]["up"]["dense"]["kernel"]
+  assert kernel.sharding.spec == jax.sharding.PartitionSpec(None, "fsdp", "tensor")
+  metrics, grads = _loss_and_grads(trainer, sharded, batch)
+  for k in ("loss", "loss_move", "loss_mani", "loss_class", "router_acc"):
+    np.testing.assert_allclose(metrics[k], ref_metrics[k], rtol=2e-5, atol=1e-6, err_msg=k)
+  # Gradients: relative error of the whole tree and of each leaf.
+  diff = optax.global_norm(jax.tree.map(lambda a, b: a - b, grads, ref_grads))
+  assert float(diff) <= 1e-4 * float(optax.global_norm(ref_grads))
+  for path, g, r in zip(jax.tree_util.tree_leaves_with_path(grads), jax.tree.leaves(grads), jax.tree.leaves(ref_grads)):
+    np.testing.assert_allclose(g, r, rtol=1e-3, atol=1e-5, err_msg=jax.tree_util.keystr(path[0]))
+
+
+def test_train_step_on_mesh_matches_single_device(reference):
+  """Two full optimizer steps (donated state) agree between (data=2, fsdp=4) and one device."""
+  cfg, params, batch, _ = reference
+  losses = {}
+  for name, shape, devices in (("one", dict(data=1, fsdp=1, tensor=1), jax.devices()[:1]),
+                               ("mesh", dict(data=2, fsdp=4, tensor=1), None)):
+    trainer = step.Trainer(cfg, sharding.make_mesh(shape, devices))
+    state = trainer.init_from_params(jax.device_put(params, trainer.state_shardings.params))
+    b = trainer.put_batch(batch)
+    out = []
+    for _ in range(2):
+      state, m = trainer.train_step(state, b)
+      out.append(float(m["loss"]))  # wait on every step (ENV-NOTES trap 1)
+    losses[name] = out
+  np.testing.assert_allclose(losses["mesh"], losses["one"], rtol=1e-4)
+
+
+def test_make_mesh_errors():
+  with pytest.raises(ValueError, match="needs 6 devices"):
+    sharding.make_mesh(dict(data=2, fsdp=3, tensor=1))
+  with pytest.raises(ValueError, match="at most one axis"):
+    sharding.make_mesh(dict(data=-1, fsdp=-1, tensor=1))
+  assert sharding.make_mesh(dict(data=2, fsdp=-1, tensor=1)).shape["fsdp"] == 4
