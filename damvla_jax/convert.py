@@ -991,7 +991,8 @@ def convert_to_dir(config, out_dir: str, overwrite: bool = False, **sources) -> 
   os.makedirs(tmp)
   try:
     flat, info = convert_params(config, scratch=os.path.join(tmp, "scratch"), **sources)
-    info["config"] = {"name": config.name, "model": config.model.to_dict()}
+    info["config"] = {"name": config.name, "model": config.model.to_dict(),
+                      "ablation": config.ablation.to_dict()}
     return save_params(flat, out_dir, info, overwrite=overwrite, tmp_dir=tmp)
   except BaseException:
     shutil.rmtree(tmp, ignore_errors=True)
@@ -1007,15 +1008,21 @@ def read_info(directory: str) -> dict:
     return json.load(f)
 
 
-def load_params(directory: str, abstract_params, shardings=None) -> dict:
-  """Restores the converted leaves of DIR onto the model's shapes, dtypes and shardings.
+def load_params(directory: str, abstract_params, shardings=None, *, partial: bool = False,
+                config=None, seed: int = 0) -> dict:
+  """Params for `--config.init_from=DIR`: the converted leaves of DIR restored onto the model's
+  shapes, dtypes and shardings, and every leaf the checkpoint does not hold (router, reasoning
+  token, DiT `vis_proj`, ...) freshly initialised exactly as the model's own init would.
 
   abstract_params: the model's params tree of jax.ShapeDtypeStruct (e.g.
-    `Trainer.abstract_state.params`); shardings: a matching tree of jax.sharding.Sharding
-    (e.g. `Trainer.state_shardings.params`), else each leaf's own `.sharding`, else device 0.
-  Returns a nested dict holding only the stored leaves (cast to the model's dtype, placed on
-  the shardings); lay it over a fresh init with `merge_params`. A stored leaf the model lacks,
-  or of another shape, is an error naming the leaf and both shapes.
+    `Trainer.abstract_state.params`, with or without `.sharding` on the leaves);
+  shardings: a matching tree of jax.sharding.Sharding (e.g. `Trainer.state_shardings.params`),
+    else each leaf's own `.sharding`, else device 0;
+  partial=True: return only the stored leaves (a nested dict; see `merge_params`);
+  config: the model config for the fresh leaves (default: the one stored in DIR/convert.json);
+  seed: the init seed for the fresh leaves.
+  Returns a tree with the structure of `abstract_params`. A stored leaf the model lacks, or
+  of another shape, is an error naming the leaf and both shapes.
   """
   import jax
   import orbax.checkpoint as ocp
@@ -1023,6 +1030,7 @@ def load_params(directory: str, abstract_params, shardings=None) -> dict:
   flat_abs = flatten_tree(abstract_params)
   flat_sh = flatten_tree(shardings) if shardings is not None else {}
   default = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  sharding_of = lambda path: flat_sh.get(path) or getattr(flat_abs[path], "sharding", None) or default
   target = {}
   for path, (shape, _) in info["leaves"].items():
     if path not in flat_abs:
@@ -1032,11 +1040,61 @@ def load_params(directory: str, abstract_params, shardings=None) -> dict:
     if tuple(shape) != tuple(a.shape):
       raise ConversionError(f"{directory}: stored leaf {path} has shape {tuple(shape)}, the "
                             f"configured model expects {tuple(a.shape)}")
-    sh = flat_sh.get(path) or getattr(a, "sharding", None) or default
-    target[path] = jax.ShapeDtypeStruct(tuple(a.shape), a.dtype, sharding=sh)
+    target[path] = jax.ShapeDtypeStruct(tuple(a.shape), a.dtype, sharding=sharding_of(path))
   restored = _checkpointer().restore(os.path.join(directory, PARAMS_SUBDIR),
                                      args=ocp.args.StandardRestore(unflatten(target)))
-  return restored
+  if partial:
+    return restored
+  flat = flatten_tree(restored)
+  missing = sorted(k for k in flat_abs if k not in flat)
+  if missing:
+    flat.update(_fresh_leaves(config if config is not None else stored_config(info), missing,
+                              flat_abs, sharding_of, seed))
+  leaves = [flat[path_str(p)] for p, _ in jax.tree_util.tree_leaves_with_path(abstract_params)]
+  return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(abstract_params), leaves)
+
+
+def stored_config(info: dict):
+  """The config a conversion was made for (base_config() updated with convert.json's copy)."""
+  from damvla_jax import config as config_lib
+  c = config_lib.base_config()
+  def update(node, values):
+    for k, v in values.items():
+      if k not in node:
+        continue
+      if isinstance(node[k], config_lib.ConfigDict):
+        update(node[k], v)
+      else:
+        node[k] = tuple(v) if isinstance(node[k], tuple) else v
+  stored = info.get("config") or {}
+  if "model" not in stored:
+    raise ConversionError("convert.json holds no model config; pass config= to load_params")
+  update(c.model, stored["model"])
+  update(c.ablation, stored.get("ablation", {}))
+  return c
+
+
+def _fresh_leaves(config, paths: list[str], flat_abs: dict, sharding_of, seed: int) -> dict:
+  """The model's own init of the named leaves only (XLA drops the rest of the init), placed on
+  their shardings."""
+  import jax
+  import flax.linen as nn
+  from damvla_jax.model import damvla
+  model = damvla.build_model(config)
+  def init(rng):
+    flat = flatten_tree(nn.meta.unbox(model.init(rng, *damvla.init_inputs(config, 1))["params"]))
+    for p in paths:
+      if p not in flat:
+        raise ConversionError(f"the model built from the stored config has no leaf {p}")
+    return {p: flat[p].astype(flat_abs[p].dtype) for p in paths}
+  shapes = jax.eval_shape(init, jax.random.key(seed))
+  for p in paths:
+    if tuple(shapes[p].shape) != tuple(flat_abs[p].shape):
+      raise ConversionError(f"fresh init of {p} has shape {tuple(shapes[p].shape)}, the model "
+                            f"expects {tuple(flat_abs[p].shape)}: pass the training config as "
+                            "load_params(config=...)")
+  out_sh = {p: sharding_of(p) for p in paths}
+  return jax.jit(init, out_shardings=out_sh)(jax.random.key(seed))
 
 
 def merge_params(base, loaded: dict):
@@ -1053,13 +1111,12 @@ def merge_params(base, loaded: dict):
   return out
 
 
-def init_state_from(trainer, directory: str, rng=None):
-  """Trainer state for `--config.init_from=DIR`: a fresh init with the converted leaves laid
-  over it, then a new optimiser state (Trainer.init_from_params)."""
-  import jax
-  fresh = trainer.init(jax.random.key(trainer.config.seed) if rng is None else rng).params
-  loaded = load_params(directory, trainer.abstract_state.params, trainer.state_shardings.params)
-  return trainer.init_from_params(merge_params(fresh, loaded))
+def init_state_from(trainer, directory: str):
+  """Trainer state for `--config.init_from=DIR`: converted leaves + fresh init of the rest,
+  a new optimiser state (Trainer.init_from_params)."""
+  params = load_params(directory, trainer.abstract_state.params, trainer.state_shardings.params,
+                       config=trainer.config, seed=trainer.config.seed)
+  return trainer.init_from_params(params)
 
 
 # ========================================================================================

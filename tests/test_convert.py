@@ -398,17 +398,21 @@ def test_cogact_checkpoint_converts_and_matches(cogact, tmp_path):
   assert sorted(os.listdir(out_dir)) == ["convert.json", "params"]
   info = convert.read_info(str(out_dir))
   assert info["cogact"]["heads"] == ["arm_head", "gripper_head"]
-  # load_params: onto the model's abstract params (dtype float32, device 0), merged over an init.
+  # load_params: onto the model's abstract params (dtype float32, device 0); the leaves CogACT
+  # has no counterpart for get the model's own init (seed 0), as Trainer.init would give them.
   model = damvla.build_model(cfg)
-  init = lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(cfg, 1))["params"])
+  init = jax.jit(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(cfg, 1))["params"]))
   abstract = jax.eval_shape(init, jax.random.key(0))
-  loaded = convert.load_params(str(out_dir), abstract)
-  fresh = init(jax.random.key(1))
-  params = convert.merge_params(fresh, loaded)
+  params = convert.load_params(str(out_dir), abstract)
+  assert jax.tree.structure(params) == jax.tree.structure(abstract)
   assert sorted(info["not_converted"]) == ["llm/reasoning_token", "router/fc/dense/bias",
                                            "router/fc/dense/kernel"]
-  np.testing.assert_array_equal(params["router"]["fc"]["dense"]["kernel"],
-                                fresh["router"]["fc"]["dense"]["kernel"])
+  fresh = init(jax.random.key(0))
+  np.testing.assert_array_equal(params["llm"]["reasoning_token"], fresh["llm"]["reasoning_token"])
+  partial = convert.load_params(str(out_dir), abstract, partial=True)
+  assert "router" not in partial and "reasoning_token" not in partial["llm"]
+  merged = convert.merge_params(fresh, partial)
+  assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(merged), jax.tree.leaves(params)))
   # Vision through timm names equals HF's features.
   x = images(3)
   flat = convert.flatten_tree(params)
@@ -470,8 +474,12 @@ def test_cogact_with_visual_tokens_keeps_vis_proj_initialised(cogact, tmp_path):
   model = damvla.build_model(cfg)
   abstract = jax.eval_shape(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(cfg, 1))["params"]),
                             jax.random.key(0))
-  loaded = convert.load_params(d, abstract)
+  loaded = convert.load_params(d, abstract, config=cfg)
   k = loaded["arm_head"]["final_proj"]["dense"]["kernel"]
+  fresh = jax.jit(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(cfg, 1))["params"]))(
+      jax.random.key(0))
+  np.testing.assert_array_equal(loaded["gripper_head"]["vis_proj"]["dense"]["kernel"],
+                                fresh["gripper_head"]["vis_proj"]["dense"]["kernel"])
   assert k.dtype == jnp.float32
   np.testing.assert_array_equal(np.asarray(k), flat["arm_head/final_proj/dense/kernel"].astype(np.float32))
   # Restoring into a model of another size names the leaf and both shapes.
@@ -480,7 +488,7 @@ def test_cogact_with_visual_tokens_keeps_vis_proj_initialised(cogact, tmp_path):
   oabs = jax.eval_shape(lambda r: nn.meta.unbox(om.init(r, *damvla.init_inputs(other, 1))["params"]),
                         jax.random.key(0))
   with pytest.raises(convert.ConversionError, match=r"arm_head/.* has shape .*expects"):
-    convert.load_params(d, oabs)
+    convert.load_params(d, oabs, partial=True)
 
 
 def test_cli_writes_atomically(dirs, tmp_path, capsys):
@@ -505,3 +513,26 @@ def test_cli_writes_atomically(dirs, tmp_path, capsys):
 
 def test_zz_print_errors():
   print("\nmax abs errors:", json.dumps(ERRORS, indent=1))
+
+
+def test_init_from_restores_onto_fsdp_shardings(dirs, tmp_path):
+  """train.py's --config.init_from path: converted leaves land on the Trainer's NamedShardings
+  (fsdp over 4 fake devices), the rest is the Trainer's own init."""
+  from damvla_jax import sharding, step
+  d, models = dirs
+  over = ["--config.model.image_size=42", "--config.model.dino.width=40", "--config.model.dino.heads=2",
+          "--config.model.dino.mlp_dim=80", "--config.mesh.data=1", "--config.mesh.fsdp=4"]
+  cfg = C.load_config("debug", over)
+  out = convert.convert_to_dir(cfg, str(tmp_path / "init"), dinov2=d["dinov2"])
+  mesh = sharding.make_mesh(cfg.mesh, jax.devices()[:4])
+  trainer = step.Trainer(cfg, mesh)
+  state = convert.init_state_from(trainer, out)
+  kernel = state.params["vision"]["dino"]["blocks"]["layers"]["block"]["mlp"]["up"]["dense"]["kernel"]
+  assert kernel.sharding == trainer.state_shardings.params["vision"]["dino"]["blocks"]["layers"][
+      "block"]["mlp"]["up"]["dense"]["kernel"]
+  assert len(kernel.sharding.device_set) == 4
+  hf = models["dinov2"].state_dict()["encoder.layer.1.mlp.fc1.weight"].numpy()
+  np.testing.assert_array_equal(np.asarray(kernel)[1], hf.T)
+  fresh = trainer.init(jax.random.key(cfg.seed))
+  np.testing.assert_array_equal(np.asarray(state.params["llm"]["embed"]["embedding"]),
+                                np.asarray(fresh.params["llm"]["embed"]["embedding"]))
