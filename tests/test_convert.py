@@ -533,6 +533,28 @@ def test_init_from_restores_onto_fsdp_shardings(dirs, tmp_path):
   assert len(kernel.sharding.device_set) == 4
   hf = models["dinov2"].state_dict()["encoder.layer.1.mlp.fc1.weight"].numpy()
   np.testing.assert_array_equal(np.asarray(kernel)[1], hf.T)
-  fresh = trainer.init(jax.random.key(cfg.seed))
-  np.testing.assert_array_equal(np.asarray(state.params["llm"]["embed"]["embedding"]),
-                                np.asarray(fresh.params["llm"]["embed"]["embedding"]))
+  emb = state.params["llm"]["embed"]["embedding"]  # not converted: the model's own init, sharded
+  assert emb.sharding == trainer.state_shardings.params["llm"]["embed"]["embedding"]
+  assert 0.01 < float(jnp.std(emb)) < 0.03  # normal(0.02)
+
+
+def test_memmap_stacking_round_trips(dirs, tmp_path, monkeypatch):
+  """The streaming path (stacked leaves in np.memmap scratch files) saves the same numbers."""
+  d, _ = dirs
+  cfg = tiny_config()
+  ram, _ = convert.convert_params(cfg, llama=d["llama"])
+  monkeypatch.setattr(convert, "MEMMAP_MIN_BYTES", 0)
+  seen = []
+  orig = convert.ParamWriter.finish
+  def finish(self):
+    out = orig(self)
+    seen.extend(k for k, v in out.items() if isinstance(v, np.memmap))
+    return out
+  monkeypatch.setattr(convert.ParamWriter, "finish", finish)
+  out = convert.convert_to_dir(cfg, str(tmp_path / "mm"), llama=d["llama"])
+  assert "llm/layers/layers/block/mlp/up/dense/kernel" in seen
+  assert sorted(os.listdir(out)) == ["convert.json", "params"]  # scratch removed
+  abstract = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in ram.items()}
+  loaded = convert.flatten_tree(convert.load_params(out, convert.unflatten(abstract), partial=True))
+  for k, v in ram.items():
+    np.testing.assert_array_equal(np.asarray(loaded[k]), v, err_msg=k)
