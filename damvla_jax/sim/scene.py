@@ -10,7 +10,7 @@ each movable object against the table, its own target and the two finger pads.
 
 Targets (towel, plate, yellow block, basket) are mocap bodies: static in the physics, but
 their poses live in `Data.mocap_pos`, so every env of a vmapped batch has its own layout.
-Objects not used by an episode's task are parked behind the robot, out of the camera view.
+Objects not used by an episode's task are parked behind the camera, out of its view.
 
 Also here: a pure-JAX forward kinematics of the arm (the same chain MuJoCo computes) and the
 damped-least-squares IK that turns an end-effector target into joint position targets.
@@ -50,7 +50,8 @@ FINGER_RANGE = (0.015, 0.037)                        # left; the right finger is
 HOME_ARM = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0])
 ARM_KP, ARM_FORCE, GRIPPER_KP = 50.0, 35.0, 200.0
 
-# Geometry of the finger pads and the ee site (our choice; SPEC is silent).
+# Geometry of the finger pads (capsules along the finger, radius PAD_HALF[1]) and the ee site
+# (our choice; SPEC is silent).
 PAD_X, PAD_HALF = 0.022, (0.022, 0.007, 0.012)      # pad centre along the finger, half sizes
 PAD_Y = -0.008                                       # pad centre offset toward the other finger
 EE_SITE_X = FINGER_OFFSET[0] + PAD_X                 # ee site in the gripper frame
@@ -59,20 +60,20 @@ MAX_GAP = 2 * (FINGER_RANGE[1] + PAD_Y - PAD_HALF[1])   # 0.044 m opening
 
 # Control (SPEC §1, §3): 5 Hz, several physics substeps per control step.
 CONTROL_HZ = 5.0
-TIMESTEP = 0.005
-SUBSTEPS = int(round(1.0 / CONTROL_HZ / TIMESTEP))   # 40
+TIMESTEP = 0.01
+SUBSTEPS = int(round(1.0 / CONTROL_HZ / TIMESTEP))   # 20
 
-# Camera: fixed, over the robot's right shoulder, looking at the workspace (like Bridge).
-CAMERA_POS = np.array([-0.12, -0.32, 0.52])
-CAMERA_LOOKAT = np.array([0.33, 0.02, 0.0])
-CAMERA_FOVY = 50.0
+# Camera: fixed, elevated, facing the robot across the workspace (like Bridge's image_0).
+CAMERA_POS = np.array([0.66, -0.2, 0.42])
+CAMERA_LOOKAT = np.array([0.24, 0.02, 0.02])
+CAMERA_FOVY = 55.0
 
 # Workspace where ee targets are clipped (base frame, metres).
 WORKSPACE_LO = np.array([0.12, -0.30, 0.005])
 WORKSPACE_HI = np.array([0.50, 0.30, 0.35])
 READY_EE = np.array([0.26, 0.0, 0.16])               # the episode start: gripper down, open
 
-PARK_X = -0.55                                       # objects not in the task rest here
+PARK_X = 1.4      # objects not in the task rest here, behind the camera (out of its view)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,23 +98,27 @@ OBJECTS = (
                             ("capsule", (0.007, 0.01), (-0.055, 0, 0.003), (0.25, 0.5, 0.2, 1), False)),
                mass=0.05, rest_z=0.017),
 )
-TARGETS = (
-    ObjectSpec("towel", (("box", (0.065, 0.065, 0.003), (0, 0, 0), (0.25, 0.45, 0.75, 1), True),),
-               rest_z=0.003),
-    ObjectSpec("plate", (("box", (0.07, 0.07, 0.004), (0, 0, 0), (0.96, 0.96, 0.93, 1), True),
-                         ("box", (0.07, 0.004, 0.006), (0, 0.066, 0.006), (0.9, 0.9, 0.88, 1), False),
-                         ("box", (0.07, 0.004, 0.006), (0, -0.066, 0.006), (0.9, 0.9, 0.88, 1), False),
-                         ("box", (0.004, 0.07, 0.006), (0.066, 0, 0.006), (0.9, 0.9, 0.88, 1), False),
-                         ("box", (0.004, 0.07, 0.006), (-0.066, 0, 0.006), (0.9, 0.9, 0.88, 1), False)),
-               rest_z=0.004),
+TARGETS = (  # flat targets are drawn only: objects rest on the table through them (cheap MJX)
+    ObjectSpec("towel", (("box", (0.065, 0.065, 0.0015), (0, 0, 0), (0.25, 0.45, 0.75, 1), False),),
+               rest_z=0.0015),
+    ObjectSpec("plate", (("box", (0.07, 0.07, 0.002), (0, 0, 0), (0.96, 0.96, 0.93, 1), False),
+                         ("box", (0.07, 0.004, 0.005), (0, 0.066, 0.005), (0.9, 0.9, 0.88, 1), False),
+                         ("box", (0.07, 0.004, 0.005), (0, -0.066, 0.005), (0.9, 0.9, 0.88, 1), False),
+                         ("box", (0.004, 0.07, 0.005), (0.066, 0, 0.005), (0.9, 0.9, 0.88, 1), False),
+                         ("box", (0.004, 0.07, 0.005), (-0.066, 0, 0.005), (0.9, 0.9, 0.88, 1), False)),
+               rest_z=0.002),
     ObjectSpec("yellow_block", (("box", (0.022, 0.022, 0.022), (0, 0, 0), (0.95, 0.85, 0.1, 1), True),),
                rest_z=0.022),
-    ObjectSpec("basket", (("box", (0.07, 0.07, 0.004), (0, 0, 0), (0.85, 0.72, 0.2, 1), True),
-                          ("box", (0.07, 0.004, 0.022), (0, 0.066, 0.022), (0.9, 0.78, 0.25, 1), True),
-                          ("box", (0.07, 0.004, 0.022), (0, -0.066, 0.022), (0.9, 0.78, 0.25, 1), True),
-                          ("box", (0.004, 0.07, 0.022), (0.066, 0, 0.022), (0.9, 0.78, 0.25, 1), True),
-                          ("box", (0.004, 0.07, 0.022), (-0.066, 0, 0.022), (0.9, 0.78, 0.25, 1), True)),
-               rest_z=0.004),
+    ObjectSpec("basket", (("box", (0.07, 0.07, 0.002), (0, 0, 0), (0.85, 0.72, 0.2, 1), False),
+                          ("box", (0.07, 0.004, 0.022), (0, 0.066, 0.022), (0.9, 0.78, 0.25, 1), False),
+                          ("box", (0.07, 0.004, 0.022), (0, -0.066, 0.022), (0.9, 0.78, 0.25, 1), False),
+                          ("box", (0.004, 0.07, 0.022), (0.066, 0, 0.022), (0.9, 0.78, 0.25, 1), False),
+                          ("box", (0.004, 0.07, 0.022), (-0.066, 0, 0.022), (0.9, 0.78, 0.25, 1), False),
+                          ("capsule", (0.006, 0.066), (0, 0.066, 0.02), (0.9, 0.78, 0.25, 0), True),
+                          ("capsule", (0.006, 0.066), (0, -0.066, 0.02), (0.9, 0.78, 0.25, 0), True),
+                          ("ycapsule", (0.006, 0.066), (0.066, 0, 0.02), (0.9, 0.78, 0.25, 0), True),
+                          ("ycapsule", (0.006, 0.066), (-0.066, 0, 0.02), (0.9, 0.78, 0.25, 0), True)),
+               rest_z=0.002),
 )
 
 
@@ -133,10 +138,11 @@ def _look_xyaxes(pos: np.ndarray, lookat: np.ndarray) -> np.ndarray:
 
 def _geom_xml(name: str, g: tuple) -> str:
   kind, size, pos, rgba, _ = g
-  if kind == "capsule":  # along the body x axis
+  if kind in ("capsule", "ycapsule"):  # along the body x (y) axis
     r, h = size
-    return (f'<geom name="{name}" type="capsule" fromto="{_f(np.add(pos, (-h, 0, 0)))} '
-            f'{_f(np.add(pos, (h, 0, 0)))}" size="{r}" rgba="{_f(rgba)}"/>')
+    a = (h, 0, 0) if kind == "capsule" else (0, h, 0)
+    return (f'<geom name="{name}" type="capsule" fromto="{_f(np.subtract(pos, a))} '
+            f'{_f(np.add(pos, a))}" size="{r}" rgba="{_f(rgba)}"/>')
   return f'<geom name="{name}" type="{kind}" size="{_f(size)}" pos="{_f(pos)}" rgba="{_f(rgba)}"/>'
 
 
@@ -164,8 +170,12 @@ def build_mjcf() -> str:
             f'<inertial pos="0.02 0 0" mass="{FINGER_MASS}" diaginertia="{_f([2e-6] * 3)}"/>'
             f'<joint name="{side}_finger" type="slide" axis="0 1 0" range="{lo} {hi}" '
             f'armature="0.05" damping="4"/>'
-            f'<geom name="{side}_pad" type="box" size="{_f(PAD_HALF)}" '
-            f'pos="{_f((PAD_X, sign * PAD_Y, 0))}" rgba="0.3 0.3 0.32 1" friction="1.5 0.02 0.001"/>'
+            f'<geom name="{side}_pad" type="capsule" size="{PAD_HALF[1]}" '
+            f'fromto="{_f((PAD_X - PAD_HALF[0] + PAD_HALF[1], sign * PAD_Y, 0))} '
+            f'{_f((PAD_X + PAD_HALF[0] - PAD_HALF[1], sign * PAD_Y, 0))}" rgba="0.3 0.3 0.32 1" '
+            f'friction="1.5 0.02 0.001"/>'
+            f'<geom type="box" size="{_f((PAD_HALF[0], 0.003, PAD_HALF[2]))}" '
+            f'pos="{_f((PAD_X, sign * (PAD_Y + 0.006), 0))}" rgba="0.3 0.3 0.32 1"/>'
             f'</body>')
       inner = fingers + (f'<site name="ee" pos="{EE_SITE_X} 0 0" quat="0.7071068 0 -0.7071068 0" '
                          f'size="0.005"/>')
@@ -179,13 +189,13 @@ def build_mjcf() -> str:
   objects = ""
   for k, o in enumerate(OBJECTS):
     geoms = "".join(_geom_xml(f"{o.name}_{j}", g) for j, g in enumerate(o.geoms))
-    objects += (f'<body name="{o.name}" pos="{PARK_X} {-0.3 + 0.15 * k} {o.rest_z}">'
+    objects += (f'<body name="{o.name}" pos="{PARK_X} {-0.9 + 0.15 * k} {o.rest_z}">'
                 f'<freejoint name="{o.name}_free"/>'
                 f'<inertial pos="0 0 0" mass="{o.mass}" diaginertia="{_f([o.mass * 2e-4] * 3)}"/>'
                 f'{geoms}</body>')
   for k, t in enumerate(TARGETS):
     geoms = "".join(_geom_xml(f"{t.name}_{j}", g) for j, g in enumerate(t.geoms))
-    objects += (f'<body name="{t.name}" mocap="true" pos="{PARK_X - 0.3} {-0.3 + 0.2 * k} '
+    objects += (f'<body name="{t.name}" mocap="true" pos="{PARK_X + 0.3} {-0.9 + 0.2 * k} '
                 f'{t.rest_z}">{geoms}</body>')
 
   pairs = ""
@@ -212,12 +222,12 @@ def build_mjcf() -> str:
   xyaxes = _f(_look_xyaxes(CAMERA_POS, CAMERA_LOOKAT))
   return f"""<mujoco model="damvla_widowx_tabletop">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{TIMESTEP}" integrator="implicitfast" iterations="6" ls_iterations="8"
+  <option timestep="{TIMESTEP}" integrator="Euler" iterations="4" ls_iterations="6"
           cone="pyramidal">
-    <flag eulerdamp="disable"/>
+    <flag eulerdamp="disable" limit="disable"/>
   </option>
   <default><geom contype="0" conaffinity="0" condim="3" friction="1.0 0.01 0.001"
-                 solref="0.01 1"/></default>
+                 solref="0.02 1"/></default>
   <visual><global offwidth="640" offheight="640"/><quality shadowsize="2048"/></visual>
   <worldbody>
     <light name="sun" pos="0.3 -0.4 1.5" dir="-0.2 0.25 -1" directional="true" diffuse="0.7 0.7 0.7"/>
@@ -351,8 +361,8 @@ def ik_step(q: jax.Array, pos_des: jax.Array, rot_des: jax.Array, iters: int = 8
 @functools.lru_cache(maxsize=None)
 def ready_arm_qpos() -> np.ndarray:
   """Joint angles of the episode start pose: ee at READY_EE, pointing down (rpy 0)."""
-  q = jnp.asarray(HOME_ARM, jnp.float32)
-  step = jax.jit(lambda q: ik_step(q, jnp.asarray(READY_EE, jnp.float32), jnp.eye(3), iters=50))
-  for _ in range(4):
-    q = step(q)
-  return np.asarray(q)
+  with jax.ensure_compile_time_eval():  # safe to call first inside a trace
+    q = jnp.asarray(HOME_ARM, jnp.float32)
+    for _ in range(4):
+      q = ik_step(q, jnp.asarray(READY_EE, jnp.float32), jnp.eye(3), iters=50)
+    return np.asarray(q)

@@ -1,0 +1,152 @@
+"""Policy evaluation on the MJX tabletop suite (issue 6; the stand-in for SIMPLER's WidowX
+visual-matching protocol, SPEC §3: 5 Hz, 120 steps, success judged at the final step).
+
+  python -m damvla_jax.evaluate --policy=scripted --tasks=all --episodes=24 --out=eval.json
+  python -m damvla_jax.evaluate --checkpoint=DIR --tasks=all --episodes=24 --out=eval.json
+
+Episodes of one task run vmapped in one jitted rollout (`sim.rollout`). `evaluate()` is the
+function the training loop calls for in-loop validation: it takes any policy object with
+
+  policy.init(num_envs) -> state
+  policy.step(state, obs, key) -> (state, action float32[N, 7] un-normalised, Bridge convention)
+
+and returns {"tasks": {name: {"success", "episodes", "grasped", "on_target", "released",
+"progress", "instruction"}}, "average": mean success over tasks}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from typing import Any, Sequence
+
+import numpy as np
+
+import jax
+import jax.numpy as jnp
+
+from damvla_jax.sim import rollout as rollout_lib
+from damvla_jax.sim import tasks as tasks_lib
+
+
+def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", episodes: int = 24,
+             key: jax.Array | int = 0, image_size: int = 224,
+             max_steps: int = rollout_lib.MAX_STEPS, *, batch_size: int | None = None,
+             video_dir: str | None = None, videos_per_task: int = 1) -> dict[str, Any]:
+  """Runs `episodes` randomised episodes of each task with `policy` and returns success rates.
+
+  Args:
+    policy: any object with the init/step interface above (pure JAX, jitted into the rollout).
+    tasks: "all", a comma list or a list of task names (tasks_lib.TASK_NAMES).
+    episodes: episodes per task (SIMPLER uses 24).
+    key: PRNG key or int seed; task k uses fold_in(key, k), so results do not depend on the
+      other tasks requested.
+    image_size: rendered camera size S (the policy's obs["image"] is uint8[N, S, S, 3]).
+    max_steps: control steps per episode (120 = SIMPLER WidowX).
+    batch_size: envs per rollout call (default: all episodes of a task at once).
+    video_dir: if set, writes the first `videos_per_task` episodes of each task as GIF/MP4
+      (MuJoCo's renderer when a GL backend works, else the in-loop JAX renderer).
+  """
+  if isinstance(key, int):
+    key = jax.random.key(key)
+  ids = tasks_lib.task_ids(tasks)
+  if episodes < 1:
+    raise ValueError(f"evaluate: episodes must be >= 1, got {episodes}")
+  bs = episodes if batch_size is None else int(batch_size)
+  fn = rollout_lib.make_rollout_fn(policy, image_size=image_size, max_steps=max_steps,
+                                   record=video_dir is not None)
+  out: dict[str, Any] = {"tasks": {}}
+  t0 = time.time()
+  for k in ids:
+    task = tasks_lib.TASKS[k]
+    metrics: dict[str, list] = {}
+    for b, start in enumerate(range(0, episodes, bs)):
+      n = min(bs, episodes - start)
+      tid = jnp.full((bs,), k, jnp.int32)  # fixed batch shape: one compile per task set
+      res = fn(tid, jax.random.fold_in(jax.random.fold_in(key, k), b))
+      for name, v in res["metrics"].items():
+        metrics.setdefault(name, []).append(np.asarray(v)[:n])
+      if video_dir is not None and b == 0:
+        _write_videos(video_dir, task.name, res, min(videos_per_task, n))
+    m = {name: np.concatenate(v) for name, v in metrics.items()}
+    out["tasks"][task.name] = {
+        "instruction": task.instruction, "episodes": int(episodes),
+        "success": float(m["success"].mean()), "grasped": float(m["grasped"].mean()),
+        "on_target": float(m["on_target"].mean()), "released": float(m["released"].mean()),
+        "on_target_ever": float(m["on_target_ever"].mean()),
+        "progress": float(m["progress"].mean())}
+  out["average"] = float(np.mean([v["success"] for v in out["tasks"].values()]))
+  out["seconds"] = time.time() - t0
+  out["image_size"], out["max_steps"] = int(image_size), int(max_steps)
+  return out
+
+
+def _write_videos(video_dir: str, name: str, res: dict, n: int) -> None:
+  from damvla_jax.sim import render as render_lib
+  os.makedirs(video_dir, exist_ok=True)
+  obs = res["obs"]
+  vr = None
+  render_lib.setup_gl()
+  if render_lib.MujocoVideoRenderer.available():
+    vr = render_lib.MujocoVideoRenderer(256, 256)
+  for i in range(n):
+    if vr is not None:
+      frames = vr.frames(np.asarray(obs["qpos"][:, i]), np.asarray(obs["mocap_pos"][:, i]))
+    else:
+      frames = np.asarray(obs["image"][:, i])
+    path = render_lib.write_video(os.path.join(video_dir, f"{name}_{i}.mp4"), frames)
+    print(f"[evaluate] video {path}", file=sys.stderr)
+
+
+def load_checkpoint_policy(checkpoint: str, *, step: int | None = None,
+                           replan_every: int = 1) -> rollout_lib.Policy:
+  """A learned policy from a checkpoint, through damvla_jax.policy (the inference engineer's
+  module). Raises a clear error when that module is not importable."""
+  try:
+    from damvla_jax import policy as policy_lib
+  except ImportError as e:
+    raise SystemExit(f"--checkpoint needs damvla_jax.policy, which cannot be imported ({e}); "
+                     f"use --policy=scripted for now") from e
+  pol = policy_lib.Policy.from_checkpoint(checkpoint, step=step)
+  return policy_lib.make_sim_policy(pol, tasks_lib.INSTRUCTIONS, replan_every=replan_every)
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--checkpoint", default=None, help="checkpoint directory of a trained policy")
+  p.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
+  p.add_argument("--policy", default=None, choices=("scripted",), help="use the scripted expert")
+  p.add_argument("--tasks", default="all", help=f"'all' or a comma list of {', '.join(tasks_lib.TASK_NAMES)}")
+  p.add_argument("--episodes", type=int, default=24, help="episodes per task (SIMPLER: 24)")
+  p.add_argument("--max-steps", "--max_steps", type=int, default=rollout_lib.MAX_STEPS)
+  p.add_argument("--image-size", "--image_size", type=int, default=224)
+  p.add_argument("--batch-size", "--batch_size", type=int, default=None)
+  p.add_argument("--replan-every", "--replan_every", type=int, default=1)
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--out", default=None, help="write the results JSON here")
+  p.add_argument("--video-dir", "--video_dir", default=None, help="write rollout videos here")
+  a = p.parse_args(argv)
+  if (a.checkpoint is None) == (a.policy is None):
+    p.error("give exactly one of --checkpoint=DIR or --policy=scripted")
+  if a.policy == "scripted":
+    from damvla_jax.sim.experts import ScriptedExpert
+    policy = ScriptedExpert()
+  else:
+    policy = load_checkpoint_policy(a.checkpoint, step=a.step, replan_every=a.replan_every)
+  res = evaluate(policy, a.tasks, a.episodes, a.seed, a.image_size, a.max_steps,
+                 batch_size=a.batch_size, video_dir=a.video_dir)
+  res["policy"] = a.policy or a.checkpoint
+  text = json.dumps(res, indent=2)
+  if a.out:
+    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+    with open(a.out, "w") as f:
+      f.write(text + "\n")
+  print(text)
+  return res
+
+
+if __name__ == "__main__":
+  main()

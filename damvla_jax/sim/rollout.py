@@ -1,0 +1,229 @@
+"""The tabletop environment in MJX and the jitted, vmapped policy-in-the-loop rollout.
+
+Control (SPEC §1): 5 Hz; the 7-D action `[dx, dy, dz, droll, dpitch, dyaw, gripper]` moves an
+end-effector target in the base frame (deltas, rpy added to the target's roll/pitch/yaw) and
+sets the gripper absolutely (1 = open, 0 = closed). Damped-least-squares IK (scene.ik_step)
+turns the target into joint position targets for the arm's position actuators (arm links
+are gravity compensated); scene.SUBSTEPS physics steps run per control step.
+
+State (Bridge convention, SPEC §2): `[ee xyz, ee roll/pitch/yaw, gripper opening in [0, 1]]`
+measured from the simulation, so `state[t+1, :6] - state[t, :6]` is the action the Bridge
+standardisation relabels.
+
+The policy interface (plugs in as pure JAX inside the jitted rollout):
+
+  policy.init(num_envs: int) -> policy_state (any pytree)
+  policy.step(policy_state, obs, key) -> (policy_state, action float32[N, 7], un-normalised)
+
+with obs = {"image": uint8[N, S, S, 3], "task_id": int32[N], "step": int32 (scalar),
+            "state": float32[N, 7], and privileged "obj_pos" float32[N, 3], "obj_yaw" float32[N],
+            "target_pos" float32[N, 3]} (a learned policy must only read image/task_id/step/state).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Protocol
+
+import numpy as np
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from damvla_jax.sim import render as render_lib
+from damvla_jax.sim import scene
+from damvla_jax.sim import tasks as tasks_lib
+
+MAX_STEPS = 120  # SIMPLER WidowX episode length (SPEC §3)
+
+
+class Policy(Protocol):
+  def init(self, num_envs: int) -> Any: ...
+  def step(self, state: Any, obs: dict, key: jax.Array) -> tuple[Any, jax.Array]: ...
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass
+class EnvState:
+  data: mjx.Data
+  q_cmd: jax.Array        # float[6] arm joint targets
+  ee_target: jax.Array    # float[6] commanded ee xyz + rpy
+  task_id: jax.Array      # int32[]
+  step: jax.Array         # int32[]
+  init_dist: jax.Array    # float[] initial object-target xy distance
+  grasped: jax.Array      # bool[] object was ever lifted in the closed gripper
+  progress: jax.Array     # float[] max over steps of 1 - d_xy/d_xy(0), clipped to [0, 1]
+  on_target_ever: jax.Array  # bool[]
+
+
+def _quat_yaw(yaw: jax.Array) -> jax.Array:
+  return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
+
+
+def _yaw_of_quat(q: jax.Array) -> jax.Array:
+  w, x, y, z = q[0], q[1], q[2], q[3]
+  return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _gripper_opening(qpos: jax.Array) -> jax.Array:
+  lay = scene.layout()
+  lo, hi = scene.FINGER_RANGE
+  w = 0.5 * (qpos[lay.finger_qpos[0]] - qpos[lay.finger_qpos[1]])
+  return jnp.clip((w - lo) / (hi - lo), 0.0, 1.0)
+
+
+def _finger_ctrl(g: jax.Array) -> jax.Array:
+  lo, hi = scene.FINGER_RANGE
+  f = lo + jnp.clip(g, 0.0, 1.0) * (hi - lo)
+  return jnp.stack([f, -f])
+
+
+def object_pose(env: EnvState) -> tuple[jax.Array, jax.Array]:
+  """The task object's position float[3] and yaw float[]."""
+  adr = jnp.asarray(scene.layout().obj_qpos)[env.task_id]
+  q = jax.lax.dynamic_slice(env.data.qpos, (adr,), (7,))
+  return q[:3], _yaw_of_quat(q[3:])
+
+
+def target_pos(env: EnvState) -> jax.Array:
+  return env.data.mocap_pos[jnp.asarray(scene.layout().target_mocap)[env.task_id]]
+
+
+def ee_state(data: mjx.Data) -> jax.Array:
+  """Bridge state float[7]: ee xyz, ee rpy, gripper opening (1 open, 0 closed)."""
+  i = scene.layout().ee_site
+  rpy = scene.mat_to_rpy(data.site_xmat[i])
+  return jnp.concatenate([data.site_xpos[i], rpy, _gripper_opening(data.qpos)[None]])
+
+
+def reset(model: mjx.Model, key: jax.Array, task_id: jax.Array) -> EnvState:
+  """A fresh episode of task `task_id` (int32[]) with poses drawn from `key`."""
+  m = scene.mj_model()
+  lay = scene.layout()
+  sample_pose = tasks_lib.sample_layout(key, task_id)
+  qpos = jnp.asarray(m.key_qpos[0], jnp.float32)
+  q_ready = jnp.asarray(scene.ready_arm_qpos(), jnp.float32)
+  qpos = qpos.at[lay.arm_qpos].set(q_ready)
+  qpos = qpos.at[lay.finger_qpos].set(jnp.asarray([scene.FINGER_RANGE[1], -scene.FINGER_RANGE[1]]))
+  adr = jnp.asarray(lay.obj_qpos)[task_id]
+  qpos = jax.lax.dynamic_update_slice(
+      qpos, jnp.concatenate([sample_pose["obj_pos"], _quat_yaw(sample_pose["obj_yaw"])]), (adr,))
+  mocap = jnp.asarray(m.body_pos[m.body_mocapid >= 0][np.argsort(m.body_mocapid[m.body_mocapid >= 0])],
+                      jnp.float32)
+  mocap = mocap.at[jnp.asarray(lay.target_mocap)[task_id]].set(sample_pose["target_pos"])
+  ctrl = jnp.concatenate([q_ready, _finger_ctrl(jnp.float32(1.0))])
+  data = mjx.make_data(model).replace(qpos=qpos, mocap_pos=mocap, ctrl=ctrl)
+  data = mjx.forward(model, data)
+  st = ee_state(data)
+  d0 = jnp.linalg.norm(sample_pose["obj_pos"][:2] - sample_pose["target_pos"][:2])
+  return EnvState(data=data, q_cmd=q_ready, ee_target=st[:6], task_id=jnp.int32(task_id),
+                  step=jnp.int32(0), init_dist=d0, grasped=jnp.bool_(False),
+                  progress=jnp.float32(0.0), on_target_ever=jnp.bool_(False))
+
+
+def step(model: mjx.Model, env: EnvState, action: jax.Array) -> EnvState:
+  """One 5 Hz control step with action float[7] (un-normalised, Bridge convention)."""
+  action = jnp.nan_to_num(action.astype(jnp.float32))
+  dpos = jnp.clip(action[:3], -0.1, 0.1)
+  drot = jnp.clip(action[3:6], -0.5, 0.5)
+  pos = jnp.clip(env.ee_target[:3] + dpos, jnp.asarray(scene.WORKSPACE_LO, jnp.float32),
+                 jnp.asarray(scene.WORKSPACE_HI, jnp.float32))
+  rpy = env.ee_target[3:] + drot
+  rpy = jnp.concatenate([jnp.clip(rpy[:2], -1.2, 1.2), jnp.mod(rpy[2:] + np.pi, 2 * np.pi) - np.pi])
+  q_cmd = scene.ik_step(env.q_cmd, pos, scene.rpy_to_mat(rpy))
+  ctrl = jnp.concatenate([q_cmd, _finger_ctrl(action[6])])
+  data = env.data.replace(ctrl=ctrl)
+  data = jax.lax.fori_loop(0, scene.SUBSTEPS, lambda _, d: mjx.step(model, d), data)
+  env = dataclasses.replace(env, data=data, q_cmd=q_cmd, ee_target=jnp.concatenate([pos, rpy]),
+                            step=env.step + 1)
+  return _update_metrics(env)
+
+
+def _metrics(env: EnvState) -> dict[str, jax.Array]:
+  obj, _ = object_pose(env)
+  st = ee_state(env.data)
+  return tasks_lib.evaluate_state(env.task_id, obj, target_pos(env), st[:3], st[6])
+
+
+def _update_metrics(env: EnvState) -> EnvState:
+  m = _metrics(env)
+  obj, _ = object_pose(env)
+  d = jnp.linalg.norm(obj[:2] - target_pos(env)[:2])
+  prog = jnp.clip(1.0 - d / jnp.maximum(env.init_dist, 1e-3), 0.0, 1.0)
+  return dataclasses.replace(env, grasped=env.grasped | m["lifted_grasp"],
+                             progress=jnp.maximum(env.progress, prog),
+                             on_target_ever=env.on_target_ever | m["on_target"])
+
+
+def observe(env: EnvState, renderer: render_lib.Renderer | None) -> dict[str, jax.Array]:
+  """Observation of one env (see the module docstring); image omitted when renderer is None."""
+  obj, yaw = object_pose(env)
+  obs = {"task_id": env.task_id, "state": ee_state(env.data), "obj_pos": obj, "obj_yaw": yaw,
+         "target_pos": target_pos(env)}
+  if renderer is not None:
+    obs["image"] = renderer.render(env.data.geom_xpos, env.data.geom_xmat)
+  return obs
+
+
+def final_metrics(env: EnvState) -> dict[str, jax.Array]:
+  m = _metrics(env)
+  return {"success": m["success"], "on_target": m["on_target"], "released": m["released"],
+          "grasped": env.grasped, "progress": env.progress, "on_target_ever": env.on_target_ever}
+
+
+def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: int = 224,
+            max_steps: int = MAX_STEPS, record: bool = False, render_images: bool = True,
+            model: mjx.Model | None = None) -> dict[str, Any]:
+  """Runs N = len(task_id) episodes in parallel (vmapped), `max_steps` control steps each.
+  Pure JAX: jit it (see `make_rollout_fn`). Returns {"metrics": {name: [N]}, and if record:
+  "obs": {name: [T+1, N, ...]} (the observations of steps 0..T, image uint8[T+1, N, S, S, 3]
+  when rendering, plus qpos and mocap_pos for videos) and "action" float32[T, N, 7]},
+  and "policy_state" (the final one)."""
+  model = scene.mjx_model() if model is None else model
+  renderer = render_lib.Renderer(image_size) if render_images else None
+  n = task_id.shape[0]
+  k_reset, k_pol = jax.random.split(key)
+  envs = jax.vmap(lambda k, t: reset(model, k, t))(jax.random.split(k_reset, n), task_id)
+  pstate = policy.init(n)
+  obs_fn = jax.vmap(lambda e: observe(e, renderer))
+  step_fn = jax.vmap(lambda e, a: step(model, e, a))
+
+  def body(carry, t):
+    envs, pstate, obs = carry
+    obs = dict(obs, step=t)
+    pstate, action = policy.step(pstate, obs, jax.random.fold_in(k_pol, t))
+    envs = step_fn(envs, action)
+    new_obs = obs_fn(envs)
+    out = {}
+    if record:
+      out = {"action": action, "obs": dict(new_obs, qpos=envs.data.qpos,
+                                           mocap_pos=envs.data.mocap_pos)}
+    return (envs, pstate, new_obs), out
+
+  obs0 = obs_fn(envs)
+  obs0_rec = dict(obs0, qpos=envs.data.qpos, mocap_pos=envs.data.mocap_pos)
+  (envs, pstate, _), traj = jax.lax.scan(body, (envs, pstate, obs0), jnp.arange(max_steps))
+  result = {"metrics": jax.vmap(final_metrics)(envs), "policy_state": pstate}
+  if record:
+    result["obs"] = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b], 0), obs0_rec,
+                                 traj["obs"])
+    result["action"] = traj["action"]
+  return result
+
+
+@functools.lru_cache(maxsize=None)
+def _jitted(policy, image_size: int, max_steps: int, record: bool, render_images: bool):
+  fn = jax.jit(lambda model, task_id, key: rollout(
+      policy, task_id, key, image_size=image_size, max_steps=max_steps, record=record,
+      render_images=render_images, model=model))
+  model = scene.mjx_model()
+  return lambda task_id, key: fn(model, task_id, key)
+
+
+def make_rollout_fn(policy: Policy, *, image_size: int = 224, max_steps: int = MAX_STEPS,
+                    record: bool = False, render_images: bool = True):
+  """jit(rollout) for this policy (cached per policy object and settings):
+  fn(task_id int32[N], key) -> rollout result."""
+  return _jitted(policy, image_size, max_steps, record, render_images)

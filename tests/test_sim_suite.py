@@ -1,0 +1,167 @@
+"""The MJX tabletop suite (issue 6): scene vs SPEC §4, FK, renderer, scripted experts, success
+checks, and the recorded dataset read back through the data pipeline.
+
+One jitted rollout (12 envs: 4 tasks x {expert, never closes, drops after lifting}) is compiled
+once per session and shared; everything else uses C MuJoCo or the small renderer jit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+import mujoco
+
+from damvla_jax.sim import experts, render, rollout, scene, tasks
+
+N_TASKS = len(tasks.TASKS)
+MODES = (0,) * N_TASKS + (1,) * N_TASKS + (2,) * N_TASKS  # env i runs task i % 4, mode MODES[i]
+T = 40
+S = 64
+
+
+@pytest.fixture(scope="module")
+def rolled():
+  policy = experts.ScriptedExpert(failure_modes=MODES)
+  fn = rollout.make_rollout_fn(policy, image_size=S, max_steps=T, record=True)
+  tid = jnp.arange(len(MODES), dtype=jnp.int32) % N_TASKS
+  res = jax.tree.map(np.asarray, fn(tid, jax.random.key(3)))
+  res["task_ids"] = np.asarray(tid)
+  return res
+
+
+def test_scene_matches_spec_kinematics():
+  m = scene.mj_model()
+  for i, (body, joint) in enumerate(zip(scene.ARM_BODIES, scene.ARM_JOINTS)):
+    b = m.body(body)
+    np.testing.assert_allclose(m.body_pos[b.id], scene.ARM_OFFSETS[i], atol=1e-9)
+    np.testing.assert_allclose(m.body_quat[b.id], [1, 0, 0, 0], atol=1e-9)
+    j = m.joint(joint)
+    np.testing.assert_allclose(m.jnt_axis[j.id], np.eye(3)["xyz".index(scene.ARM_AXES[i])])
+    np.testing.assert_allclose(m.jnt_range[j.id], scene.ARM_RANGES[i])
+  assert tuple(scene.ARM_AXES) == ("z", "y", "y", "x", "y", "x")
+  np.testing.assert_allclose(scene.ARM_OFFSETS[2], (0.04975, 0, 0.25))
+  for side, rng in (("left", (0.015, 0.037)), ("right", (-0.037, -0.015))):
+    np.testing.assert_allclose(m.body_pos[m.body(f"{side}_finger_link").id], (0.066, 0, 0))
+    np.testing.assert_allclose(m.jnt_range[m.joint(f"{side}_finger").id], rng)
+  np.testing.assert_allclose(m.key_qpos[0, :8], [0, -0.96, 1.16, 0, -0.3, 0, 0.015, -0.015])
+  np.testing.assert_allclose(m.actuator_gainprm[:6, 0], 50.0)
+  np.testing.assert_allclose(m.actuator_gainprm[6:8, 0], 200.0)
+  np.testing.assert_allclose(m.actuator_forcerange[:6], [[-35, 35]] * 6)
+  np.testing.assert_allclose(m.body_mass[m.body("upper_arm_link").id], 0.48)
+  # primitive collision geoms only; no cylinders or meshes anywhere
+  allowed = {mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_SPHERE,
+             mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_BOX}
+  assert set(int(t) for t in m.geom_type) <= set(int(a) for a in allowed)
+  assert m.npair > 0 and np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)
+  assert m.cam("third_person").id >= 0
+
+
+def test_fk_matches_mujoco():
+  m = scene.mj_model()
+  d = mujoco.MjData(m)
+  rng = np.random.default_rng(0)
+  lay = scene.layout()
+  fk = jax.jit(scene.arm_fk)
+  for _ in range(3):
+    q = rng.uniform(scene.ARM_RANGES[:, 0] * 0.6, scene.ARM_RANGES[:, 1] * 0.6)
+    d.qpos[lay.arm_qpos] = q
+    mujoco.mj_kinematics(m, d)
+    pos, rot, _, _ = fk(jnp.asarray(q, jnp.float32))
+    np.testing.assert_allclose(pos, d.site_xpos[lay.ee_site], atol=1e-5)
+    np.testing.assert_allclose(rot, d.site_xmat[lay.ee_site].reshape(3, 3), atol=1e-5)
+  # the episode start pose points the gripper straight down (rpy 0) at READY_EE
+  pos, rot, _, _ = fk(jnp.asarray(scene.ready_arm_qpos()))
+  np.testing.assert_allclose(pos, scene.READY_EE, atol=2e-3)
+  np.testing.assert_allclose(rot, np.eye(3), atol=1e-2)
+
+
+def test_renderer_image_changes_when_object_moves():
+  m = scene.mj_model()
+  d = mujoco.MjData(m)
+  mujoco.mj_resetDataKeyframe(m, d, 0)
+  lay = scene.layout()
+  d.qpos[lay.arm_qpos] = scene.ready_arm_qpos()
+  a = lay.obj_qpos[2]  # green block into view
+  d.qpos[a:a + 3] = (0.30, 0.10, 0.016)
+  r = render.Renderer(S)
+  f = jax.jit(r.render)
+  mujoco.mj_kinematics(m, d)
+  img0 = np.asarray(f(jnp.asarray(d.geom_xpos), jnp.asarray(d.geom_xmat)))
+  d.qpos[a:a + 3] = (0.30, -0.10, 0.016)
+  mujoco.mj_kinematics(m, d)
+  img1 = np.asarray(f(jnp.asarray(d.geom_xpos), jnp.asarray(d.geom_xmat)))
+  assert img0.shape == (S, S, 3) and img0.dtype == np.uint8
+  changed = np.any(img0 != img1, -1)
+  assert changed.mean() > 0.005, changed.mean()
+  # green pixels appear where the block is, and the rest of the image is unchanged
+  green = (img1[..., 1] > 120) & (img1[..., 0] < 90) & (img1[..., 2] < 100)
+  assert green.sum() > 4
+  assert changed.mean() < 0.2
+  assert img0.std() > 10  # not a blank frame
+
+
+def test_mjx_scripted_experts_succeed(rolled):
+  m = rolled["metrics"]
+  expert = np.asarray(MODES) == 0
+  assert m["success"][expert].all(), {k: v[expert] for k, v in m.items()}
+  assert m["grasped"][expert].all() and m["released"][expert].all()
+  assert (m["progress"][expert] > 0.9).all()
+  img = rolled["obs"]["image"]
+  assert img.shape == (T + 1, len(MODES), S, S, 3) and img.dtype == np.uint8
+  assert np.any(img[0] != img[-1])
+
+
+def test_success_rejects_never_grasped_and_dropped(rolled):
+  m = rolled["metrics"]
+  never = np.asarray(MODES) == 1
+  drop = np.asarray(MODES) == 2
+  assert not m["success"][never].any() and not m["grasped"][never].any()
+  assert m["grasped"][drop].all(), m["grasped"][drop]       # it was lifted ...
+  assert not m["success"][drop].any()                       # ... but dropped short of the target
+  assert not m["on_target"][never | drop].any()
+
+
+def test_states_follow_actions(rolled):
+  """Bridge relabels arm actions as state[t+1, :6] - state[t, :6]: the commanded deltas must
+  be what the simulated end effector does (within tracking error)."""
+  st, act = rolled["obs"]["state"], rolled["action"]
+  expert = np.asarray(MODES) == 0
+  d = st[1:, expert, :3] - st[:-1, expert, :3]
+  err = np.abs(d - act[:, expert, :3])
+  assert np.median(err) < 3e-3, np.median(err)
+  assert np.percentile(err, 90) < 1.2e-2, np.percentile(err, 90)
+  assert set(np.unique(act[..., 6])) <= {0.0, 1.0}
+  assert ((st[..., 6] >= 0) & (st[..., 6] <= 1)).all()
+
+
+def test_recorded_dataset_round_trips_through_data_pipeline(rolled, tmp_path):
+  data = pytest.importorskip("damvla_jax.data.rlds")
+  from damvla_jax.data import rlds_writer, transforms
+  from data_pipelines import record_mjx_demos as rec
+  todo = [int(k) if mode == 0 else -1 for k, mode in zip(rolled["task_ids"], MODES)]
+  ok = [i for i, k in enumerate(todo) if k >= 0]
+  sub = jax.tree.map(lambda x: x, rolled)
+  sub["metrics"] = {k: np.where(np.asarray(todo) >= 0, v, False) for k, v in rolled["metrics"].items()}
+  eps = list(rec.episodes_from_result(sub, [max(k, 0) for k in todo]))
+  assert len(eps) == len(ok) == N_TASKS
+  path = rlds_writer.write_rlds_dataset(tmp_path, rec.DATASET_NAME, eps, split="train",
+                                        version=rec.DATASET_VERSION, features="bridge_dataset",
+                                        image_size=(S, S))
+  assert path == tmp_path / "mjx_widowx" / "1.0.0"
+  ds = data.open_rlds(tmp_path, "mjx_widowx")
+  assert len(ds) == N_TASKS
+  for i, ep in enumerate(eps):
+    got = ds[i]
+    traj = transforms.standardize_bridge(got, f"episode {i}")
+    state = ep["steps"]["observation"]["state"]
+    np.testing.assert_allclose(traj.state, state[1:-1], atol=1e-6)
+    np.testing.assert_allclose(traj.actions[:, :6], state[2:, :6] - state[1:-1, :6], atol=1e-6)
+    np.testing.assert_array_equal(traj.actions[:, 6], ep["steps"]["action"][1:-1, 6])
+    assert traj.instruction == tasks.TASKS[i].instruction
+    import simplejpeg
+    img = simplejpeg.decode_jpeg(traj.images[0])
+    assert img.shape == (S, S, 3)
+    assert np.abs(img.astype(int) - ep["steps"]["observation"]["image_0"][1]).mean() < 12
