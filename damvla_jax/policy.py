@@ -1,0 +1,531 @@
+"""DAM-VLA inference (SPEC §1.7): params + statistics + tokenizer -> un-normalised action chunks.
+
+  images uint8[B, H, W, 3] --resize--> [B, S, S, 3] --vision, LLM--> f_rea, f_cog, f_cls, f_reg
+    --router--> w --(only the routed head; lax.cond at batch 1)--> DDIM 10 steps with CFG 1.5
+    --> a in [-1, 1]^{16x7} --gripper binarised (< 0.5 -> 0), arm dims un-normalised--> actions
+
+Everything after tokenisation is ONE jitted function (`Policy._infer`), compiled once per
+(batch size, input image shape); the sampler is `damvla.predict` / `damvla.sample_head`, not a
+copy. Tokenisation (strings) happens on the host, memoised per instruction.
+
+Three front ends share that function:
+  * `Policy.act` / `Policy.act_batch`: numpy in, numpy out (serving, SimplerEnv, scripts);
+  * `SimPolicy` (`make_sim_policy`): pure JAX `init(num_envs)` / `step(state, obs, key)` for
+    the jitted MJX rollout (damvla_jax/sim/rollout.py's interface);
+  * the adaptive action ensemble (CogACT), as pure functions `push_chunk` / `adaptive_ensemble`
+    plus a small host-side `ActionEnsembler`.
+
+This module imports neither damvla_jax.data nor the tokenizer / orbax at import time, so the
+GPU benchmark image (no grain / tfds) can use it.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import threading
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+from damvla_jax.model import damvla
+
+HEAD_NAMES = {0: damvla.ARM_HEAD, 1: damvla.GRIPPER_HEAD}
+# Parameter subtrees kept in float32 when the rest is cast to bf16: the heads and the router
+# are small, run 10x per chunk, and their outputs are compared against 0.5 thresholds.
+FP32_SUBTREES = ("arm_head", "gripper_head", "action_head", "router")
+# CogACT's ensemble window per dataset (SPEC §1.7), also in data.transforms' registry.
+ENSEMBLE_HORIZON = {"bridge_dataset": 7, "bridge_orig": 7, "fractal20220817_data": 2, "fractal": 2,
+                    "rt_1": 2}
+DATASET_ALIASES = {"bridge_orig": "bridge_dataset", "fractal": "fractal20220817_data",
+                   "rt_1": "fractal20220817_data"}
+
+
+# ----------------------------------------------------------------------------------------
+# Pure functions: preprocessing, post-processing, the ensemble.
+# ----------------------------------------------------------------------------------------
+def resize_images(images: jax.Array, size: int) -> jax.Array:
+  """uint8[B, H, W, 3] -> uint8[B, size, size, 3], bicubic with antialias (SPEC §1.1 test-time
+  resize). Identity when the images already have the model's size."""
+  b, h, w, c = images.shape
+  if (h, w) == (size, size):
+    return images
+  x = jax.image.resize(images.astype(jnp.float32), (b, size, size, c), method="cubic", antialias=True)
+  return jnp.clip(jnp.round(x), 0, 255).astype(jnp.uint8)
+
+
+def postprocess_actions(norm_actions: jax.Array, q01: jax.Array, q99: jax.Array,
+                        identity: jax.Array | bool = False) -> jax.Array:
+  """SPEC §1.7: gripper (last dim) binarised in normalised space (< 0.5 -> 0, else 1); the arm
+  dims un-normalised `a = 0.5 (a + 1) (q99 - q01) + q01` (as data.transforms.unnormalize_actions).
+
+  norm_actions float[..., A] in [-1, 1]; q01, q99 float[A] (only the first A-1 are used);
+  identity: True for statistics marked "normalised" (the arm dims are already in action units).
+  """
+  a = jnp.asarray(norm_actions, jnp.float32)
+  n_arm = a.shape[-1] - 1
+  q01 = jnp.asarray(q01, jnp.float32)[:n_arm]
+  q99 = jnp.asarray(q99, jnp.float32)[:n_arm]
+  arm = a[..., :n_arm]
+  arm = jnp.where(identity, arm, 0.5 * (arm + 1.0) * (q99 - q01) + q01)
+  grip = jnp.where(a[..., n_arm:] < 0.5, 0.0, 1.0)
+  return jnp.concatenate([arm, grip], axis=-1)
+
+
+def push_chunk(history: jax.Array, chunk: jax.Array) -> jax.Array:
+  """Ensemble history update: history float[..., K, H, A] (index 0 = newest) <- chunk [..., H, A]."""
+  return jnp.concatenate([chunk[..., None, :, :], history[..., :-1, :, :]], axis=-3)
+
+
+def adaptive_ensemble(history: jax.Array, num_valid: jax.Array | int, alpha: float) -> jax.Array:
+  """CogACT's adaptive action ensemble (SPEC §1.7) -> the action to execute now, float[..., A].
+
+  history float[..., K, H, A]: the last K chunks, index i = the chunk predicted i steps ago
+  (K <= H); num_valid: how many of them exist (1..K). From chunk i take its entry i (its
+  prediction for the current step) a_i; weights w_i = exp(alpha * cos(a_i, a_0)), normalised over
+  the valid i; returns sum_i w_i a_i.
+  """
+  k, h = history.shape[-3], history.shape[-2]
+  if k > h:
+    raise ValueError(f"adaptive_ensemble: horizon K={k} exceeds the chunk length H={h}")
+  i = jnp.arange(k)
+  preds = history[..., i, i, :]                                   # [..., K, A]
+  ref = preds[..., :1, :]
+  cos = jnp.sum(preds * ref, -1) / (jnp.linalg.norm(preds, axis=-1) * jnp.linalg.norm(ref, axis=-1) + 1e-7)
+  w = jnp.exp(alpha * cos) * (i < num_valid)
+  w = w / jnp.sum(w, -1, keepdims=True)
+  return jnp.sum(w[..., None] * preds, axis=-2)
+
+
+class ActionEnsembler:
+  """Host-side state around `adaptive_ensemble` (one robot): `__call__(chunk [H, A]) -> [A]`."""
+
+  def __init__(self, horizon: int, alpha: float = 0.1):
+    if horizon < 1:
+      raise ValueError(f"ensemble horizon must be >= 1, got {horizon}")
+    self.horizon, self.alpha = int(horizon), float(alpha)
+    self.reset()
+
+  def reset(self) -> None:
+    self.history: np.ndarray | None = None
+    self.count = 0
+
+  def __call__(self, chunk: np.ndarray) -> np.ndarray:
+    chunk = np.asarray(chunk, np.float32)
+    if self.history is None:
+      self.history = np.zeros((self.horizon,) + chunk.shape, np.float32)
+    self.history = np.concatenate([chunk[None], self.history[:-1]], axis=0)
+    self.count = min(self.count + 1, self.horizon)
+    return np.asarray(_ensemble_jit(self.history, self.count, self.alpha))
+
+
+@functools.partial(jax.jit, static_argnums=(2,))
+def _ensemble_jit(history, count, alpha):
+  return adaptive_ensemble(history, count, alpha)
+
+
+def cast_params(params, dtype: str | None, keep_fp32: Sequence[str] = FP32_SUBTREES):
+  """Floating leaves to `dtype` (e.g. bfloat16: half the memory and weight-read time), except the
+  subtrees named in keep_fp32. Works on arrays and on ShapeDtypeStructs."""
+  if dtype is None:
+    return params
+  dt = jnp.dtype(dtype)
+
+  def cast(path, x):
+    top = str(getattr(path[0], "key", path[0])) if path else ""
+    if top in keep_fp32 or not jnp.issubdtype(x.dtype, jnp.floating):
+      return x
+    if isinstance(x, jax.ShapeDtypeStruct):
+      return jax.ShapeDtypeStruct(x.shape, dt, sharding=getattr(x, "sharding", None))
+    return x.astype(dt)
+  return jax.tree_util.tree_map_with_path(cast, params)
+
+
+# ----------------------------------------------------------------------------------------
+# Config, statistics, tokenizer resolution.
+# ----------------------------------------------------------------------------------------
+def as_config(config):
+  """A ConfigDict from a ConfigDict or the dict in a checkpoint's assets/config.json."""
+  import ml_collections
+  if isinstance(config, ml_collections.ConfigDict):
+    return config
+  if isinstance(config, Mapping):
+    return ml_collections.ConfigDict(json.loads(json.dumps(dict(config))))
+  raise TypeError(f"config must be a ConfigDict or a dict, got {type(config).__name__}")
+
+
+def resolve_stats(stats: Mapping | None, unnorm_key: str | None, action_dim: int):
+  """-> (dataset name or None, q01 float32[A], q99 float32[A], identity bool).
+
+  `stats` is {dataset: {"action": {"q01", "q99", ...}, ...}} (what checkpoints save), or one
+  dataset's {"action": ...}, or None (no statistics: actions stay in normalised units).
+  """
+  if stats is None:
+    return None, -np.ones(action_dim, np.float32), np.ones(action_dim, np.float32), True
+  stats = dict(stats)
+  if "action" in stats:
+    name, entry = unnorm_key, stats
+  else:
+    if not stats:
+      raise ValueError("dataset statistics are empty; expected {dataset name: {'action': {...}}}")
+    if unnorm_key is None:
+      if len(stats) > 1:
+        raise ValueError(f"the checkpoint has statistics for {sorted(stats)}; pass unnorm_key= "
+                         f"(--unnorm-key) to pick the dataset whose actions to produce")
+      unnorm_key = next(iter(stats))
+    name = unnorm_key if unnorm_key in stats else DATASET_ALIASES.get(unnorm_key, unnorm_key)
+    if name not in stats:
+      raise KeyError(f"unnorm_key={unnorm_key!r}: no statistics for it; have {sorted(stats)}")
+    entry = stats[name]
+  try:
+    a = entry["action"]
+    q01 = np.asarray(a["q01"], np.float32).reshape(-1)
+    q99 = np.asarray(a["q99"], np.float32).reshape(-1)
+  except (KeyError, TypeError) as e:
+    raise ValueError(f"statistics of {name!r}: expected 'action' with 'q01' and 'q99' ({e})") from None
+  if q01.shape != (action_dim,) or q99.shape != (action_dim,):
+    raise ValueError(f"statistics of {name!r}: q01/q99 have shapes {q01.shape}/{q99.shape}, "
+                     f"expected ({action_dim},) (config.model.action_dim)")
+  return name, q01, q99, bool(entry.get("normalised", False))
+
+
+def load_tokenizer(tokenizer):
+  """A damvla_jax.tokenizer.Tokenizer from a Tokenizer, model bytes, a path, or None."""
+  if tokenizer is None:
+    return None
+  from damvla_jax import tokenizer as tok_lib
+  if isinstance(tokenizer, tok_lib.Tokenizer):
+    return tokenizer
+  if isinstance(tokenizer, (bytes, bytearray)):
+    return tok_lib.Tokenizer(bytes(tokenizer))
+  if isinstance(tokenizer, (str, os.PathLike)):
+    return tok_lib.Tokenizer.load(tokenizer)
+  raise TypeError(f"tokenizer must be a Tokenizer, bytes or a path, got {type(tokenizer).__name__}")
+
+
+def check_images(images: Any, *, batched: bool, where: str = "image") -> np.ndarray:
+  """Host-side validation: uint8[H, W, 3] (or [B, H, W, 3] when batched). Raises ValueError."""
+  if not isinstance(images, np.ndarray):
+    raise ValueError(f"{where}: expected a numpy uint8 array, got {type(images).__name__}")
+  want = 4 if batched else 3
+  shape = "[B, H, W, 3]" if batched else "[H, W, 3]"
+  if images.ndim != want or images.shape[-1] != 3:
+    raise ValueError(f"{where}: expected shape {shape}, got {list(images.shape)}")
+  if images.dtype != np.uint8:
+    raise ValueError(f"{where}: expected dtype uint8, got {images.dtype}")
+  if min(images.shape[-3:-1]) < 1 or (batched and images.shape[0] < 1):
+    raise ValueError(f"{where}: empty image of shape {list(images.shape)}")
+  return images
+
+
+# ----------------------------------------------------------------------------------------
+# The one jitted inference function (shared by every Policy of the same config).
+# ----------------------------------------------------------------------------------------
+class InferenceFn:
+  """preprocess -> vision -> LLM -> router -> routed head's DDIM with CFG -> un-normalise.
+
+  One instance (and one jit cache) per config, so Policies rebuilt around new params (in-loop
+  validation, a reloaded checkpoint) reuse the compiled program; `trace_count` counts traces.
+  """
+
+  def __init__(self, config):
+    self.config = config
+    self.model = damvla.build_model(config)
+    self.image_size = int(config.model.image_size)
+    self.trace_count = 0
+    self.jitted = jax.jit(self.__call__)
+
+  def __call__(self, params, images, tokens, token_mask, keys, q01, q99, identity):
+    """images uint8[B, H, W, 3]; tokens int32[B, L]; token_mask bool[B, L]; keys: PRNG keys [B].
+
+    Returns dict(actions float32[B, H, A] un-normalised, normalized_actions [B, H, A] in [-1, 1],
+    router_weight float32[B], head int32[B] (0 arm, 1 gripper)). At B = 1 damvla.predict's
+    lax.cond runs only the routed head; at B > 1 predict is vmapped over examples so each draws
+    its noise from its own key (batched == single) and takes its own routed head's output.
+    """
+    self.trace_count += 1  # Python side effect: runs once per trace, never per call
+    x = resize_images(images, self.image_size)
+    run = lambda img, tok, m, k: damvla.predict(self.model, params, img, tok, m, k, self.config)
+    if x.shape[0] == 1:
+      out = run(x, tokens, token_mask, keys[0])
+    else:
+      out = jax.vmap(lambda *a: jax.tree.map(lambda v: v[0], run(*(v[None] for v in a[:3]), a[3])))(
+          x, tokens, token_mask, keys)
+    return dict(actions=postprocess_actions(out["actions"], q01, q99, identity),
+                normalized_actions=out["actions"], router_weight=out["router_weight"], head=out["head"])
+
+
+_FNS: dict[str, InferenceFn] = {}
+_FNS_LOCK = threading.Lock()
+
+
+def inference_fn(config) -> InferenceFn:
+  """The InferenceFn of this config (cached by the config's JSON)."""
+  key = json.dumps(config.to_dict(), sort_keys=True, default=str)
+  with _FNS_LOCK:
+    if key not in _FNS:
+      _FNS[key] = InferenceFn(config)
+    return _FNS[key]
+
+
+# ----------------------------------------------------------------------------------------
+# The policy.
+# ----------------------------------------------------------------------------------------
+class Policy:
+  """DAM-VLA policy: `act(image, instruction)` -> un-normalised 16-step chunk (SPEC §1.7).
+
+  Args:
+    config: ConfigDict (or a checkpoint's config dict).
+    params: the model params (in memory; fp32 or bf16 leaves, on device or host).
+    stats: dataset statistics as checkpoints save them ({dataset: {"action": {...}}}) or None.
+    tokenizer: Tokenizer / SentencePiece bytes / path; needed for string instructions.
+    unnorm_key: which dataset's statistics to un-normalise with (required if several).
+    param_dtype: e.g. "bfloat16" to cast the VLM params (heads and router stay fp32).
+    ensemble_horizon: K of the adaptive ensemble in `act` (None = off; "auto" = the dataset's:
+      7 Bridge, 2 Fractal); ensemble_alpha: its alpha (0.1).
+    seed: base of the diffusion noise; call i uses split(fold_in(key(seed), i), B).
+    device: where the params live and the program runs (default: the first local device).
+  """
+
+  def __init__(self, config, params, stats: Mapping | None = None, tokenizer=None, *,
+               unnorm_key: str | None = None, param_dtype: str | None = None,
+               ensemble_horizon: int | str | None = None, ensemble_alpha: float = 0.1, seed: int = 0,
+               device: jax.Device | None = None):
+    self.config = as_config(config)
+    m = self.config.model
+    self.image_size, self.horizon, self.action_dim = int(m.image_size), int(m.horizon), int(m.action_dim)
+    self.max_text_len = int(self.config.data.max_text_len)
+    self._fn = inference_fn(self.config)
+    self.model = self._fn.model
+    self.device = device or jax.local_devices()[0]
+    # One canonical placement, so every Policy of a config hits the same compiled program.
+    self.params = jax.device_put(cast_params(nn.meta.unbox(params), param_dtype),
+                                 jax.sharding.SingleDeviceSharding(self.device))
+    self.statistics = None if stats is None else dict(stats)
+    self.unnorm_key, q01, q99, identity = resolve_stats(stats, unnorm_key, self.action_dim)
+    self.q01, self.q99 = jnp.asarray(q01), jnp.asarray(q99)
+    self.identity = jnp.asarray(identity)
+    self.tokenizer = load_tokenizer(tokenizer)
+    self._token_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    self._key = jax.random.key(seed)
+    self._calls = 0
+    self._lock = threading.Lock()
+    self._infer = self._fn.jitted
+    if ensemble_horizon == "auto":
+      ensemble_horizon = ENSEMBLE_HORIZON.get(self.unnorm_key or "", 7)
+    self.ensemble_alpha = float(ensemble_alpha)
+    self.ensembler = None if ensemble_horizon is None else ActionEnsembler(int(ensemble_horizon),
+                                                                           ensemble_alpha)
+
+  # -- construction ---------------------------------------------------------------------
+  @classmethod
+  def from_params(cls, config, params, stats: Mapping | None = None, tokenizer=None, **kwargs) -> "Policy":
+    """In-memory params (in-loop validation: no checkpoint round trip)."""
+    return cls(config, params, stats, tokenizer, **kwargs)
+
+  @classmethod
+  def from_checkpoint(cls, path: str, *, step: int | None = None, tokenizer=None,
+                      param_dtype: str | None = None, **kwargs) -> "Policy":
+    """Loads the `params` and `assets` items of a training checkpoint (never the optimizer).
+
+    path: WORKDIR, WORKDIR/checkpoints or WORKDIR/checkpoints/<step>. `tokenizer` overrides
+    the checkpoint's (synthetic-data checkpoints carry none). With param_dtype the params are
+    restored directly in that dtype (no fp32 copy on device).
+    """
+    from damvla_jax import checkpoints as ckpt_lib
+    assets = ckpt_lib.load_assets(path, step=step)
+    config = as_config(assets["config"])
+    abstract = cast_params(abstract_params(config), param_dtype)
+    dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev), abstract)
+    try:
+      params = ckpt_lib.load_inference_params(path, step=assets["step"], abstract_params=abstract)
+    except (ValueError, KeyError) as e:
+      raise ValueError(f"{path}: the params do not match the model its config.json describes "
+                       f"(config {config.name!r}): {e}") from e
+    tok = tokenizer if tokenizer is not None else assets["tokenizer"]
+    policy = cls(config, params, assets["dataset_statistics"], tok, param_dtype=param_dtype, **kwargs)
+    policy.checkpoint_step = assets["step"]
+    return policy
+
+  # -- the jitted path ------------------------------------------------------------------
+  @property
+  def trace_count(self) -> int:
+    """How many times the inference function of this config was traced (= compiled)."""
+    return self._fn.trace_count
+
+  def infer(self, params, images, tokens, token_mask, keys, q01, q99, identity):
+    """The whole inference path, pure (see `InferenceFn.__call__`); for use inside other jits."""
+    return self._fn(params, images, tokens, token_mask, keys, q01, q99, identity)
+
+  def next_keys(self, batch_size: int) -> jax.Array:
+    """One PRNG key per example for the next call (call i: split(fold_in(key(seed), i), B))."""
+    with self._lock:
+      i = self._calls
+      self._calls += 1
+    return jax.random.split(jax.random.fold_in(self._key, i), batch_size)
+
+  def tokenize(self, instructions: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """-> (int32[B, L], bool[B, L]), memoised per instruction."""
+    if self.tokenizer is None:
+      raise ValueError("this policy has no tokenizer (the checkpoint carries none: pass "
+                       "tokenizer= a SentencePiece model, or call act_tokens with token ids)")
+    toks, masks = [], []
+    for text in instructions:
+      if not isinstance(text, str):
+        raise ValueError(f"instruction: expected a string, got {type(text).__name__}")
+      if text not in self._token_cache:
+        t, m = self.tokenizer.tokenize_batch([text], self.max_text_len)
+        self._token_cache[text] = (t[0], m[0])
+      t, m = self._token_cache[text]
+      toks.append(t)
+      masks.append(m)
+    return np.stack(toks), np.stack(masks)
+
+  def act_tokens(self, images: np.ndarray, tokens: np.ndarray, token_mask: np.ndarray,
+                 keys: jax.Array | None = None) -> dict[str, np.ndarray]:
+    """Batched inference from token ids: images uint8[B, H, W, 3] -> dict of numpy arrays
+    (actions float32[B, H, A], normalized_actions, router_weight float32[B], head int32[B]).
+    keys: PRNG keys [B], one per example (example i's noise depends on keys[i] only)."""
+    images = check_images(images, batched=True, where="images")
+    b = images.shape[0]
+    tokens, token_mask = np.asarray(tokens), np.asarray(token_mask)
+    if tokens.shape != (b, self.max_text_len) or token_mask.shape != tokens.shape:
+      raise ValueError(f"tokens/token_mask: expected shape [{b}, {self.max_text_len}], got "
+                       f"{list(tokens.shape)} / {list(token_mask.shape)}")
+    keys = self.next_keys(b) if keys is None else keys
+    out = self._infer(self.params, images, jnp.asarray(tokens, jnp.int32), jnp.asarray(token_mask, bool),
+                      keys, self.q01, self.q99, self.identity)
+    return jax.tree.map(np.asarray, jax.device_get(out))
+
+  def head_name(self, index: int) -> str:
+    return HEAD_NAMES[int(index)] if self.config.ablation.dam else damvla.SINGLE_HEAD
+
+  def act_batch(self, images: np.ndarray, instructions: Sequence[str],
+                keys: jax.Array | None = None) -> dict[str, Any]:
+    """images uint8[B, H, W, 3], B instructions -> dict(actions float32[B, 16, 7],
+    router_weight float32[B], head list[str]). No ensemble (it is per robot: see `act`)."""
+    images = check_images(images, batched=True, where="images")
+    if isinstance(instructions, str) or len(instructions) != images.shape[0]:
+      raise ValueError(f"instructions: expected a list of {images.shape[0]} strings (one per image)")
+    tokens, mask = self.tokenize(instructions)
+    out = self.act_tokens(images, tokens, mask, keys)
+    return dict(actions=out["actions"], normalized_actions=out["normalized_actions"],
+                router_weight=out["router_weight"], head=[self.head_name(h) for h in out["head"]])
+
+  def act(self, image: np.ndarray, instruction: str, key: jax.Array | None = None) -> dict[str, Any]:
+    """image uint8[H, W, 3] -> dict(actions float32[16, 7], router_weight float, head "arm" |
+    "gripper", action float32[7]: the step to execute now (the ensembled one when the ensemble is
+    on, else actions[0]))."""
+    image = check_images(image, batched=False)
+    out = self.act_batch(image[None], [instruction], None if key is None else key[None])
+    chunk = out["actions"][0]
+    action = self.ensembler(chunk) if self.ensembler is not None else chunk[0]
+    return dict(actions=chunk, normalized_actions=out["normalized_actions"][0],
+                router_weight=float(out["router_weight"][0]), head=out["head"][0],
+                action=np.asarray(action, np.float32))
+
+  def reset(self) -> None:
+    """Start of an episode: clears the ensemble history."""
+    if self.ensembler is not None:
+      self.ensembler.reset()
+
+  def metadata(self) -> dict[str, Any]:
+    """What a client needs to know (the server's handshake)."""
+    return dict(config=str(self.config.name), image_size=self.image_size, horizon=self.horizon,
+                action_dim=self.action_dim, unnorm_key=self.unnorm_key,
+                heads=list(damvla.head_names(self.config.ablation)),
+                has_tokenizer=self.tokenizer is not None, max_text_len=self.max_text_len,
+                checkpoint_step=getattr(self, "checkpoint_step", None))
+
+
+def abstract_params(config, batch_size: int = 1):
+  """ShapeDtypeStructs of the model params (no memory)."""
+  model = damvla.build_model(config)
+  return jax.eval_shape(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(config, batch_size))["params"]),
+                        jax.random.key(0))
+
+
+def init_params(config, key: jax.Array, *, param_dtype: str | None = None, device=None):
+  """Random params initialised directly on one device (jit with out_shardings: a 7B model never
+  materialises on the host), optionally cast to `param_dtype` inside the same program."""
+  model = damvla.build_model(config)
+  dev = device or jax.local_devices()[0]
+  abstract = cast_params(abstract_params(config), param_dtype)
+  shardings = jax.tree.map(lambda _: jax.sharding.SingleDeviceSharding(dev), abstract)
+  fn = lambda r: cast_params(nn.meta.unbox(model.init(r, *damvla.init_inputs(config, 1))["params"]),
+                             param_dtype)
+  return jax.jit(fn, out_shardings=shardings)(key)
+
+
+# ----------------------------------------------------------------------------------------
+# The MJX rollout's policy interface (damvla_jax/sim/rollout.py).
+# ----------------------------------------------------------------------------------------
+class SimPolicy:
+  """Pure-JAX policy for the jitted MJX rollout: `init(num_envs)`, `step(state, obs, key)`.
+
+  Reads only obs["image"] uint8[N, S, S, 3] and obs["task_id"] int32[N] (the instruction is
+  `instructions[task_id]`, tokenised once on the host) and obs["step"]. Every `replan_every`
+  steps it predicts a chunk for all envs; with `ensemble_horizon` K (replan_every must be 1)
+  the executed action is CogACT's adaptive ensemble of the last K chunks, else entry
+  (step % replan_every) of the latest chunk. The params are constants of the rollout program.
+  """
+
+  def __init__(self, policy: Policy, instructions: Sequence[str], *, ensemble_horizon: int | None = None,
+               ensemble_alpha: float = 0.1, replan_every: int = 1):
+    if ensemble_horizon is not None and replan_every != 1:
+      raise ValueError("the adaptive ensemble needs a new chunk every step: replan_every=1")
+    if not 1 <= replan_every <= policy.horizon:
+      raise ValueError(f"replan_every={replan_every} must be in 1..{policy.horizon}")
+    self.policy = policy
+    self.instructions = tuple(instructions)
+    tokens, mask = policy.tokenize(self.instructions)
+    self.tokens, self.token_mask = jnp.asarray(tokens), jnp.asarray(mask)
+    self.ensemble_horizon = ensemble_horizon
+    self.ensemble_alpha = float(ensemble_alpha)
+    self.replan_every = int(replan_every)
+
+  def init(self, num_envs: int) -> dict[str, jax.Array]:
+    p = self.policy
+    k = self.ensemble_horizon or 1
+    return dict(history=jnp.zeros((num_envs, k, p.horizon, p.action_dim), jnp.float32),
+                count=jnp.zeros((), jnp.int32))
+
+  def _predict(self, obs, key):
+    p = self.policy
+    tid = obs["task_id"]
+    keys = jax.random.split(key, tid.shape[0])
+    out = p.infer(p.params, obs["image"], self.tokens[tid], self.token_mask[tid], keys, p.q01, p.q99,
+                  p.identity)
+    return out["actions"]
+
+  def step(self, state: dict, obs: dict, key: jax.Array) -> tuple[dict, jax.Array]:
+    if self.ensemble_horizon is not None:
+      history = push_chunk(state["history"], self._predict(obs, key))
+      count = jnp.minimum(state["count"] + 1, self.ensemble_horizon)
+      action = adaptive_ensemble(history, count, self.ensemble_alpha)
+      return dict(history=history, count=count), action
+    t = jnp.asarray(obs["step"], jnp.int32)
+    j = t % self.replan_every
+    chunk = jax.lax.cond(j == 0, lambda: self._predict(obs, key), lambda: state["history"][:, 0])
+    action = chunk[:, j]
+    return dict(history=chunk[:, None], count=state["count"] + 1), action
+
+
+def make_sim_policy(policy: Policy, instructions: Sequence[str] | None = None, *,
+                    ensemble_horizon: int | str | None = "auto", ensemble_alpha: float = 0.1,
+                    replan_every: int = 1) -> SimPolicy:
+  """The MJX rollout policy; instructions default to damvla_jax.sim.tasks.INSTRUCTIONS (task ids
+  index them). ensemble_horizon "auto" = 7 (the WidowX/Bridge value; 2 for Fractal stats)."""
+  if instructions is None:
+    from damvla_jax.sim import tasks as sim_tasks
+    instructions = sim_tasks.INSTRUCTIONS
+  if ensemble_horizon == "auto":
+    ensemble_horizon = ENSEMBLE_HORIZON.get(policy.unnorm_key or "", 7) if replan_every == 1 else None
+  return SimPolicy(policy, instructions, ensemble_horizon=ensemble_horizon,
+                   ensemble_alpha=ensemble_alpha, replan_every=replan_every)

@@ -1,0 +1,243 @@
+"""Policy inference (SPEC §1.7): shapes, un-normalisation, routing, batching, compile count,
+the adaptive action ensemble, the MJX policy interface and the checkpoint round trip.
+
+One debug config throughout, so the whole file compiles the inference program twice (batch 1
+and batch 3); every Policy of that config shares it (policy.inference_fn's cache).
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from damvla_jax import checkpoints as ckpt_lib, config as C, policy as P, step as step_lib, sharding
+from damvla_jax import tokenizer as tok_lib
+from damvla_jax.data import transforms
+
+INSTRUCTIONS = ("put the spoon on the towel", "put carrot on plate",
+                "stack the green block on the yellow block", "put eggplant into yellow basket")
+Q01 = [-0.02, -0.04, 0.0, -0.1, -0.2, -0.3, 0.0]
+Q99 = [0.02, 0.04, 0.08, 0.1, 0.2, 0.5, 1.0]
+STATS = {"bridge_dataset": {"action": {"q01": Q01, "q99": Q99}, "num_transitions": 10}}
+
+
+@pytest.fixture(scope="module")
+def tokenizer_path(tmp_path_factory):
+  path = tmp_path_factory.mktemp("tok") / "tokenizer.model"
+  tok_lib.Tokenizer.train_from_corpus(INSTRUCTIONS, 256, path)
+  return path
+
+
+@pytest.fixture(scope="module")
+def setup(tokenizer_path):
+  cfg = C.load_config("debug")
+  params = P.init_params(cfg, jax.random.key(0))
+  pol = P.Policy(cfg, params, STATS, tokenizer_path)
+  return cfg, params, pol
+
+
+def _image(seed, h=60, w=80):
+  return np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+def _with_router_bias(params, bias):
+  p = jax.tree.map(lambda x: x, params)
+  fc = p["router"]["fc"]["dense"]
+  fc["kernel"] = jnp.zeros_like(fc["kernel"])
+  fc["bias"] = jnp.full_like(fc["bias"], bias)
+  return p
+
+
+def test_postprocess_matches_hand_computation():
+  q01 = np.array([-1, -2, 0, 0, 0, -0.5, 0], np.float32)
+  q99 = np.array([1, 2, 4, 1, 1, 0.5, 1], np.float32)
+  norm = np.array([[0.0, 0.5, -1.0, 1.0, 0.2, 0.0, 0.49],
+                   [-1.0, -1.0, 1.0, -1.0, -0.2, 1.0, 0.5],
+                   [0.3, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]], np.float32)
+  # a = 0.5 (a + 1) (q99 - q01) + q01 per arm dim; gripper < 0.5 -> 0 else 1.
+  expected = np.array([[0.0, 1.0, 0.0, 1.0, 0.6, 0.0, 0.0],
+                       [-1.0, -2.0, 4.0, 0.0, 0.4, 0.5, 1.0],
+                       [0.3, 0.0, 2.0, 0.5, 0.5, 0.0, 0.0]], np.float32)
+  got = np.asarray(P.postprocess_actions(norm, q01, q99))
+  np.testing.assert_allclose(got, expected, atol=1e-6)
+  # Same arm formula as the data side's inverse of its normalisation.
+  np.testing.assert_allclose(got[:, :6], transforms.unnormalize_actions(norm, q01, q99)[:, :6], atol=1e-6)
+  # Statistics marked "normalised" leave the arm dims as they are; the gripper is still binarised.
+  ident = np.asarray(P.postprocess_actions(norm, q01, q99, True))
+  np.testing.assert_allclose(ident[:, :6], norm[:, :6])
+  np.testing.assert_array_equal(ident[:, 6], [0, 1, 0])
+
+
+def test_act_shapes_unnormalisation_and_no_recompile(setup):
+  cfg, params, pol = setup
+  out = pol.act(_image(0), INSTRUCTIONS[0])
+  assert out["actions"].shape == (16, 7) and out["actions"].dtype == np.float32
+  assert out["action"].shape == (7,)
+  assert isinstance(out["router_weight"], float) and 0.0 < out["router_weight"] < 1.0
+  assert out["head"] in ("arm", "gripper")
+  n = out["normalized_actions"]
+  assert np.all(np.abs(n) <= 1.0)
+  q01, q99 = np.array(Q01), np.array(Q99)
+  np.testing.assert_allclose(out["actions"][:, :6], 0.5 * (n[:, :6] + 1) * (q99[:6] - q01[:6]) + q01[:6],
+                             rtol=1e-5, atol=1e-7)
+  np.testing.assert_array_equal(out["actions"][:, 6], (n[:, 6] >= 0.5).astype(np.float32))
+  np.testing.assert_array_equal(out["action"], out["actions"][0])  # no ensemble
+  compiles = pol.trace_count
+  assert compiles >= 1
+  out2 = pol.act(_image(1), INSTRUCTIONS[1])  # new image, new instruction: same program
+  assert pol.trace_count == compiles
+  assert not np.allclose(out2["normalized_actions"], n)  # new noise per call
+
+
+def test_routing_follows_router_bias_without_recompiling(setup):
+  cfg, params, pol = setup
+  compiles = pol.trace_count
+  for bias, head in ((-4.0, "arm"), (4.0, "gripper")):
+    p = P.Policy(cfg, _with_router_bias(params, bias), STATS, pol.tokenizer)
+    out = p.act(_image(2), INSTRUCTIONS[2])
+    assert out["head"] == head
+    assert math.isclose(out["router_weight"], 1 / (1 + math.exp(-bias)), rel_tol=1e-5)
+  assert pol.trace_count == compiles  # params are arguments; the config's program is shared
+
+
+def test_batched_equals_single(setup):
+  cfg, params, pol = setup
+  images = np.stack([_image(10 + i) for i in range(3)])
+  keys = jax.random.split(jax.random.key(7), 3)
+  instr = [INSTRUCTIONS[i] for i in (0, 3, 1)]
+  batched = pol.act_batch(images, instr, keys=keys)
+  assert batched["actions"].shape == (3, 16, 7) and len(batched["head"]) == 3
+  for i in range(3):
+    single = pol.act_batch(images[i:i + 1], [instr[i]], keys=keys[i:i + 1])
+    np.testing.assert_allclose(batched["normalized_actions"][i], single["normalized_actions"][0], atol=2e-5)
+    np.testing.assert_allclose(batched["router_weight"][i], single["router_weight"][0], atol=1e-6)
+    assert batched["head"][i] == single["head"][0]
+
+
+def test_adaptive_ensemble_hand_values():
+  # K = 3 chunks of H = 4 two-dim actions, index 0 newest. Entry i of chunk i is its guess for now.
+  hist = np.zeros((3, 4, 2), np.float32)
+  hist[0, 0] = [2.0, 0.0]   # newest: reference, cos = 1
+  hist[1, 1] = [0.0, 3.0]   # cos = 0
+  hist[2, 2] = [-1.0, 0.0]  # cos = -1
+  hist[1, 0] = hist[2, 0] = hist[2, 1] = [100.0, 100.0]  # entries that must not be used
+  e1, e0, em1 = math.exp(0.1), 1.0, math.exp(-0.1)
+  want = (e1 * np.array([2.0, 0.0]) + e0 * np.array([0.0, 3.0]) + em1 * np.array([-1.0, 0.0])) / (e1 + e0 + em1)
+  np.testing.assert_allclose(P.adaptive_ensemble(hist, 3, 0.1), want, rtol=1e-6)
+  np.testing.assert_allclose(P.adaptive_ensemble(hist, 1, 0.1), [2.0, 0.0])  # only the newest is valid
+  np.testing.assert_allclose(P.adaptive_ensemble(hist, 2, 0.0), [1.0, 1.5])  # alpha 0: plain mean
+  batched = P.adaptive_ensemble(np.stack([hist, hist]), 3, 0.1)  # leading env axis
+  np.testing.assert_allclose(batched, np.stack([want, want]), rtol=1e-6)
+  pushed = P.push_chunk(jnp.asarray(hist), jnp.full((4, 2), 9.0))
+  np.testing.assert_array_equal(pushed[0], np.full((4, 2), 9.0))
+  np.testing.assert_array_equal(pushed[1:], hist[:2])
+
+
+def test_ensembler_matches_cogact_history_rule():
+  """ActionEnsembler over a stream of chunks == the rule written out with a plain list."""
+  rng = np.random.default_rng(0)
+  chunks = rng.normal(size=(9, 16, 7)).astype(np.float32)
+  ens = P.ActionEnsembler(horizon=7, alpha=0.1)
+  history = []
+  for t, c in enumerate(chunks):
+    history.append(c)
+    history = history[-7:]
+    n = len(history)
+    preds = np.stack([history[n - 1 - i][i] for i in range(n)])  # chunk from i steps ago, entry i
+    ref = preds[0]
+    cos = preds @ ref / (np.linalg.norm(preds, axis=1) * np.linalg.norm(ref) + 1e-7)
+    w = np.exp(0.1 * cos)
+    w /= w.sum()
+    np.testing.assert_allclose(ens(c), (w[:, None] * preds).sum(0), rtol=1e-5, atol=1e-6)
+  ens.reset()
+  np.testing.assert_allclose(ens(chunks[0]), chunks[0][0])
+
+
+def test_act_with_ensemble_uses_the_previous_chunk(setup):
+  cfg, params, pol = setup
+  p = P.Policy(cfg, params, STATS, pol.tokenizer, ensemble_horizon=2, ensemble_alpha=0.1)
+  first = p.act(_image(3), INSTRUCTIONS[0])
+  np.testing.assert_allclose(first["action"], first["actions"][0])
+  second = p.act(_image(4), INSTRUCTIONS[0])
+  a0, a1 = second["actions"][0], first["actions"][1]
+  cos = a1 @ a0 / (np.linalg.norm(a1) * np.linalg.norm(a0) + 1e-7)
+  w0, w1 = math.exp(0.1), math.exp(0.1 * cos)
+  np.testing.assert_allclose(second["action"], (w0 * a0 + w1 * a1) / (w0 + w1), rtol=1e-5, atol=1e-6)
+  p.reset()
+  third = p.act(_image(5), INSTRUCTIONS[0])
+  np.testing.assert_allclose(third["action"], third["actions"][0])
+
+
+def test_bad_inputs_name_the_problem(setup):
+  cfg, params, pol = setup
+  with pytest.raises(ValueError, match="uint8"):
+    pol.act(_image(0).astype(np.float32), "x")
+  with pytest.raises(ValueError, match=r"\[H, W, 3\]"):
+    pol.act(_image(0)[..., :2], "x")
+  with pytest.raises(ValueError, match="string"):
+    pol.act(_image(0), None)
+  with pytest.raises(ValueError, match="2 strings"):
+    pol.act_batch(np.stack([_image(0)] * 2), ["only one"])
+  two = {"bridge_dataset": STATS["bridge_dataset"], "fractal20220817_data": STATS["bridge_dataset"]}
+  with pytest.raises(ValueError, match="unnorm_key"):
+    P.resolve_stats(two, None, 7)
+  assert P.resolve_stats(two, "bridge_orig", 7)[0] == "bridge_dataset"  # the alias works
+  with pytest.raises(KeyError, match="no statistics"):
+    P.resolve_stats(two, "nope", 7)
+  with pytest.raises(ValueError, match=r"q01/q99 have shapes"):
+    P.resolve_stats({"d": {"action": {"q01": [0] * 6, "q99": [1] * 6}}}, None, 7)
+  with pytest.raises(ValueError, match="no tokenizer"):
+    P.Policy(cfg, params, STATS).act(_image(0), "x")
+
+
+def test_sim_policy_step_matches_act_and_ensembles(setup):
+  cfg, params, pol = setup
+  sim = P.make_sim_policy(pol, INSTRUCTIONS, ensemble_horizon=2)
+  tid = jnp.asarray([2, 0, 1], jnp.int32)
+  images = np.stack([_image(20 + i, 56, 56) for i in range(3)])
+  step = jax.jit(sim.step)
+  state = sim.init(3)
+  key0, key1 = jax.random.key(1), jax.random.key(2)
+  state, a0 = step(state, {"image": images, "task_id": tid, "step": jnp.int32(0)}, key0)
+  state, a1 = step(state, {"image": images[::-1].copy(), "task_id": tid, "step": jnp.int32(1)}, key1)
+  assert a0.shape == (3, 7) and a1.shape == (3, 7) and int(state["count"]) == 2
+  tokens, mask = pol.tokenize([INSTRUCTIONS[i] for i in np.asarray(tid)])
+  c0 = pol.act_tokens(images, tokens, mask, keys=jax.random.split(key0, 3))["actions"]
+  c1 = pol.act_tokens(images[::-1].copy(), tokens, mask, keys=jax.random.split(key1, 3))["actions"]
+  np.testing.assert_allclose(a0, c0[:, 0], atol=2e-5)
+  want = P.adaptive_ensemble(np.stack([c1, c0], axis=1), 2, 0.1)
+  np.testing.assert_allclose(a1, want, atol=2e-5)
+
+
+def test_from_checkpoint_round_trip(setup, tokenizer_path, tmp_path):
+  """A real orbax checkpoint written by the training code's save path (Trainer init +
+  Checkpointer.save with make_assets, as train.py does), loaded without the optimizer."""
+  cfg, _, pol = setup
+  mesh = sharding.make_mesh(cfg.mesh, jax.devices()[:1])
+  trainer = step_lib.Trainer(cfg, mesh)
+  state = trainer.init(jax.random.key(3))
+  ckpt = ckpt_lib.Checkpointer(str(tmp_path), keep=1)
+  ckpt.save(5, state, data_state={"kind": "test"},
+            assets=ckpt_lib.make_assets(cfg.to_dict(), STATS, str(tokenizer_path)))
+  ckpt.close()
+  compiles = pol.trace_count
+  loaded = P.Policy.from_checkpoint(str(tmp_path))
+  assert loaded.checkpoint_step == 5 and loaded.unnorm_key == "bridge_dataset"
+  assert loaded.tokenizer is not None  # from the assets item
+  jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)),
+               loaded.params, state.params)
+  in_memory = P.Policy.from_params(cfg, state.params, STATS, tokenizer_path)
+  key = jax.random.key(11)
+  a = loaded.act(_image(6), INSTRUCTIONS[1], key=key)
+  b = in_memory.act(_image(6), INSTRUCTIONS[1], key=key)
+  np.testing.assert_allclose(a["actions"], b["actions"], atol=1e-6)
+  assert a["head"] == b["head"]
+  assert pol.trace_count == compiles  # the checkpoint's config is the same config: no recompile
+  bf16 = P.Policy.from_checkpoint(str(tmp_path), param_dtype="bfloat16")
+  assert bf16.params["llm"]["embed"]["embedding"].dtype == jnp.bfloat16
+  assert bf16.params["arm_head"]["final_proj"]["dense"]["bias"].dtype == jnp.float32
+  with pytest.raises(FileNotFoundError, match="no checkpoint for step 7"):
+    P.Policy.from_checkpoint(str(tmp_path), step=7)
