@@ -435,6 +435,19 @@ class Policy:
     if self.ensembler is not None:
       self.ensembler.reset()
 
+  # -- the MJX rollout interface (so a Policy can be handed to damvla_jax.evaluate) --------
+  def sim_policy(self) -> "SimPolicy":
+    """make_sim_policy(self) with the sim's task instructions, built once."""
+    if getattr(self, "_sim", None) is None:
+      self._sim = make_sim_policy(self)
+    return self._sim
+
+  def init(self, num_envs: int):
+    return self.sim_policy().init(num_envs)
+
+  def step(self, state, obs: dict, key: jax.Array):
+    return self.sim_policy().step(state, obs, key)
+
   def metadata(self) -> dict[str, Any]:
     """What a client needs to know (the server's handshake)."""
     return dict(config=str(self.config.name), image_size=self.image_size, horizon=self.horizon,
