@@ -435,6 +435,11 @@ class Policy:
     if self.ensembler is not None:
       self.ensembler.reset()
 
+  def set_unnorm_key(self, unnorm_key: str) -> None:
+    """Un-normalise with another dataset's statistics (q01/q99 are program inputs: no recompile)."""
+    self.unnorm_key, q01, q99, identity = resolve_stats(self.statistics, unnorm_key, self.action_dim)
+    self.q01, self.q99, self.identity = jnp.asarray(q01), jnp.asarray(q99), jnp.asarray(identity)
+
   # -- the MJX rollout interface (so a Policy can be handed to damvla_jax.evaluate) --------
   def sim_policy(self) -> "SimPolicy":
     """make_sim_policy(self) with the sim's task instructions, built once."""
