@@ -50,8 +50,8 @@ FINGER_RANGE = (0.015, 0.037)                        # left; the right finger is
 HOME_ARM = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0])
 ARM_KP, ARM_FORCE, GRIPPER_KP = 50.0, 35.0, 200.0
 
-# Geometry of the finger pads (capsules along the finger, radius PAD_HALF[1]) and the ee site
-# (our choice; SPEC is silent).
+# Geometry of the finger pads (flat boxes: a line contact that holds capsules without letting
+# them pivot) and the ee site (our choice; SPEC is silent).
 PAD_X, PAD_HALF = 0.022, (0.022, 0.007, 0.012)      # pad centre along the finger, half sizes
 PAD_Y = -0.008                                       # pad centre offset toward the other finger
 EE_SITE_X = FINGER_OFFSET[0] + PAD_X                 # ee site in the gripper frame
@@ -170,12 +170,8 @@ def build_mjcf() -> str:
             f'<inertial pos="0.02 0 0" mass="{FINGER_MASS}" diaginertia="{_f([2e-6] * 3)}"/>'
             f'<joint name="{side}_finger" type="slide" axis="0 1 0" range="{lo} {hi}" '
             f'armature="0.05" damping="4"/>'
-            f'<geom name="{side}_pad" type="capsule" size="{PAD_HALF[1]}" '
-            f'fromto="{_f((PAD_X - PAD_HALF[0] + PAD_HALF[1], sign * PAD_Y, 0))} '
-            f'{_f((PAD_X + PAD_HALF[0] - PAD_HALF[1], sign * PAD_Y, 0))}" rgba="0.3 0.3 0.32 1" '
-            f'friction="1.5 0.02 0.001"/>'
-            f'<geom type="box" size="{_f((PAD_HALF[0], 0.003, PAD_HALF[2]))}" '
-            f'pos="{_f((PAD_X, sign * (PAD_Y + 0.006), 0))}" rgba="0.3 0.3 0.32 1"/>'
+            f'<geom name="{side}_pad" type="box" size="{_f(PAD_HALF)}" '
+            f'pos="{_f((PAD_X, sign * PAD_Y, 0))}" rgba="0.3 0.3 0.32 1" friction="1.5 0.02 0.001"/>'
             f'</body>')
       inner = fingers + (f'<site name="ee" pos="{EE_SITE_X} 0 0" quat="0.7071068 0 -0.7071068 0" '
                          f'size="0.005"/>')
@@ -190,7 +186,7 @@ def build_mjcf() -> str:
   for k, o in enumerate(OBJECTS):
     geoms = "".join(_geom_xml(f"{o.name}_{j}", g) for j, g in enumerate(o.geoms))
     objects += (f'<body name="{o.name}" pos="{PARK_X} {-0.9 + 0.15 * k} {o.rest_z}">'
-                f'<freejoint name="{o.name}_free"/>'
+                f'<joint name="{o.name}_free" type="free" damping="0.0005"/>'
                 f'<inertial pos="0 0 0" mass="{o.mass}" diaginertia="{_f([o.mass * 2e-4] * 3)}"/>'
                 f'{geoms}</body>')
   for k, t in enumerate(TARGETS):
@@ -222,7 +218,7 @@ def build_mjcf() -> str:
   xyaxes = _f(_look_xyaxes(CAMERA_POS, CAMERA_LOOKAT))
   return f"""<mujoco model="damvla_widowx_tabletop">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{TIMESTEP}" integrator="Euler" iterations="4" ls_iterations="6"
+  <option timestep="{TIMESTEP}" integrator="implicitfast" iterations="4" ls_iterations="6"
           cone="pyramidal">
     <flag eulerdamp="disable" limit="disable"/>
   </option>

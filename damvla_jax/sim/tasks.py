@@ -34,16 +34,16 @@ class Task:
 TASKS = (
     Task("put_spoon_on_towel", "put the spoon on the towel", 0, 0,
          half_xy=0.065, rest_z_max=0.009 + 0.012, rest_z_min=0.0,
-         grasp_yaw_period=np.pi, place_z=0.009 + 0.026),
+         grasp_yaw_period=np.pi, place_z=0.028),
     Task("put_carrot_on_plate", "put carrot on plate", 1, 1,
          half_xy=0.062, rest_z_max=0.013 + 0.012, rest_z_min=0.0,
-         grasp_yaw_period=np.pi, place_z=0.013 + 0.026),
+         grasp_yaw_period=np.pi, place_z=0.03),
     Task("stack_green_block_on_yellow_block", "stack the green block on the yellow block", 2, 2,
          half_xy=0.022, rest_z_max=0.044 + 0.016 + 0.008, rest_z_min=0.044 + 0.016 - 0.008,
-         grasp_yaw_period=np.pi / 2, place_z=0.044 + 0.016 + 0.014),
+         grasp_yaw_period=np.pi / 2, place_z=0.044 + 0.016 + 0.01),
     Task("put_eggplant_in_basket", "put eggplant into yellow basket", 3, 3,
          half_xy=0.06, rest_z_max=0.017 + 0.012, rest_z_min=0.0,
-         grasp_yaw_period=np.pi, place_z=0.017 + 0.03),
+         grasp_yaw_period=np.pi, place_z=0.045),
 )
 TASK_NAMES = tuple(t.name for t in TASKS)
 INSTRUCTIONS = tuple(t.instruction for t in TASKS)
