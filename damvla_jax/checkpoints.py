@@ -154,8 +154,11 @@ def make_assets(config_dict: dict, dataset_statistics: dict | None, tokenizer_pa
 
 def abstract_with_shardings(abstract_tree, shardings):
   """ShapeDtypeStructs carrying the target shardings: restore lands directly on the mesh."""
-  return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
-                      abstract_tree, shardings)
+  # Shardings lead: where they hold one sharding for an empty subtree (optax.MaskedNode of
+  # frozen params), the abstract subtree is kept as it is.
+  return jax.tree.map(
+      lambda s, x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s) if hasattr(x, "shape") else x,
+      shardings, abstract_tree)
 
 
 class Checkpointer:

@@ -35,8 +35,10 @@ class MetricsLogger:
     _truncate_after(self.path, start_step)  # rows past the restored step are replayed anyway
     from tensorboardX import SummaryWriter
     self.writer = SummaryWriter(os.path.join(workdir, "tensorboard"), purge_step=start_step + 1)
-    self.bar = tqdm.tqdm(total=num_steps, initial=start_step, desc="train", unit="step",
-                         dynamic_ncols=True, file=sys.stderr, smoothing=0.1)
+    # Redraw often on a terminal, every 30 s into a log file (cluster jobs).
+    interval = float(os.environ.get("TQDM_MININTERVAL", 0.1 if sys.stderr.isatty() else 30))
+    self._bar_args = dict(total=num_steps, initial=start_step, desc="train", unit="step",
+                          dynamic_ncols=True, file=sys.stderr, smoothing=0.1, mininterval=interval)
     self._file = open(self.path, "a")
 
   def log(self, step: int, metrics: Mapping[str, float]) -> None:
@@ -48,11 +50,13 @@ class MetricsLogger:
     for k, v in metrics.items():
       self.writer.add_scalar(k if "/" in k else f"train/{k}", float(v), step)
     self.writer.flush()
-    if "loss" in metrics:
+    if "loss" in metrics and self.bar is not None:
       self.bar.set_postfix(loss=f"{float(metrics['loss']):.4f}", refresh=False)
 
   def advance(self, n: int = 1) -> None:
     if self.enabled:
+      if self.bar is None:  # created at the first step, so set-up errors end the output
+        self.bar = tqdm.tqdm(**self._bar_args)
       self.bar.update(n)
 
   def info(self, message: str) -> None:
@@ -62,7 +66,8 @@ class MetricsLogger:
 
   def close(self) -> None:
     if self.enabled:
-      self.bar.close()
+      if self.bar is not None:
+        self.bar.close()
       self.writer.close()
       self._file.close()
 

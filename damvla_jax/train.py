@@ -89,7 +89,7 @@ def train(config, workdir: str, *, overwrite: bool = False) -> dict:
   # Data: each process produces its own rows of the global batch (numpy), then
   # make_array_from_process_local_data assembles the global jax.Array.
   # ======================================================================================
-  data_iter, dataset_statistics = make_data(config, batch_sharding)
+  data_iter, dataset_statistics, tokenizer_file = make_data(config, batch_sharding)
   global_shape = lambda v: (config.batch_size,) + v.shape[1:]
   put_batch = lambda b: {k: jax.make_array_from_process_local_data(batch_sharding, v, global_shape(v))
                          for k, v in b.items()}
@@ -107,7 +107,7 @@ def train(config, workdir: str, *, overwrite: bool = False) -> dict:
   # Checkpoint: resume from the latest complete one, else init (or --config.init_from).
   # ======================================================================================
   ckpt = ckpt_lib.Checkpointer(workdir, keep=config.keep_checkpoints)
-  assets = ckpt_lib.make_assets(config.to_dict(), dataset_statistics, config.data.tokenizer)
+  assets = ckpt_lib.make_assets(config.to_dict(), dataset_statistics, tokenizer_file)
   start = ckpt.latest_step()
   log = logging_utils.MetricsLogger(workdir, num_steps=config.num_steps, start_step=start or 0,
                                     enabled=is_main)
@@ -118,14 +118,14 @@ def train(config, workdir: str, *, overwrite: bool = False) -> dict:
     data_iter.set_state(data_state)
     log.info(f"resumed from {ckpt.directory}/{start} (data iterator at {_short(data_state)})")
   elif config.init_from:
-    params = load_init_params(config.init_from, abstract_state.params)
+    params = load_init_params(config.init_from, abstract_state.params, config)
     state = trainer.init_from_params(params)
     log.info(f"initialised params from {config.init_from}; optimizer state fresh")
   else:
     state = trainer.init(jax.random.key(config.seed))
   start = start or 0
   log.info(f"params: {step_lib.count_params(state.params):,}; training steps {start + 1}..{config.num_steps}")
-  evaluator = make_evaluator(config, dataset_statistics, log)
+  evaluator = make_evaluator(config, dataset_statistics, tokenizer_file, log)
 
   # ======================================================================================
   # Loop.
@@ -216,28 +216,23 @@ def local_rows(batch_sharding, batch_size: int) -> np.ndarray:
 
 
 def make_data(config, batch_sharding):
-  """(iterator of this process's numpy batches with get_state/set_state, dataset statistics)."""
+  """(iterator of this process's numpy batches with get_state/set_state, dataset statistics,
+  tokenizer file or "") for config.data.name: "synthetic" or an OXE mixture / dataset."""
   if config.data.name == "synthetic":
     from damvla_jax.data import synthetic
     it = synthetic.SyntheticDataset(config, rows=local_rows(batch_sharding, config.batch_size),
                                     seed=config.seed)
-    return it, it.statistics()
-  try:
-    from damvla_jax.data import pipeline
-  except ImportError as e:
-    raise SystemExit(f"config.data.name={config.data.name!r} needs damvla_jax.data.pipeline, which "
-                     f"is not available ({e}); train on --config.data.name=synthetic meanwhile") from None
+    return it, it.statistics(), ""
+  from damvla_jax.data import pipeline
+  handles = pipeline.open_datasets(config, config.data.split)
+  tokenizer = pipeline.make_tokenizer(config, handles)
   it = pipeline.make_dataset(config, split=config.data.split, process_index=jax.process_index(),
-                             process_count=jax.process_count(), seed=config.seed)
-  stats = getattr(it, "statistics", None)
-  stats = stats() if callable(stats) else stats
-  if stats is None and config.data.stats_path:
-    with open(os.path.expanduser(config.data.stats_path)) as f:
-      stats = json.load(f)
-  return it, stats
+                             process_count=jax.process_count(), seed=config.seed,
+                             handles=handles, tokenizer=tokenizer)
+  return it, pipeline.dataset_statistics(handles), str(tokenizer.path or "")
 
 
-def load_init_params(path: str, abstract_params):
+def load_init_params(path: str, abstract_params, config):
   """Params for --config.init_from: a damvla-jax checkpoint, else converted weights (convert.py)."""
   if ckpt_lib.is_checkpoint(path):
     return ckpt_lib.load_inference_params(path, abstract_params=abstract_params)
@@ -246,10 +241,11 @@ def load_init_params(path: str, abstract_params):
   except ImportError as e:
     raise SystemExit(f"--config.init_from={path!r}: not a damvla-jax checkpoint, and "
                      f"damvla_jax.convert (converted weights) is not available: {e}") from None
-  return convert.load_params(path, abstract_params)
+  # Converted leaves onto our shardings; leaves the checkpoint lacks get the model's own init.
+  return convert.load_params(path, abstract_params, config=config, seed=config.seed)
 
 
-def make_evaluator(config, dataset_statistics, log):
+def make_evaluator(config, dataset_statistics, tokenizer_file, log):
   """In-loop MJX validation (the simulation issue), or None with a log line saying why."""
   if not config.eval_every:
     return None
@@ -262,7 +258,7 @@ def make_evaluator(config, dataset_statistics, log):
     return None
 
   def run(params, step: int) -> dict:
-    policy = policy_lib.Policy.from_params(config, params, dataset_statistics)
+    policy = policy_lib.Policy.from_params(config, params, dataset_statistics, tokenizer_file or None)
     out = eval_lib.evaluate(policy, tuple(t.name for t in sim_tasks.TASKS), config.eval_episodes,
                             jax.random.fold_in(jax.random.key(config.seed + 1), step),
                             config.model.image_size, rollout.MAX_STEPS)

@@ -1,0 +1,163 @@
+"""issue 5: the train command on CPU (8 fake devices, debug config, synthetic data).
+
+Every run is a real `python -m damvla_jax.train` subprocess (train_harness.py).
+"""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+import jax
+
+from train_harness import losses, metrics, run_train
+
+
+@pytest.fixture(scope="module")
+def two_step_run(tmp_path_factory):
+  """A workdir trained for 2 steps (checkpoint at 2): the 'interrupted' half of the resume test."""
+  wd = tmp_path_factory.mktemp("two_step")
+  run_train(wd, "--config.num_steps=2", "--config.checkpoint_every=2")
+  return wd
+
+
+def test_resume_is_bit_identical_and_loss_falls(two_step_run, tmp_path):
+  """2 steps, stop, re-run the command to 40 == 40 steps straight: losses and params bit for
+  bit. The straight run also shows the debug config learning the synthetic data."""
+  resumed = tmp_path / "resumed"
+  shutil.copytree(two_step_run, resumed)
+  p = run_train(resumed, "--config.num_steps=40", "--config.checkpoint_every=20")
+  assert "resumed from" in p.stderr and "/checkpoints/2 " in p.stderr
+  straight = tmp_path / "straight"
+  run_train(straight, "--config.num_steps=40", "--config.checkpoint_every=20")
+  a, b = losses(straight), losses(resumed)
+  assert sorted(a) == sorted(b) == list(range(1, 41))
+  assert a == b  # exact float equality
+  for x, y in zip(metrics(straight), metrics(resumed)):
+    for k in ("loss_move", "loss_mani", "loss_class", "router_acc", "grad_norm", "lr"):
+      assert x[k] == y[k], (k, x, y)
+  from damvla_jax import checkpoints
+  pa = checkpoints.load_inference_params(straight)
+  pb = checkpoints.load_inference_params(resumed)
+  same = jax.tree.map(lambda u, v: bool(np.array_equal(np.asarray(u), np.asarray(v))), pa, pb)
+  assert all(jax.tree.leaves(same))
+  first, last = np.mean([a[s] for s in range(1, 11)]), np.mean([a[s] for s in range(31, 41)])
+  assert last < 0.85 * first, (first, last)
+
+
+def test_metrics_and_checkpoint_layout(two_step_run):
+  """metrics.jsonl rows carry every term; the checkpoint has state/params/assets/data items."""
+  rows = metrics(two_step_run)
+  assert [r["step"] for r in rows] == [1, 2]
+  for r in rows:
+    for k in ("loss", "loss_move", "loss_mani", "loss_class", "router_acc", "grad_norm", "lr",
+              "samples_per_sec"):
+      assert isinstance(r[k], float) and np.isfinite(r[k]), (k, r)
+  assert any(f.startswith("events.out.tfevents") for f in os.listdir(two_step_run / "tensorboard"))
+  step_dir = two_step_run / "checkpoints" / "2"
+  assert {"state", "params", "assets", "data"} <= set(os.listdir(step_dir))
+  assert [f for f in os.listdir(step_dir / "data") if f.endswith(".json")] == ["process_0-of-1.json"]
+  assert json.loads((step_dir / "data" / "process_0-of-1.json").read_text())["step"] == 2
+
+  from damvla_jax import checkpoints, step as step_lib
+  from damvla_jax import config as config_lib
+  assets = checkpoints.load_assets(two_step_run)
+  assert assets["step"] == 2 and assets["config"]["name"] == "debug"
+  assert assets["config"]["data"]["name"] == "synthetic"
+  assert "synthetic" in assets["dataset_statistics"]
+  params = checkpoints.load_inference_params(two_step_run)  # no optimizer state needed
+  config = config_lib.load_config("debug")
+  want = step_lib.Trainer(config, _one_device_mesh()).abstract_state.params
+  assert jax.tree.structure(params) == jax.tree.structure(want)
+  assert all(a.shape == b.shape for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(want)))
+
+
+def _one_device_mesh():
+  from damvla_jax import sharding
+  return sharding.make_mesh({"data": 1, "fsdp": 1, "tensor": 1}, jax.devices()[:1])
+
+
+def test_refuses_workdir_of_another_config(two_step_run, tmp_path):
+  """A different config in the same workdir is refused, naming the key; --overwrite restarts."""
+  wd = tmp_path / "wd"
+  shutil.copytree(two_step_run, wd)
+  p = run_train(wd, "--config.num_steps=3", "--config.optim.lr=0.0005", check=False)
+  assert p.returncode != 0
+  assert "different config" in p.stderr and "optim.lr" in p.stderr and "--overwrite" in p.stderr
+  assert sorted(os.listdir(wd / "checkpoints")) == ["2"]  # untouched
+  # (a data-only difference keeps the compiled program the same: the test reuses the cache)
+  p = run_train(wd, "--config.num_steps=1", "--config.data.shuffle_buffer=17", "--overwrite")
+  assert "resumed from" not in p.stderr
+  assert sorted(os.listdir(wd / "checkpoints")) == ["1"]
+  assert [r["step"] for r in metrics(wd)] == [1]
+  assert json.loads((wd / "config.json").read_text())["data"]["shuffle_buffer"] == 17
+
+
+def test_nan_stops_before_checkpoint(tmp_path):
+  """A huge lr (a real override) blows up the params; the run stops naming the step and the
+  non-finite state is never checkpointed."""
+  p = run_train(tmp_path, "--config.num_steps=6", "--config.checkpoint_every=1",
+                "--config.optim.lr=1e38", devices=1, check=False)
+  assert p.returncode != 0
+  line = [l for l in p.stderr.splitlines() if "non-finite" in l or "NaN/Inf" in l]
+  assert line, p.stderr[-3000:]
+  bad = int(line[-1].split("step ")[1].split(":")[0])
+  saved = sorted(int(s) for s in os.listdir(tmp_path / "checkpoints") if s.isdigit())
+  assert bad not in saved and all(s < bad for s in saved), (bad, saved)
+  assert all(r["step"] < bad for r in metrics(tmp_path))
+  if saved:  # what was saved is finite
+    from damvla_jax import checkpoints
+    params = checkpoints.load_inference_params(tmp_path)
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(params))
+
+
+def test_finetune_init_from_with_freeze(two_step_run, tmp_path):
+  """--config.init_from loads a checkpoint's params (no optimizer), freeze regex keeps the
+  vision towers bit-identical while the rest trains."""
+  p = run_train(tmp_path, f"--config.init_from={two_step_run}", "--config.optim.freeze=^vision/",
+                "--config.num_steps=2", "--config.checkpoint_every=2", devices=1)
+  assert "initialised params from" in p.stderr
+  from damvla_jax import checkpoints, step as step_lib
+  before = checkpoints.load_inference_params(two_step_run)
+  after = checkpoints.load_inference_params(tmp_path)
+  flat_b = {step_lib.path_str(k): v for k, v in jax.tree_util.tree_flatten_with_path(before)[0]}
+  flat_a = {step_lib.path_str(k): v for k, v in jax.tree_util.tree_flatten_with_path(after)[0]}
+  frozen = [k for k in flat_a if k.startswith("vision/")]
+  trained = [k for k in flat_a if not k.startswith("vision/")]
+  assert frozen and trained
+  assert all(np.array_equal(flat_a[k], flat_b[k]) for k in frozen)
+  assert sum(not np.array_equal(flat_a[k], flat_b[k]) for k in trained) > len(trained) // 2
+
+
+def test_init_from_missing_dir_is_clear(tmp_path):
+  """A bad --config.init_from names the directory."""
+  p = run_train(tmp_path / "wd", f"--config.init_from={tmp_path / 'nope'}", "--config.num_steps=1",
+                devices=1, check=False)
+  last = [l for l in p.stderr.splitlines() if l.strip()][-1]
+  assert p.returncode != 0 and "nope" in last, p.stderr[-2000:]
+
+
+def test_eval_hook_logs_skip_line():
+  """eval_every > 0 without the MJX evaluation logs one clear line and training goes on."""
+  import importlib.util
+  from damvla_jax import config as config_lib, train
+  if importlib.util.find_spec("damvla_jax.evaluate") is not None:
+    pytest.skip("damvla_jax.evaluate exists: the hook runs it instead of skipping")
+  lines = []
+  class Log:
+    info = staticmethod(lines.append)
+  config = config_lib.load_config("debug", ["--config.eval_every=5"])
+  assert train.make_evaluator(config, None, '', Log) is None
+  assert len(lines) == 1 and "in-loop validation skipped" in lines[0]
+  config = config_lib.load_config("debug")  # eval_every=0: off, silently
+  assert train.make_evaluator(config, None, '', Log) is None and len(lines) == 1
+
+
+def test_finetune_config_is_the_paper_recipe():
+  """configs/finetune.py: SPEC §1.8 hyper-parameters, full fine-tuning, user's RLDS data."""
+  from damvla_jax import config as config_lib
+  c = config_lib.load_config("finetune", ["--config.init_from=/ckpt", "--config.data.data_dir=/data"])
+  assert (c.optim.lr, c.optim.weight_decay, c.optim.grad_clip, c.batch_size) == (2e-5, 0.0, 1.0, 256)
+  assert c.optim.freeze == "" and c.init_from == "/ckpt" and c.model.dtype == "bfloat16"
