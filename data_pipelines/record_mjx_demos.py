@@ -32,7 +32,7 @@ DATASET_VERSION = "1.0.0"
 
 
 def record_episodes(episodes_per_task: int, image_size: int = 64, *, tasks: str = "all",
-                    seed: int = 0, max_steps: int = 48, batch_size: int | None = None,
+                    seed: int = 0, max_steps: int = 40, batch_size: int | None = None,
                     noise: float = 0.0, verbose: bool = True) -> Iterator[dict]:
   """Yields Bridge-layout episode dicts (numpy) of the scripted expert, `episodes_per_task`
   successful ones per task. All tasks run together in one vmapped rollout batch."""
@@ -113,7 +113,7 @@ def main(argv=None) -> str:
   p.add_argument("--image-size", "--image_size", type=int, default=64)
   p.add_argument("--tasks", default="all")
   p.add_argument("--seed", type=int, default=0)
-  p.add_argument("--max-steps", "--max_steps", type=int, default=48)
+  p.add_argument("--max-steps", "--max_steps", type=int, default=40)
   p.add_argument("--batch-size", "--batch_size", type=int, default=None,
                  help="envs per rollout (default: all episodes at once)")
   p.add_argument("--noise", type=float, default=0.0, help="expert translation noise std (m)")

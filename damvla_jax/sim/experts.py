@@ -86,7 +86,7 @@ class ScriptedExpert:
     adv = jnp.where(timed > 0, timer + 1 >= timed, reached & yaw_ok)
     adv = adv | ((timer >= 12) & (phase != DONE_PHASE))  # never stall forever
     # failure mode 2: once lifted, skip the carry and open the gripper where it is
-    drop = (mode == 2) & (phase == 3) & (ee[2] > grasp_z + 0.05)
+    drop = (mode == 2) & (phase == 3) & (ee[2] > 0.07)
     adv = adv & ~drop
     new_phase = jnp.where(adv, jnp.minimum(phase + 1, DONE_PHASE), phase)
     new_phase = jnp.where(drop, 6, new_phase)
