@@ -241,7 +241,8 @@ class InferenceFn:
     self.jitted = jax.jit(self.__call__)
 
   def __call__(self, params, images, tokens, token_mask, keys, q01, q99, identity):
-    """images uint8[B, H, W, 3]; tokens int32[B, L]; token_mask bool[B, L]; keys: PRNG keys [B].
+    """images uint8[B, H, W, 3]; tokens int32[B, L]; token_mask bool[B, L]; keys: PRNG keys [B]
+    (typed keys, or their raw uint32[B, 2] key data, which the host can make without JAX ops).
 
     Returns dict(actions float32[B, H, A] un-normalised, normalized_actions [B, H, A] in [-1, 1],
     router_weight float32[B], head int32[B] (0 arm, 1 gripper)). At B = 1 damvla.predict's
@@ -249,6 +250,8 @@ class InferenceFn:
     its noise from its own key (batched == single) and takes its own routed head's output.
     """
     self.trace_count += 1  # Python side effect: runs once per trace, never per call
+    if not jnp.issubdtype(keys.dtype, jax.dtypes.prng_key):
+      keys = jax.random.wrap_key_data(keys)
     x = resize_images(images, self.image_size)
     run = lambda img, tok, m, k: damvla.predict(self.model, params, img, tok, m, k, self.config)
     if x.shape[0] == 1:
@@ -288,7 +291,7 @@ class Policy:
     param_dtype: e.g. "bfloat16" to cast the VLM params (heads and router stay fp32).
     ensemble_horizon: K of the adaptive ensemble in `act` (None = off; "auto" = the dataset's:
       7 Bridge, 2 Fractal); ensemble_alpha: its alpha (0.1).
-    seed: base of the diffusion noise; call i uses split(fold_in(key(seed), i), B).
+    seed: base of the diffusion noise (call i draws its B keys from numpy's rng((seed, i))).
     device: where the params live and the program runs (default: the first local device).
   """
 
@@ -312,7 +315,8 @@ class Policy:
     self.identity = jnp.asarray(identity)
     self.tokenizer = load_tokenizer(tokenizer)
     self._token_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    self._key = jax.random.key(seed)
+    self.seed = int(seed)
+    self._key_shape = tuple(jax.random.key_data(jax.random.key(0)).shape)
     self._calls = 0
     self._lock = threading.Lock()
     self._infer = self._fn.jitted
@@ -363,12 +367,14 @@ class Policy:
     """The whole inference path, pure (see `InferenceFn.__call__`); for use inside other jits."""
     return self._fn(params, images, tokens, token_mask, keys, q01, q99, identity)
 
-  def next_keys(self, batch_size: int) -> jax.Array:
-    """One PRNG key per example for the next call (call i: split(fold_in(key(seed), i), B))."""
+  def next_keys(self, batch_size: int) -> np.ndarray:
+    """Raw key data uint32[B, 2] for the next call, drawn on the host (no JAX dispatch) from
+    numpy's generator seeded with (seed, call index)."""
     with self._lock:
       i = self._calls
       self._calls += 1
-    return jax.random.split(jax.random.fold_in(self._key, i), batch_size)
+    rng = np.random.default_rng((self.seed, i))
+    return rng.integers(0, 2**32, (batch_size,) + self._key_shape, dtype=np.uint32)
 
   def tokenize(self, instructions: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     """-> (int32[B, L], bool[B, L]), memoised per instruction."""
@@ -399,7 +405,9 @@ class Policy:
       raise ValueError(f"tokens/token_mask: expected shape [{b}, {self.max_text_len}], got "
                        f"{list(tokens.shape)} / {list(token_mask.shape)}")
     keys = self.next_keys(b) if keys is None else keys
-    out = self._infer(self.params, images, jnp.asarray(tokens, jnp.int32), jnp.asarray(token_mask, bool),
+    if jnp.issubdtype(keys.dtype, jax.dtypes.prng_key):
+      keys = jax.random.key_data(keys)  # one program for host-drawn and given keys
+    out = self._infer(self.params, images, tokens.astype(np.int32), token_mask.astype(bool),
                       keys, self.q01, self.q99, self.identity)
     return jax.tree.map(np.asarray, jax.device_get(out))
 

@@ -1,0 +1,152 @@
+"""Inference latency of the routed DAM-VLA policy (issue 7 §4, SPEC §1.7) with random weights.
+
+Per config and batch size: compile time, median and p99 milliseconds per call of the one jitted
+inference program (resize -> vision -> LLM -> router -> routed head's 10 DDIM steps with CFG ->
+un-normalise), timed on device (inputs already on device, `block_until_ready`), plus at batch 1
+the end-to-end time of `Policy.act_tokens` (host image in, numpy actions out). Throughput =
+batch * 1000 / median ms (chunks per second).
+
+Params are initialised directly on the device (jit with out_shardings) and cast to bf16 in the
+same program (heads and router stay fp32), so the 7B config never materialises on the host.
+Imports neither damvla_jax.data nor grain / tfds; the prompt is random token ids.
+
+  python benchmarks/inference_latency.py --configs=debug --iters=20                 # CPU check
+  python benchmarks/inference_latency.py --configs=debug,vla_1b,bridge --batch-sizes=1,32
+  python benchmarks/inference_latency.py --configs=bridge --config.model.attention=cudnn
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from damvla_jax import config as config_lib  # noqa: E402
+from damvla_jax import policy as policy_lib  # noqa: E402
+
+
+def random_prompt(config, batch: int, seed: int = 0, length: int = 24) -> tuple[np.ndarray, np.ndarray]:
+  """int32[B, L] tokens (BOS + `length - 1` random ids, right padded) and bool[B, L] mask."""
+  L = int(config.data.max_text_len)
+  n = min(length, L)
+  rng = np.random.default_rng(seed)
+  tokens = np.zeros((batch, L), np.int32)
+  tokens[:, :n] = rng.integers(3, min(int(config.model.llm.vocab_size), 32000), size=(batch, n))
+  tokens[:, 0] = 1
+  mask = np.zeros((batch, L), bool)
+  mask[:, :n] = True
+  return tokens, mask
+
+
+def percentile_ms(times_s: list[float], q: float) -> float:
+  return float(np.percentile(np.asarray(times_s) * 1e3, q))
+
+
+def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters: int, warmup: int,
+                 param_dtype: str | None, image_hw: tuple[int, int] | None) -> list[dict]:
+  config = config_lib.load_config(name, overrides)
+  t0 = time.perf_counter()
+  params = policy_lib.init_params(config, jax.random.key(0), param_dtype=param_dtype)
+  jax.block_until_ready(params)
+  init_s = time.perf_counter() - t0
+  n_params = sum(int(x.size) for x in jax.tree.leaves(params))
+  n_bytes = sum(int(x.size) * x.dtype.itemsize for x in jax.tree.leaves(params))
+  pol = policy_lib.Policy(config, params, None, None)
+  del params
+  s = int(config.model.image_size)
+  h, w = image_hw or (s, s)
+  dev = pol.device
+  rows = []
+  for b in batch_sizes:
+    rng = np.random.default_rng(b)
+    images_host = rng.integers(0, 256, (b, h, w, 3), dtype=np.uint8)
+    tokens_host, mask_host = random_prompt(config, b)
+    images, tokens, mask = (jax.device_put(x, dev) for x in (images_host, tokens_host, mask_host))
+    keys = [jax.device_put(jax.random.key_data(jax.random.split(jax.random.key(i), b)), dev)
+            for i in range(warmup + iters)]  # raw key data: the same program act_tokens uses
+    run = lambda k: pol._infer(pol.params, images, tokens, mask, k, pol.q01, pol.q99, pol.identity)
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(keys[0]))
+    compile_s = time.perf_counter() - t0
+    for k in keys[1:warmup]:
+      jax.block_until_ready(run(k))
+    times = []
+    for k in keys[warmup:]:
+      t0 = time.perf_counter()
+      jax.block_until_ready(run(k))
+      times.append(time.perf_counter() - t0)
+    row = dict(config=name, batch=b, params=n_params, param_gb=n_bytes / 1e9,
+               param_dtype=param_dtype or "float32", image=f"{h}x{w}", init_s=init_s, compile_s=compile_s,
+               median_ms=percentile_ms(times, 50), p99_ms=percentile_ms(times, 99),
+               min_ms=percentile_ms(times, 0), iters=iters)
+    row["chunks_per_s"] = b * 1000.0 / row["median_ms"]
+    if b == 1:  # end to end through the numpy API: host image -> device -> numpy actions
+      e2e = []
+      for i in range(max(iters // 2, 3)):
+        t0 = time.perf_counter()
+        pol.act_tokens(images_host, tokens_host, mask_host)
+        e2e.append(time.perf_counter() - t0)
+      row["e2e_median_ms"] = percentile_ms(e2e, 50)
+    rows.append(row)
+    print(json.dumps(row), flush=True)
+    del images, tokens, mask, keys
+  del pol
+  gc.collect()
+  jax.clear_caches()
+  return rows
+
+
+def table(rows: list[dict]) -> str:
+  head = (f"{'config':<8} {'batch':>5} {'params':>8} {'dtype':>8} {'compile s':>9} {'median ms':>9} "
+          f"{'p99 ms':>8} {'e2e ms':>7} {'chunks/s':>9}")
+  lines = [head, "-" * len(head)]
+  for r in rows:
+    e2e = f"{r['e2e_median_ms']:.2f}" if "e2e_median_ms" in r else "-"
+    lines.append(f"{r['config']:<8} {r['batch']:>5} {r['params'] / 1e9:>7.2f}B {r['param_dtype']:>8} "
+                 f"{r['compile_s']:>9.1f} {r['median_ms']:>9.2f} {r['p99_ms']:>8.2f} {e2e:>7} "
+                 f"{r['chunks_per_s']:>9.1f}")
+  return "\n".join(lines)
+
+
+def main(argv=None) -> list[dict]:
+  argv = sys.argv[1:] if argv is None else list(argv)
+  overrides = [a for a in argv if a.startswith("--config.")]
+  rest = [a for a in argv if not a.startswith("--config.")]
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--configs", default="debug,vla_1b,bridge")
+  p.add_argument("--batch-sizes", default="1,32")
+  p.add_argument("--iters", type=int, default=50)
+  p.add_argument("--warmup", type=int, default=3)
+  p.add_argument("--param-dtype", default="bfloat16", help="bfloat16 | float32")
+  p.add_argument("--image", default="", help="input HxW (default: the model's size, no resize)")
+  p.add_argument("--out", default="", help="also write the rows as JSON here")
+  a = p.parse_args(rest)
+  param_dtype = None if a.param_dtype in ("float32", "fp32", "none", "") else a.param_dtype
+  image_hw = tuple(int(v) for v in a.image.lower().split("x")) if a.image else None
+  dev = jax.devices()[0]
+  print(f"# jax {jax.__version__} on {dev.platform}: {getattr(dev, 'device_kind', dev)}; "
+        f"{time.strftime('%Y-%m-%d %H:%M:%S')}", flush=True)
+  rows = []
+  for name in [c.strip() for c in a.configs.split(",") if c.strip()]:
+    rows += bench_config(name, overrides, [int(b) for b in a.batch_sizes.split(",")], a.iters,
+                         max(a.warmup, 1), param_dtype, image_hw)
+  print()
+  print(table(rows))
+  if a.out:
+    with open(a.out, "w") as f:
+      json.dump(dict(device=str(getattr(dev, "device_kind", dev)), jax=jax.__version__, rows=rows), f, indent=2)
+  return rows
+
+
+if __name__ == "__main__":
+  main()
