@@ -8,6 +8,7 @@ policy. Parameters carry logical axis names (see sharding.py).
 from __future__ import annotations
 
 import functools
+import logging
 from typing import Any, Callable
 
 import jax
@@ -90,12 +91,46 @@ def rope(x: jax.Array, positions: jax.Array, theta: float) -> jax.Array:
   return (xf * cos + rotated * sin).astype(x.dtype)
 
 
+_CUDNN_FALLBACKS: set = set()
+
+
+def cudnn_unsupported(q, k) -> str | None:
+  """Why cuDNN flash attention cannot take these operands (None: it can, as far as we know)."""
+  if jax.default_backend() != "gpu":
+    return f"backend is {jax.default_backend()}"
+  if q.dtype not in (jnp.bfloat16, jnp.float16) or k.dtype != q.dtype:
+    return f"dtype {q.dtype} (cuDNN needs bf16/fp16)"
+  if q.shape[-1] % 8 or q.shape[-1] > 128:
+    return f"head_dim {q.shape[-1]} (cuDNN needs a multiple of 8, <= 128)"
+  if q.shape[1] % 2 or k.shape[1] % 2:
+    # jax 0.11's training rule checks `bias is not None` on its placeholder bias, so it
+    # rejects odd lengths under grad (raised while differentiating, too late to catch here).
+    return f"odd sequence length q {q.shape[1]} / kv {k.shape[1]} (cuDNN training needs even)"
+  return None
+
+
 def attention_op(q, k, v, *, causal: bool, implementation: str | None):
-  """[B, T, N, H] x [B, S, K, H] -> [B, T, N, H]; GQA when K < N. cuDNN fused on GPU."""
-  impl = None if implementation in (None, "xla") else implementation
-  if impl == "cudnn" and q.dtype not in (jnp.bfloat16, jnp.float16):
-    impl = None
-  return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation=impl)
+  """[B, T, N, H] x [B, S, K, H] -> [B, T, N, H]; GQA when K < N.
+
+  implementation "cudnn" runs cuDNN flash attention where it supports the call (bf16/fp16 on
+  a GPU) and falls back to XLA's einsum-softmax-einsum per call otherwise (logged once per
+  shape), so float32 and CPU runs are the XLA path, bit for bit.
+  """
+  if implementation == "cudnn":
+    reason = cudnn_unsupported(q, k)
+    if reason is None:
+      try:
+        return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation="cudnn")
+      except (NotImplementedError, ValueError, RuntimeError) as e:  # raised while tracing
+        reason = f"{type(e).__name__}: {e}"
+    key = (q.shape, k.shape, str(q.dtype), causal)
+    if key not in _CUDNN_FALLBACKS:
+      _CUDNN_FALLBACKS.add(key)
+      logging.warning("attention=cudnn falls back to xla for q%s k%s %s causal=%s: %s",
+                      q.shape, k.shape, q.dtype, causal, reason)
+  elif implementation not in (None, "xla"):
+    raise ValueError(f"model.attention={implementation!r}; expected 'xla' or 'cudnn'")
+  return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation="xla")
 
 
 class Attention(nn.Module):
