@@ -246,23 +246,28 @@ def load_init_params(path: str, abstract_params, config):
 
 
 def make_evaluator(config, dataset_statistics, tokenizer_file, log):
-  """In-loop MJX validation (the simulation issue), or None with a log line saying why."""
+  """In-loop MJX validation (damvla_jax.evaluate), or None with one log line saying why."""
   if not config.eval_every:
     return None
   try:
     from damvla_jax import evaluate as eval_lib
     from damvla_jax import policy as policy_lib
-    from damvla_jax.sim import rollout, tasks as sim_tasks
+    from damvla_jax.sim import rollout
   except ImportError as e:
     log.info(f"in-loop validation skipped: the MJX evaluation is not available yet ({e})")
     return None
+  if not tokenizer_file:
+    log.info("in-loop validation skipped: this data has no tokenizer to encode the sim's "
+             f"instructions (data.name={config.data.name!r})")
+    return None
 
-  def run(params, step: int) -> dict:
-    policy = policy_lib.Policy.from_params(config, params, dataset_statistics, tokenizer_file or None)
-    out = eval_lib.evaluate(policy, tuple(t.name for t in sim_tasks.TASKS), config.eval_episodes,
+  def run(params, step: int) -> dict[str, float]:
+    policy = policy_lib.Policy.from_params(config, params, dataset_statistics, tokenizer_file)
+    out = eval_lib.evaluate(policy, "all", config.eval_episodes,
                             jax.random.fold_in(jax.random.key(config.seed + 1), step),
                             config.model.image_size, rollout.MAX_STEPS)
-    return {k: float(v) for k, v in out.items() if np.ndim(v) == 0}
+    rates = {f"{name}/success": float(r["success"]) for name, r in out["tasks"].items()}
+    return {"success": float(out["average"]), **rates}
   return run
 
 

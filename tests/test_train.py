@@ -140,19 +140,19 @@ def test_init_from_missing_dir_is_clear(tmp_path):
 
 
 def test_eval_hook_logs_skip_line():
-  """eval_every > 0 without the MJX evaluation logs one clear line and training goes on."""
+  """eval_every > 0 without a usable MJX evaluation logs one clear line and training goes on."""
   import importlib.util
   from damvla_jax import config as config_lib, train
-  if importlib.util.find_spec("damvla_jax.evaluate") is not None:
-    pytest.skip("damvla_jax.evaluate exists: the hook runs it instead of skipping")
   lines = []
   class Log:
     info = staticmethod(lines.append)
-  config = config_lib.load_config("debug", ["--config.eval_every=5"])
-  assert train.make_evaluator(config, None, '', Log) is None
+  config = config_lib.load_config("debug", ["--config.eval_every=5", "--config.data.name=synthetic"])
+  assert train.make_evaluator(config, None, "", Log) is None
   assert len(lines) == 1 and "in-loop validation skipped" in lines[0]
+  if importlib.util.find_spec("damvla_jax.evaluate") is not None:
+    assert "no tokenizer" in lines[0]
   config = config_lib.load_config("debug")  # eval_every=0: off, silently
-  assert train.make_evaluator(config, None, '', Log) is None and len(lines) == 1
+  assert train.make_evaluator(config, None, "", Log) is None and len(lines) == 1
 
 
 def test_finetune_config_is_the_paper_recipe():
@@ -161,3 +161,25 @@ def test_finetune_config_is_the_paper_recipe():
   c = config_lib.load_config("finetune", ["--config.init_from=/ckpt", "--config.data.data_dir=/data"])
   assert (c.optim.lr, c.optim.weight_decay, c.optim.grad_clip, c.batch_size) == (2e-5, 0.0, 1.0, 256)
   assert c.optim.freeze == "" and c.init_from == "/ckpt" and c.model.dtype == "bfloat16"
+
+
+def test_resume_real_bridge_pipeline(oxe_debug_dir, tmp_path):
+  """The same resume equality through the Grain pipeline on the real Bridge shard: the
+  iterator state in the checkpoint brings back the exact batch sequence (window shuffle,
+  augmentation RNG and all). Same shapes as the synthetic runs: the compile is shared."""
+  real = ["--config.data.name=bridge", f"--config.data.data_dir={oxe_debug_dir}",
+          "--config.data.shuffle_buffer=16", f"--config.data.cache_dir={tmp_path / 'cache'}"]
+  straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+  run_train(straight, *real, "--config.num_steps=4", "--config.checkpoint_every=4")
+  run_train(resumed, *real, "--config.num_steps=2", "--config.checkpoint_every=2")
+  p = run_train(resumed, *real, "--config.num_steps=4", "--config.checkpoint_every=4")
+  assert "/checkpoints/2 " in p.stderr
+  a, b = losses(straight), losses(resumed)
+  assert sorted(a) == [1, 2, 3, 4] and a == b
+  assets = checkpoints_assets(resumed)
+  assert "bridge_dataset" in assets["dataset_statistics"] and assets["tokenizer"]
+
+
+def checkpoints_assets(workdir):
+  from damvla_jax import checkpoints
+  return checkpoints.load_assets(workdir)
