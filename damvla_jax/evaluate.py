@@ -25,6 +25,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+import damvla_jax.sim  # noqa: F401  (sets the XLA:CPU flag against the MJX Cholesky hang first)
 import jax
 import jax.numpy as jnp
 

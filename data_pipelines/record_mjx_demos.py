@@ -27,6 +27,8 @@ from typing import Iterator
 
 import numpy as np
 
+import damvla_jax.sim  # noqa: F401  (sets the XLA:CPU flag against the MJX Cholesky hang first)
+
 DATASET_NAME = "mjx_widowx"
 DATASET_VERSION = "1.0.0"
 
