@@ -213,7 +213,7 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
   return result
 
 
-@functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=8)  # bounded: each entry holds a compiled rollout (and its policy)
 def _jitted(policy, image_size: int, max_steps: int, record: bool, render_images: bool):
   fn = jax.jit(lambda model, task_id, key: rollout(
       policy, task_id, key, image_size=image_size, max_steps=max_steps, record=record,
