@@ -53,6 +53,7 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
   """
   if isinstance(key, int):
     key = jax.random.key(key)
+  policy = as_sim_policy(policy)
   ids = tasks_lib.task_ids(tasks)
   if episodes < 1:
     raise ValueError(f"evaluate: episodes must be >= 1, got {episodes}")
@@ -83,6 +84,23 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
   out["seconds"] = time.time() - t0
   out["image_size"], out["max_steps"] = int(image_size), int(max_steps)
   return out
+
+
+def as_sim_policy(policy):
+  """Objects with init/step pass through; a damvla_jax.policy.Policy (params + stats +
+  tokenizer, e.g. from train.py's in-loop validation) is wrapped by make_sim_policy with the
+  suite's instructions."""
+  if hasattr(policy, "init") and hasattr(policy, "step"):
+    return policy
+  try:
+    from damvla_jax import policy as policy_lib
+  except ImportError as e:
+    raise TypeError(f"evaluate: {type(policy).__name__} has no init/step and damvla_jax.policy "
+                    f"is not importable ({e})") from e
+  if isinstance(policy, policy_lib.Policy):
+    return policy_lib.make_sim_policy(policy, tasks_lib.INSTRUCTIONS)
+  raise TypeError(f"evaluate: policy must have init(num_envs) and step(state, obs, key), or be a "
+                  f"damvla_jax.policy.Policy; got {type(policy).__name__}")
 
 
 def _write_videos(video_dir: str, name: str, res: dict, n: int) -> None:
