@@ -126,6 +126,10 @@ def base_config() -> ConfigDict:
   d.augment = True
   d.num_workers = 0
   d.stats_path = ""
+  # The embedded MJX demonstration dataset (data.name = "mjx_widowx"): recorded into
+  # data.data_dir on first use when it is not there.
+  d.mjx_episodes_per_task = 8
+  d.mjx_image_size = 64
   d.cache_dir = ""  # statistics / index / tokenizer cache; "" = $DAMVLA_CACHE or ~/.cache/damvla_jax
   d.tokenizer_vocab_size = 512  # corpus-trained tokenizer (when d.tokenizer == ""), <= llm vocab
   return c

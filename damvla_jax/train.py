@@ -217,13 +217,18 @@ def local_rows(batch_sharding, batch_size: int) -> np.ndarray:
 
 def make_data(config, batch_sharding):
   """(iterator of this process's numpy batches with get_state/set_state, dataset statistics,
-  tokenizer file or "") for config.data.name: "synthetic" or an OXE mixture / dataset."""
+  tokenizer file or "") for config.data.name: "synthetic", the embedded "mjx_widowx", or an
+  OXE mixture / dataset."""
   if config.data.name == "synthetic":
     from damvla_jax.data import synthetic
     it = synthetic.SyntheticDataset(config, rows=local_rows(batch_sharding, config.batch_size),
                                     seed=config.seed)
     return it, it.statistics(), ""
   from damvla_jax.data import pipeline
+  if config.data.name == "mjx_widowx":  # the embedded default: recorded once if missing
+    from damvla_jax.sim import demos
+    demos.ensure_dataset(config.data.data_dir, config.data.mjx_episodes_per_task,
+                         config.data.mjx_image_size, split=config.data.split)
   handles = pipeline.open_datasets(config, config.data.split)
   tokenizer = pipeline.make_tokenizer(config, handles)
   it = pipeline.make_dataset(config, split=config.data.split, process_index=jax.process_index(),

@@ -140,7 +140,7 @@ def test_states_follow_actions(rolled):
 def test_recorded_dataset_round_trips_through_data_pipeline(rolled, tmp_path):
   data = pytest.importorskip("damvla_jax.data.rlds")
   from damvla_jax.data import rlds_writer, transforms
-  from data_pipelines import record_mjx_demos as rec
+  from damvla_jax.sim import demos as rec
   todo = [int(k) if mode == 0 else -1 for k, mode in zip(rolled["task_ids"], MODES)]
   ok = [i for i, k in enumerate(todo) if k >= 0]
   sub = jax.tree.map(lambda x: x, rolled)
@@ -165,3 +165,15 @@ def test_recorded_dataset_round_trips_through_data_pipeline(rolled, tmp_path):
     img = simplejpeg.decode_jpeg(traj.images[0])
     assert img.shape == (S, S, 3)
     assert np.abs(img.astype(int) - ep["steps"]["observation"]["image_0"][1]).mean() < 12
+  # The same directory through the training pipeline, by the registered name `mjx_widowx`
+  # (what configs/sim.py trains on): batches in the documented format.
+  from damvla_jax import batch as batch_lib, config as config_lib
+  from damvla_jax.data import pipeline
+  cfg = config_lib.load_config("sim", ["--config.batch_size=4", f"--config.data.data_dir={tmp_path}",
+                                       f"--config.data.cache_dir={tmp_path / 'cache'}",
+                                       "--config.data.shuffle_buffer=16"])
+  it = pipeline.make_dataset(cfg, split="train", seed=0)
+  b = next(it)
+  batch_lib.validate(b, cfg, "mjx_widowx batch")
+  assert np.all(np.abs(b["actions"][..., :6]) <= 1.0)
+  assert set(np.unique(b["actions"][..., 6])) <= {0.0, 1.0}

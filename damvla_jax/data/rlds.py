@@ -160,7 +160,7 @@ def find_dataset_dir(data_dir: str | os.PathLike, name: str, version: str | None
 
   `data_dir` may also point at the version directory itself.
   """
-  root = Path(data_dir)
+  root = Path(os.path.expanduser(str(data_dir)))
   if (root / "dataset_info.json").exists():
     return root
   tried = []

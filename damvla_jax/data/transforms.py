@@ -194,6 +194,12 @@ BRIDGE = register(DatasetSpec(
                    "steps/language_instruction"),
     ensemble_horizon=7, control_hz=5.0, notes="WidowX 250, BridgeData V2 (RAIL release)."))
 
+MJX_WIDOWX = register(DatasetSpec(
+    name="mjx_widowx", aliases=(), standardize=standardize_bridge,
+    image_key=BRIDGE.image_key, instruction_key=BRIDGE.instruction_key,
+    required_keys=BRIDGE.required_keys, ensemble_horizon=7, control_hz=5.0,
+    notes="Scripted demonstrations of the MJX WidowX tabletop suite (damvla_jax.sim), Bridge layout."))
+
 FRACTAL = register(DatasetSpec(
     name="fractal20220817_data", aliases=("fractal", "rt_1"), standardize=standardize_fractal,
     image_key="steps/observation/image", instruction_key="steps/observation/natural_language_instruction",

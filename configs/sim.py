@@ -1,0 +1,25 @@
+"""The README's main job: a small DAM-VLA trained from scratch on the embedded MJX
+demonstration dataset (scripted WidowX episodes of damvla_jax.sim, Bridge layout), recorded
+into data.data_dir on first use. CPU-sized; on a GPU raise batch_size / num_steps.
+
+In-loop MJX validation: --config.eval_every=N (--config.eval_episodes per task).
+"""
+
+from damvla_jax import config as cfg
+
+
+def get_config():
+  c = cfg.get_config("debug")
+  c.unlock()
+  c.name = "sim"
+  c.num_steps = 300
+  c.batch_size = 16
+  c.log_every = 25
+  c.checkpoint_every = 100
+  c.eval_every = 0
+  c.eval_episodes = 4
+  c.data.name = "mjx_widowx"
+  c.data.data_dir = "~/.cache/damvla_jax/datasets"
+  c.data.augment = True
+  c.optim.lr = 3e-4
+  return c

@@ -1,0 +1,129 @@
+"""Scripted-expert demonstrations of the MJX tabletop suite as an RLDS dataset in the Bridge
+layout (SPEC §2; issue 6): the embedded default dataset the README's main command trains on.
+
+`record_dataset(out_root, ...)` writes `out_root/mjx_widowx/1.0.0/` (one record per episode:
+`steps/observation/{image_0, state}`, `steps/action`, `steps/language_instruction`, RLDS flags,
+`episode_metadata`), atomically through `damvla_jax.data.rlds_writer`. `ensure_dataset` records
+it once when it is missing. The CLI is `python -m data_pipelines.record_mjx_demos`.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+import damvla_jax.sim  # noqa: F401  (sets the XLA:CPU flag against the MJX Cholesky hang first)
+
+DATASET_NAME = "mjx_widowx"
+DATASET_VERSION = "1.0.0"
+
+
+def record_episodes(episodes_per_task: int, image_size: int = 64, *, tasks: str = "all",
+                    seed: int = 0, max_steps: int = 40, batch_size: int | None = None,
+                    noise: float = 0.0, verbose: bool = True) -> Iterator[dict]:
+  """Yields Bridge-layout episode dicts (numpy) of the scripted expert, `episodes_per_task`
+  successful ones per task. All tasks run together in one vmapped rollout batch."""
+  import jax
+  import jax.numpy as jnp
+  from damvla_jax.sim import experts, rollout, tasks as tasks_lib
+
+  ids = tasks_lib.task_ids(tasks)
+  policy = experts.ScriptedExpert(noise=noise)
+  n_total = episodes_per_task * len(ids)
+  bs = int(batch_size or n_total)
+  fn = rollout.make_rollout_fn(policy, image_size=image_size, max_steps=max_steps, record=True)
+  need = {k: episodes_per_task for k in ids}
+  key = jax.random.key(seed)
+  count = 0
+  for attempt in range(20):
+    if not any(need.values()):
+      break
+    todo = [k for k in ids for _ in range(need[k])]
+    todo = (todo * (bs // max(len(todo), 1) + 1))[:bs] if len(todo) < bs else todo[:bs]
+    t0 = time.time()
+    res = fn(jnp.asarray(todo, jnp.int32), jax.random.fold_in(key, attempt))
+    res = jax.tree.map(np.asarray, res)
+    if verbose:
+      print(f"[record] rollout of {len(todo)} envs x {max_steps} steps: {time.time() - t0:.1f}s "
+            f"(success {res['metrics']['success'].mean():.3f})", file=sys.stderr)
+    for ep in episodes_from_result(res, todo, need, tag=f"{seed}/{attempt}", first_id=count):
+      count += 1
+      yield ep
+  if any(need.values()):
+    raise RuntimeError(f"record_mjx_demos: the scripted expert failed too often; missing {need}")
+
+
+def episodes_from_result(res: dict, todo: list[int], need: dict[int, int] | None = None, *,
+                         tag: str = "0", first_id: int = 0) -> Iterator[dict]:
+  """Bridge-layout episodes from a recorded rollout (`rollout(..., record=True)` as numpy) of
+  the scripted expert: successful envs only, cut 2 steps after the expert is done. `need`
+  (task -> count, decremented) caps how many are taken per task."""
+  from damvla_jax.sim import tasks as tasks_lib
+  max_steps = res["action"].shape[0]
+  done_at = res["policy_state"]["done_at"]
+  count = first_id
+  for i, k in enumerate(todo):
+    if not res["metrics"]["success"][i] or (need is not None and need.get(k, 0) <= 0):
+      continue
+    length = min(int(done_at[i]) + 2 if done_at[i] >= 0 else max_steps, max_steps)
+    if need is not None:
+      need[k] -= 1
+    task = tasks_lib.TASKS[k]
+    yield _episode(res, i, length, task, f"mjx://{task.name}/{tag}/{i}", count)
+    count += 1
+
+
+def _episode(res: dict, i: int, length: int, task, file_path: str, episode_id: int) -> dict:
+  obs = res["obs"]
+  t = length
+  reward = np.zeros(t, np.float32)
+  reward[-1] = 1.0
+  last = np.arange(t) == t - 1
+  return {
+      "steps": {
+          "observation": {"image_0": obs["image"][:t, i], "state": obs["state"][:t, i].astype(np.float32)},
+          "action": res["action"][:t, i].astype(np.float32),
+          "language_instruction": [task.instruction] * t,
+          "is_first": np.arange(t) == 0, "is_last": last, "is_terminal": last,
+          "reward": reward, "discount": np.ones(t, np.float32),
+      },
+      "episode_metadata": {"file_path": file_path, "episode_id": np.int32(episode_id),
+                           "has_image_0": True, "has_image_1": False, "has_image_2": False,
+                           "has_image_3": False, "has_language": True},
+  }
+
+
+
+def record_dataset(out_root: str | os.PathLike, episodes_per_task: int = 8, image_size: int = 64, *,
+                   tasks: str = "all", seed: int = 0, max_steps: int = 40,
+                   batch_size: int | None = None, noise: float = 0.0, split: str = "train",
+                   name: str = DATASET_NAME, version: str = DATASET_VERSION,
+                   file_format: str = "tfrecord", num_shards: int = 1) -> Path:
+  """Records `episodes_per_task` successful expert episodes per task; returns the dataset dir."""
+  from damvla_jax.data.rlds_writer import write_rlds_dataset
+  t0 = time.time()
+  eps = list(record_episodes(episodes_per_task, image_size, tasks=tasks, seed=seed,
+                             max_steps=max_steps, batch_size=batch_size, noise=noise))
+  path = write_rlds_dataset(out_root, name, eps, split=split, version=version,
+                            features="bridge_dataset", image_size=(image_size, image_size),
+                            file_format=file_format, num_shards=num_shards)
+  steps = sum(len(e["steps"]["action"]) for e in eps)
+  print(f"[record] wrote {len(eps)} episodes ({steps} steps) to {path} in {time.time() - t0:.1f}s",
+        file=sys.stderr)
+  return Path(path)
+
+
+def ensure_dataset(data_dir: str | os.PathLike, episodes_per_task: int = 8, image_size: int = 64,
+                   split: str = "train") -> Path:
+  """The embedded dataset under `data_dir`, recorded first if it is not there yet."""
+  path = Path(os.path.expanduser(str(data_dir))) / DATASET_NAME / DATASET_VERSION
+  if not (path / "features.json").exists():
+    print(f"[record] {path} not found: recording {episodes_per_task} scripted episodes per task "
+          f"at {image_size} px (a few minutes on a laptop CPU, once)", file=sys.stderr)
+    record_dataset(Path(os.path.expanduser(str(data_dir))), episodes_per_task, image_size, split=split)
+  return path
