@@ -8,8 +8,10 @@ Numbers:
   env_steps_per_s   5 Hz control steps (scene.SUBSTEPS physics steps each) per second, no rendering
   physics_steps_per_s  the same in physics steps
   frames_per_s      JAX-rendered camera frames per second at --image-size (geom poses from the envs)
-  episodes_per_min  full evaluations: scripted expert in the loop, rendering every step,
-                    --episode-steps control steps per episode (120 = SIMPLER)
+  episodes_per_min  full evaluations: the policy in the loop (--policy scripted: the expert;
+                    --policy debug: the debug DAM-VLA model with random weights, one routed
+                    DDIM chunk per env per control step + the adaptive ensemble), rendering every
+                    step, --episode-steps control steps per episode (120 = SIMPLER)
 Each number excludes compilation (the first call) and is the best of --repeats timed calls.
 """
 
@@ -45,8 +47,23 @@ def _best(fn, repeats: int) -> tuple[float, float]:
   return best, compile_s
 
 
+def make_policy(name: str, image_size: int):
+  """The policy in the loop: the scripted expert, or a DAM-VLA model of config `name`."""
+  from damvla_jax.sim import experts
+  if name == "scripted":
+    return experts.ScriptedExpert()
+  import tempfile
+  from damvla_jax import config as config_lib, policy as policy_lib, tokenizer as tok_lib
+  from damvla_jax.sim import tasks
+  cfg = config_lib.load_config(name)
+  tok = tok_lib.Tokenizer.train_from_corpus(tasks.INSTRUCTIONS, 256,
+                                            os.path.join(tempfile.mkdtemp(), "sim.model"))
+  params = policy_lib.init_params(cfg, jax.random.key(0))
+  return policy_lib.make_sim_policy(policy_lib.Policy(cfg, params, None, tok))
+
+
 def bench(n: int, image_size: int, steps: int, episode_steps: int, repeats: int,
-          skip_episodes: bool = False) -> dict:
+          skip_episodes: bool = False, policy: str = "scripted") -> dict:
   from damvla_jax.sim import experts, render, rollout, scene
   model = scene.mjx_model()
   tid = jnp.arange(n, dtype=jnp.int32) % 4
@@ -74,12 +91,12 @@ def bench(n: int, image_size: int, steps: int, episode_steps: int, repeats: int,
          "frames_per_s": n / t_render,
          "compile_s": {"steps": c_step, "render": c_render}}
   if not skip_episodes:
-    fn = rollout.make_rollout_fn(experts.ScriptedExpert(), image_size=image_size,
+    fn = rollout.make_rollout_fn(make_policy(policy, image_size), image_size=image_size,
                                  max_steps=episode_steps)
     t_ep, c_ep = _best(lambda: fn(tid, jax.random.key(1))["metrics"]["success"], max(1, repeats - 1))
     res = fn(tid, jax.random.key(1))
-    out.update(episodes_per_min=n * 60.0 / t_ep, episode_steps=episode_steps,
-               scripted_success=float(np.asarray(res["metrics"]["success"]).mean()))
+    out.update(episodes_per_min=n * 60.0 / t_ep, episode_steps=episode_steps, policy=policy,
+               success=float(np.asarray(res["metrics"]["success"]).mean()))
     out["compile_s"]["episode"] = c_ep
   return out
 
@@ -92,6 +109,7 @@ def main(argv=None) -> list[dict]:
   p.add_argument("--episode-steps", "--episode_steps", type=int, default=120)
   p.add_argument("--repeats", type=int, default=2)
   p.add_argument("--skip-episodes", action="store_true")
+  p.add_argument("--policy", default="scripted", help="scripted | a config name (e.g. debug)")
   p.add_argument("--out", default=None, help="append JSON lines here")
   a = p.parse_args(argv)
   dev = jax.devices()[0]
@@ -101,7 +119,7 @@ def main(argv=None) -> list[dict]:
   print(json.dumps(meta), file=sys.stderr)
   rows = []
   for n in [int(x) for x in a.envs.split(",") if x]:
-    row = dict(meta, **bench(n, a.image_size, a.steps, a.episode_steps, a.repeats, a.skip_episodes))
+    row = dict(meta, **bench(n, a.image_size, a.steps, a.episode_steps, a.repeats, a.skip_episodes, a.policy))
     rows.append(row)
     print(json.dumps(row), flush=True)
     if a.out:
