@@ -443,18 +443,23 @@ def write_rlds_dataset(out_root: str | os.PathLike, name: str, episodes: Iterabl
     (tmp / "dataset_info.json").write_text(
         json.dumps(_dataset_info(name, version, file_format,
                                  sorted(split_infos, key=lambda s: s["name"])), indent=2))
-    if final.exists():
-      trash = final.parent / f".{version}.old-{uuid.uuid4().hex[:8]}"
-      os.rename(final, trash)
-      os.rename(tmp, final)
-      shutil.rmtree(trash, ignore_errors=True)
-    else:
-      os.rename(tmp, final)
+    _swap_in(tmp, final)
   except BaseException:
     shutil.rmtree(tmp, ignore_errors=True)
     raise
   return final
 
+
+
+def _swap_in(tmp: Path, final: Path) -> None:
+  """Moves the finished `tmp` directory to `final`, replacing any old one, by renames only."""
+  if final.exists():
+    trash = final.parent / f".{final.name}.old-{uuid.uuid4().hex[:8]}"
+    os.rename(final, trash)
+    os.rename(tmp, final)
+    shutil.rmtree(trash, ignore_errors=True)
+  else:
+    os.rename(tmp, final)
 
 # ----------------------------------------------------------------------------------------
 # TFRecord -> ArrayRecord conversion (what `tfds convert_format` does, without TF or Beam).
@@ -496,13 +501,7 @@ def convert_to_array_record(src_dir: str | os.PathLike, out_root: str | os.PathL
     shutil.copy2(src_dir / "features.json", tmp / "features.json")
     (tmp / "dataset_info.json").write_text(
         json.dumps(dict(info, fileFormat="array_record", splits=new_splits), indent=2))
-    if final.exists():
-      trash = final.parent / f".{version}.old-{uuid.uuid4().hex[:8]}"
-      os.rename(final, trash)
-      os.rename(tmp, final)
-      shutil.rmtree(trash, ignore_errors=True)
-    else:
-      os.rename(tmp, final)
+    _swap_in(tmp, final)
   except BaseException:
     shutil.rmtree(tmp, ignore_errors=True)
     raise
