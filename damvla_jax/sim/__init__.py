@@ -5,14 +5,6 @@ ray caster; MuJoCo videos) -> rollout.py (env + jitted vmapped rollout) -> exper
 (scripted experts). `damvla_jax.evaluate` runs policies; `data_pipelines.record_mjx_demos`
 records the expert demonstrations as an RLDS dataset.
 
-Importing this package adds `--xla_cpu_enable_concurrency_optimized_scheduler=false` to
-XLA_FLAGS when it is not set yet (ENV-NOTES: batched Cholesky calls in MJX otherwise hang
-XLA:CPU at 0% CPU). It only takes effect if JAX's backend has not started yet, so entry
-points import damvla_jax.sim before their first JAX computation.
+The XLA:CPU scheduler flag MJX needs (ENV-NOTES: batched Cholesky hang) is set by the
+package root, `damvla_jax/__init__.py`, before any JAX backend starts.
 """
-
-import os as _os
-
-_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
-if _FLAG not in _os.environ.get("XLA_FLAGS", ""):
-  _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + f" {_FLAG}=false").strip()
