@@ -74,7 +74,8 @@ def base_config() -> ConfigDict:
   c.checkpoint_every = 1000
   c.keep_checkpoints = 3
   c.eval_every = 0  # 0 = off
-  c.eval_episodes = 8
+  c.eval_episodes = 8  # per MJX task
+  c.eval_max_steps = 120  # control steps per episode (SIMPLER WidowX: 120 at 5 Hz)
   c.init_from = ""  # orbax params directory written by `python -m damvla_jax.convert`
   c.mesh = ConfigDict(dict(data=-1, fsdp=1, tensor=1))
 

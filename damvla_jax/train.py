@@ -30,7 +30,7 @@ from damvla_jax import step as step_lib
 # Fields that may change between runs in one workdir (loop length, logging, the mesh layout:
 # orbax restores onto any mesh). Anything else differing means "another experiment".
 MAY_DIFFER = ("num_steps", "log_every", "checkpoint_every", "keep_checkpoints", "eval_every",
-              "eval_episodes", "mesh", "data.num_workers", "init_from")
+              "eval_episodes", "eval_max_steps", "mesh", "data.num_workers", "init_from")
 
 
 class NonFiniteError(FloatingPointError):
@@ -257,7 +257,6 @@ def make_evaluator(config, dataset_statistics, tokenizer_file, log):
   try:
     from damvla_jax import evaluate as eval_lib
     from damvla_jax import policy as policy_lib
-    from damvla_jax.sim import rollout
   except ImportError as e:
     log.info(f"in-loop validation skipped: the MJX evaluation is not available yet ({e})")
     return None
@@ -270,7 +269,7 @@ def make_evaluator(config, dataset_statistics, tokenizer_file, log):
     policy = policy_lib.Policy.from_params(config, params, dataset_statistics, tokenizer_file)
     out = eval_lib.evaluate(policy, "all", config.eval_episodes,
                             jax.random.fold_in(jax.random.key(config.seed + 1), step),
-                            config.model.image_size, rollout.MAX_STEPS)
+                            config.model.image_size, config.eval_max_steps)
     rates = {f"{name}/success": float(r["success"]) for name, r in out["tasks"].items()}
     return {"success": float(out["average"]), **rates}
   return run

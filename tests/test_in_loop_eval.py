@@ -1,0 +1,33 @@
+"""The training loop's in-loop MJX validation with a learned policy (issues 5 and 6): the
+evaluator train.py builds runs the debug DAM-VLA in the jitted, vmapped MJX rollout and
+returns per-task success rates."""
+
+import numpy as np
+
+import jax
+
+from damvla_jax import config as config_lib, logging_utils, train
+from damvla_jax import policy as policy_lib, tokenizer as tok_lib
+from damvla_jax.sim import tasks as sim_tasks
+
+
+def test_in_loop_evaluator_runs_the_learned_policy_in_mjx(tmp_path):
+  config = config_lib.load_config("debug", ["--config.eval_every=1", "--config.eval_episodes=1",
+                                            "--config.eval_max_steps=3"])
+  tok_path = tmp_path / "sim.model"
+  tok_lib.Tokenizer.train_from_corpus(sim_tasks.INSTRUCTIONS, 256, tok_path)
+  q01 = [-0.02, -0.03, -0.02, -0.1, -0.1, -0.2, 0.0]
+  q99 = [0.02, 0.03, 0.02, 0.1, 0.1, 0.2, 1.0]
+  stats = {"mjx_widowx": {"action": {"q01": q01, "q99": q99, "mean": [0.0] * 7, "std": [1.0] * 7,
+                                     "min": q01, "max": q99},
+                          "num_transitions": 10, "num_trajectories": 1}}
+  log = logging_utils.MetricsLogger(str(tmp_path), num_steps=1, start_step=0)
+  evaluator = train.make_evaluator(config, stats, str(tok_path), log)
+  assert evaluator is not None, "the MJX evaluation and the policy are importable here"
+  params = policy_lib.init_params(config, jax.random.key(0))
+  out = evaluator(params, 1)
+  log.close()
+  assert set(out) == {"success"} | {f"{t.name}/success" for t in sim_tasks.TASKS}
+  assert np.isfinite(list(out.values())).all()
+  # Three random-policy steps cannot finish a pick-and-place: nothing succeeds.
+  assert all(v == 0.0 for v in out.values())
