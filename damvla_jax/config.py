@@ -238,9 +238,5 @@ def split_argv(argv: Sequence[str]) -> tuple[str | None, list[str], list[str]]:
   return name, overrides, rest
 
 
-def to_dict(config: ConfigDict) -> dict:
-  return config.to_dict()
-
-
 if __name__ == "__main__":  # python -m damvla_jax.config NAME [--config.x=y]
   print(load_config(sys.argv[1], sys.argv[2:]))

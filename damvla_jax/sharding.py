@@ -64,18 +64,6 @@ def make_mesh(shape: dict | Any, devices: Sequence[jax.Device] | None = None) ->
   return Mesh(arr, MESH_AXES, axis_types=(jax.sharding.AxisType.Auto,) * 3)
 
 
-def logical_to_spec(logical: Sequence[str | None] | None, rules=RULES) -> P:
-  if logical is None:
-    return P()
-  return nn.logical_to_mesh_axes(tuple(logical), rules)
-
-
-def param_shardings(abstract_boxed_params, mesh: Mesh, rules=RULES):
-  """NamedShardings for a (boxed, abstract) param tree from its logical annotations."""
-  specs = nn.get_partition_spec(abstract_boxed_params)
-  return nn.logical_to_mesh_sharding(specs, mesh, rules)
-
-
 def batch_sharding(mesh: Mesh) -> NamedSharding:
   """Batch dimension over data x fsdp, everything else replicated."""
   return NamedSharding(mesh, P(("data", "fsdp")))
