@@ -97,7 +97,8 @@ def base_config() -> ConfigDict:
   m.attention = "xla"  # xla | cudnn
   m.diffusion = ConfigDict(dict(
       train_steps=100, schedule="squaredcos_cap_v2", repeated_steps=4, cfg_dropout=0.1,
-      cfg_scale=1.5, ddim_steps=10, clip_denoised=False))
+      cfg_scale=1.5, ddim_steps=10, clip_denoised=False,
+      ddim_unroll=False))  # inference unrolls the DDIM loop (damvla_jax.policy.inference_config)
 
   # Ablation switches (the paper's Table 6).
   c.ablation = ConfigDict(dict(
@@ -114,7 +115,8 @@ def base_config() -> ConfigDict:
 
   # Optimiser (SPEC §1.8).
   c.optim = ConfigDict(dict(lr=2e-5, weight_decay=0.0, b1=0.9, b2=0.999, eps=1e-8,
-                            grad_clip=1.0, warmup_steps=0, freeze=""))
+                            grad_clip=1.0, warmup_steps=0, freeze="",
+                            decay="constant", final_lr_ratio=0.1))
 
   # Data (SPEC §2).
   d = c.data = ConfigDict()
@@ -126,11 +128,13 @@ def base_config() -> ConfigDict:
   d.shuffle_buffer = 10000
   d.augment = True
   d.num_workers = 0
+  d.in_memory = False  # decode every frame once into host RAM (small datasets: the MJX data)
   d.stats_path = ""
   # The embedded MJX demonstration dataset (data.name = "mjx_widowx"): recorded into
   # data.data_dir on first use when it is not there.
   d.mjx_episodes_per_task = 8
   d.mjx_image_size = 64
+  d.mjx_record_batch = 0  # envs per recording rollout (0 = all episodes at once)
   d.cache_dir = ""  # statistics / index / tokenizer cache; "" = $DAMVLA_CACHE or ~/.cache/damvla_jax
   d.tokenizer_vocab_size = 512  # corpus-trained tokenizer (when d.tokenizer == ""), <= llm vocab
   return c

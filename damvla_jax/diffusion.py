@@ -55,8 +55,9 @@ def ddim_timesteps(train_steps: int = 100, sample_steps: int = 10) -> np.ndarray
 def ddim_sample(eps_fn: Callable[[jax.Array, jax.Array], jax.Array], schedule: Schedule,
                 shape: tuple[int, ...], key: jax.Array, *, train_steps: int = 100,
                 sample_steps: int = 10, clip_denoised: bool = False,
-                x_init: jax.Array | None = None) -> jax.Array:
-  """Deterministic DDIM (eta = 0). eps_fn(x_t [B, ...], t int[B]) -> eps. Output clipped to [-1, 1]."""
+                x_init: jax.Array | None = None, unroll: bool = False) -> jax.Array:
+  """Deterministic DDIM (eta = 0). eps_fn(x_t [B, ...], t int[B]) -> eps. Output clipped to [-1, 1].
+  unroll: trace the steps as straight-line code (no device loop) instead of a lax.scan."""
   steps = jnp.asarray(ddim_timesteps(train_steps, sample_steps), jnp.int32)
   prev = jnp.concatenate([steps[1:], jnp.array([-1], jnp.int32)])
   abar_all = schedule.alphas_cumprod
@@ -73,7 +74,7 @@ def ddim_sample(eps_fn: Callable[[jax.Array, jax.Array], jax.Array], schedule: S
     eps = (x - jnp.sqrt(abar) * x0) / jnp.sqrt(1 - abar)
     return jnp.sqrt(abar_prev) * x0 + jnp.sqrt(1 - abar_prev) * eps, None
 
-  x, _ = jax.lax.scan(body, x, (steps, prev))
+  x, _ = jax.lax.scan(body, x, (steps, prev), unroll=bool(unroll))
   return jnp.clip(x, -1.0, 1.0)
 
 

@@ -4,7 +4,7 @@ visual-matching protocol, SPEC §3: 5 Hz, 120 steps, success judged at the final
   python -m damvla_jax.evaluate --policy=scripted --tasks=all --episodes=24 --out=eval.json
   python -m damvla_jax.evaluate --checkpoint=DIR --tasks=all --episodes=24 --out=eval.json
 
-Episodes of one task run vmapped in one jitted rollout (`sim.rollout`). `evaluate()` is the
+The episodes of all tasks run vmapped together (`sim.rollout`: jitted env + policy steps). `evaluate()` is the
 function the training loop calls for in-loop validation: it takes any policy object with
 
   policy.init(num_envs) -> state
@@ -40,14 +40,16 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
   """Runs `episodes` randomised episodes of each task with `policy` and returns success rates.
 
   Args:
-    policy: any object with the init/step interface above (pure JAX, jitted into the rollout).
+    policy: any object with the init/step interface above, or a damvla_jax.policy.Policy.
     tasks: "all", a comma list or a list of task names (tasks_lib.TASK_NAMES).
     episodes: episodes per task (SIMPLER uses 24).
-    key: PRNG key or int seed; task k uses fold_in(key, k), so results do not depend on the
-      other tasks requested.
+    key: PRNG key or int seed. Episode e of task k starts from the poses of
+      fold_in(fold_in(key, k), e), whatever else is requested and however it is batched.
     image_size: rendered camera size S (the policy's obs["image"] is uint8[N, S, S, 3]).
     max_steps: control steps per episode (120 = SIMPLER WidowX).
-    batch_size: envs per rollout call (default: all episodes of a task at once).
+    batch_size: envs per rollout call; the episodes of all tasks are batched together
+      (default: all of them in one call). The last call is padded to the same size, so the env
+      program compiles once.
     video_dir: if set, writes the first `videos_per_task` episodes of each task as GIF/MP4
       (MuJoCo's renderer when a GL backend works, else the in-loop JAX renderer).
   """
@@ -57,29 +59,35 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
   ids = tasks_lib.task_ids(tasks)
   if episodes < 1:
     raise ValueError(f"evaluate: episodes must be >= 1, got {episodes}")
-  bs = episodes if batch_size is None else int(batch_size)
+  jobs = [(k, e) for k in ids for e in range(episodes)]
+  bs = len(jobs) if batch_size is None else int(batch_size)
   fn = rollout_lib.make_rollout_fn(policy, image_size=image_size, max_steps=max_steps,
                                    record=video_dir is not None)
-  out: dict[str, Any] = {"tasks": {}}
+  metrics: dict[str, list] = {}
   t0 = time.time()
+  for b, start in enumerate(range(0, len(jobs), bs)):
+    part = jobs[start:start + bs]
+    n = len(part)
+    part = part + [part[-1]] * (bs - n)  # fixed batch shape: one compile
+    tid = jnp.asarray([k for k, _ in part], jnp.int32)
+    rkeys = jnp.stack([jax.random.fold_in(jax.random.fold_in(key, k), e) for k, e in part])
+    res = fn(tid, jax.random.fold_in(key, 1_000_003 + b), reset_key=rkeys)
+    for name, v in res["metrics"].items():
+      metrics.setdefault(name, []).append(np.asarray(v)[:n])
+    if video_dir is not None:
+      for k in ids:
+        cols = [i for i, (kk, e) in enumerate(part[:n]) if kk == k and e < videos_per_task]
+        if cols:
+          _write_videos(video_dir, tasks_lib.TASKS[k].name, res, cols)
+  m = {name: np.concatenate(v) for name, v in metrics.items()}
+  task_of = np.asarray([k for k, _ in jobs])
+  out: dict[str, Any] = {"tasks": {}}
   for k in ids:
-    task = tasks_lib.TASKS[k]
-    metrics: dict[str, list] = {}
-    for b, start in enumerate(range(0, episodes, bs)):
-      n = min(bs, episodes - start)
-      tid = jnp.full((bs,), k, jnp.int32)  # fixed batch shape: one compile per task set
-      res = fn(tid, jax.random.fold_in(jax.random.fold_in(key, k), b))
-      for name, v in res["metrics"].items():
-        metrics.setdefault(name, []).append(np.asarray(v)[:n])
-      if video_dir is not None and b == 0:
-        _write_videos(video_dir, task.name, res, min(videos_per_task, n))
-    m = {name: np.concatenate(v) for name, v in metrics.items()}
+    task, sel = tasks_lib.TASKS[k], task_of == k
     out["tasks"][task.name] = {
         "instruction": task.instruction, "episodes": int(episodes),
-        "success": float(m["success"].mean()), "grasped": float(m["grasped"].mean()),
-        "on_target": float(m["on_target"].mean()), "released": float(m["released"].mean()),
-        "on_target_ever": float(m["on_target_ever"].mean()),
-        "progress": float(m["progress"].mean())}
+        **{name: float(m[name][sel].mean()) for name in
+           ("success", "grasped", "on_target", "released", "on_target_ever", "progress")}}
   out["average"] = float(np.mean([v["success"] for v in out["tasks"].values()]))
   out["seconds"] = time.time() - t0
   out["image_size"], out["max_steps"] = int(image_size), int(max_steps)
@@ -87,23 +95,22 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
 
 
 def as_sim_policy(policy):
-  """Objects with init/step pass through; a damvla_jax.policy.Policy (params + stats +
-  tokenizer, e.g. from train.py's in-loop validation) is wrapped by make_sim_policy with the
-  suite's instructions."""
-  if hasattr(policy, "init") and hasattr(policy, "step"):
-    return policy
+  """A damvla_jax.policy.Policy (params + stats + tokenizer, e.g. from train.py's in-loop
+  validation) becomes its SimPolicy (the suite's instructions); other objects with init/step
+  (pytrees, e.g. the scripted expert) pass through."""
   try:
     from damvla_jax import policy as policy_lib
-  except ImportError as e:
-    raise TypeError(f"evaluate: {type(policy).__name__} has no init/step and damvla_jax.policy "
-                    f"is not importable ({e})") from e
-  if isinstance(policy, policy_lib.Policy):
-    return policy_lib.make_sim_policy(policy, tasks_lib.INSTRUCTIONS)
+  except ImportError:
+    policy_lib = None
+  if policy_lib is not None and isinstance(policy, policy_lib.Policy):
+    return policy.sim_policy()
+  if hasattr(policy, "init") and hasattr(policy, "step"):
+    return policy
   raise TypeError(f"evaluate: policy must have init(num_envs) and step(state, obs, key), or be a "
                   f"damvla_jax.policy.Policy; got {type(policy).__name__}")
 
 
-def _write_videos(video_dir: str, name: str, res: dict, n: int) -> None:
+def _write_videos(video_dir: str, name: str, res: dict, cols: Sequence[int]) -> None:
   from damvla_jax.sim import render as render_lib
   os.makedirs(video_dir, exist_ok=True)
   obs = res["obs"]
@@ -111,12 +118,12 @@ def _write_videos(video_dir: str, name: str, res: dict, n: int) -> None:
   render_lib.setup_gl()
   if render_lib.MujocoVideoRenderer.available():
     vr = render_lib.MujocoVideoRenderer(256, 256)
-  for i in range(n):
+  for j, i in enumerate(cols):
     if vr is not None:
       frames = vr.frames(np.asarray(obs["qpos"][:, i]), np.asarray(obs["mocap_pos"][:, i]))
     else:
       frames = np.asarray(obs["image"][:, i])
-    path = render_lib.write_video(os.path.join(video_dir, f"{name}_{i}.mp4"), frames)
+    path = render_lib.write_video(os.path.join(video_dir, f"{name}_{j}.mp4"), frames)
     print(f"[evaluate] video {path}", file=sys.stderr)
 
 

@@ -233,9 +233,10 @@ class InferenceFn:
   validation, a reloaded checkpoint) reuse the compiled program; `trace_count` counts traces.
   """
 
-  def __init__(self, config):
-    self.config = config
-    self.model = damvla.build_model(config)
+  def __init__(self, config, unroll: bool = False):
+    self.config = inference_config(config, unroll)
+    self.unroll = bool(unroll)
+    self.model = damvla.build_model(self.config)
     self.image_size = int(config.model.image_size)
     self.trace_count = 0
     self.jitted = jax.jit(self.__call__)
@@ -267,13 +268,47 @@ _FNS: dict[str, InferenceFn] = {}
 _FNS_LOCK = threading.Lock()
 
 
-def inference_fn(config) -> InferenceFn:
-  """The InferenceFn of this config (cached by the config's JSON)."""
-  key = json.dumps(config.to_dict(), sort_keys=True, default=str)
+def inference_fn(config, unroll: bool = False) -> InferenceFn:
+  """The InferenceFn of this config, cached by what inference reads (the model and the
+  ablations that change it), so training variants that differ only in losses share it."""
+  ab = config.ablation
+  key = json.dumps({"model": config.model.to_dict(), "vt": ab.vt, "dam": ab.dam, "dl": ab.dl,
+                    "unroll": bool(unroll)}, sort_keys=True, default=str)
   with _FNS_LOCK:
     if key not in _FNS:
-      _FNS[key] = InferenceFn(config)
+      _FNS[key] = InferenceFn(config, unroll)
     return _FNS[key]
+
+
+def inference_config(config, unroll: bool):
+  """The config inference runs: with `unroll`, every layer stack and the DDIM loop are
+  unrolled (model.scan_layers=False, diffusion.ddim_unroll=True). On a GPU a scanned stack is
+  a while loop (a host round trip per iteration and no fusion across layers): at batch 1 the
+  ~150 loop iterations of towers + LLM + 10 DDIM steps x DiT layers dominate the latency."""
+  if not unroll:
+    return config
+  c = as_config(config.to_dict())
+  c.model.scan_layers = False
+  c.model.diffusion.ddim_unroll = True
+  return c
+
+
+def unstack_layers(params):
+  """Scanned-layout params (each stack's `layers` subtree stacked on a leading axis) -> the
+  unrolled layout (`layers_0`, `layers_1`, ...) that model.scan_layers=False builds."""
+  if not isinstance(params, Mapping):
+    return params
+  out = {}
+  for k, v in params.items():
+    # layers.Stack's scanned body is named "layers"; a Stack module may itself be named
+    # "layers" (the LLM's), in which case its body is one level further down.
+    if k == "layers" and isinstance(v, Mapping) and "layers" not in v:
+      depth = jax.tree.leaves(v)[0].shape[0]
+      for i in range(depth):
+        out[f"layers_{i}"] = jax.tree.map(lambda x, i=i: x[i], v)
+    else:
+      out[k] = unstack_layers(v)
+  return out
 
 
 # ----------------------------------------------------------------------------------------
@@ -298,17 +333,21 @@ class Policy:
   def __init__(self, config, params, stats: Mapping | None = None, tokenizer=None, *,
                unnorm_key: str | None = None, param_dtype: str | None = None,
                ensemble_horizon: int | str | None = None, ensemble_alpha: float = 0.1, seed: int = 0,
-               device: jax.Device | None = None):
+               device: jax.Device | None = None, unroll: bool | None = None):
     self.config = as_config(config)
     m = self.config.model
     self.image_size, self.horizon, self.action_dim = int(m.image_size), int(m.horizon), int(m.action_dim)
     self.max_text_len = int(self.config.data.max_text_len)
-    self._fn = inference_fn(self.config)
-    self.model = self._fn.model
     self.device = device or jax.local_devices()[0]
+    # Unrolled layer stacks + DDIM loop: the fast inference program on accelerators; on CPU
+    # the scanned one compiles faster and runs the same.
+    self.unroll = (self.device.platform != "cpu") if unroll is None else bool(unroll)
+    self._fn = inference_fn(self.config, self.unroll)
+    self.model = self._fn.model
     # One canonical placement, so every Policy of a config hits the same compiled program.
-    self.params = jax.device_put(cast_params(nn.meta.unbox(params), param_dtype),
-                                 jax.sharding.SingleDeviceSharding(self.device))
+    params = jax.device_put(cast_params(nn.meta.unbox(params), param_dtype),
+                            jax.sharding.SingleDeviceSharding(self.device))
+    self.params = unstack_layers(params) if self.unroll and m.scan_layers else params
     self.statistics = None if stats is None else dict(stats)
     self.unnorm_key, q01, q99, identity = resolve_stats(stats, unnorm_key, self.action_dim)
     self.q01, self.q99 = jnp.asarray(q01), jnp.asarray(q99)
@@ -448,18 +487,12 @@ class Policy:
     self.unnorm_key, q01, q99, identity = resolve_stats(self.statistics, unnorm_key, self.action_dim)
     self.q01, self.q99, self.identity = jnp.asarray(q01), jnp.asarray(q99), jnp.asarray(identity)
 
-  # -- the MJX rollout interface (so a Policy can be handed to damvla_jax.evaluate) --------
+  # -- the MJX rollout interface (damvla_jax.evaluate wraps a Policy with this) ----------
   def sim_policy(self) -> "SimPolicy":
     """make_sim_policy(self) with the sim's task instructions, built once."""
     if getattr(self, "_sim", None) is None:
       self._sim = make_sim_policy(self)
     return self._sim
-
-  def init(self, num_envs: int):
-    return self.sim_policy().init(num_envs)
-
-  def step(self, state, obs: dict, key: jax.Array):
-    return self.sim_policy().step(state, obs, key)
 
   def metadata(self) -> dict[str, Any]:
     """What a client needs to know (the server's handshake)."""
@@ -492,42 +525,58 @@ def init_params(config, key: jax.Array, *, param_dtype: str | None = None, devic
 # ----------------------------------------------------------------------------------------
 # The MJX rollout's policy interface (damvla_jax/sim/rollout.py).
 # ----------------------------------------------------------------------------------------
+@jax.tree_util.register_pytree_node_class
 class SimPolicy:
-  """Pure-JAX policy for the jitted MJX rollout: `init(num_envs)`, `step(state, obs, key)`.
+  """Pure-JAX policy for the MJX rollout: `init(num_envs)`, `step(state, obs, key)`.
 
   Reads only obs["image"] uint8[N, S, S, 3] and obs["task_id"] int32[N] (the instruction is
   `instructions[task_id]`, tokenised once on the host) and obs["step"]. Every `replan_every`
   steps it predicts a chunk for all envs; with `ensemble_horizon` K (replan_every must be 1)
   the executed action is CogACT's adaptive ensemble of the last K chunks, else entry
-  (step % replan_every) of the latest chunk. The params are constants of the rollout program.
+  (step % replan_every) of the latest chunk.
+
+  A pytree: the params, statistics and instruction tokens are its leaves, the inference
+  function and the settings its static part, so the rollout's jitted policy step takes the
+  params as an argument and a new checkpoint of the same model reuses the compiled program.
   """
 
-  def __init__(self, policy: Policy, instructions: Sequence[str], *, ensemble_horizon: int | None = None,
-               ensemble_alpha: float = 0.1, replan_every: int = 1):
+  def __init__(self, fn: InferenceFn, arrays: dict, *, horizon: int, action_dim: int,
+               ensemble_horizon: int | None = None, ensemble_alpha: float = 0.1, replan_every: int = 1):
     if ensemble_horizon is not None and replan_every != 1:
       raise ValueError("the adaptive ensemble needs a new chunk every step: replan_every=1")
-    if not 1 <= replan_every <= policy.horizon:
-      raise ValueError(f"replan_every={replan_every} must be in 1..{policy.horizon}")
-    self.policy = policy
-    self.instructions = tuple(instructions)
-    tokens, mask = policy.tokenize(self.instructions)
-    self.tokens, self.token_mask = jnp.asarray(tokens), jnp.asarray(mask)
-    self.ensemble_horizon = ensemble_horizon
+    if not 1 <= replan_every <= horizon:
+      raise ValueError(f"replan_every={replan_every} must be in 1..{horizon}")
+    self.fn = fn
+    self.arrays = arrays  # params, q01, q99, identity, tokens, token_mask
+    self.horizon, self.action_dim = int(horizon), int(action_dim)
+    self.ensemble_horizon = None if ensemble_horizon is None else int(ensemble_horizon)
     self.ensemble_alpha = float(ensemble_alpha)
     self.replan_every = int(replan_every)
 
+  def _static(self):
+    return (self.fn, self.horizon, self.action_dim, self.ensemble_horizon, self.ensemble_alpha,
+            self.replan_every)
+
+  def tree_flatten(self):
+    return (self.arrays,), self._static()
+
+  @classmethod
+  def tree_unflatten(cls, static, children):
+    fn, horizon, action_dim, k, alpha, replan = static
+    return cls(fn, children[0], horizon=horizon, action_dim=action_dim, ensemble_horizon=k,
+               ensemble_alpha=alpha, replan_every=replan)
+
   def init(self, num_envs: int) -> dict[str, jax.Array]:
-    p = self.policy
     k = self.ensemble_horizon or 1
-    return dict(history=jnp.zeros((num_envs, k, p.horizon, p.action_dim), jnp.float32),
+    return dict(history=jnp.zeros((num_envs, k, self.horizon, self.action_dim), jnp.float32),
                 count=jnp.zeros((), jnp.int32))
 
   def _predict(self, obs, key):
-    p = self.policy
+    a = self.arrays
     tid = obs["task_id"]
     keys = jax.random.split(key, tid.shape[0])
-    out = p.infer(p.params, obs["image"], self.tokens[tid], self.token_mask[tid], keys, p.q01, p.q99,
-                  p.identity)
+    out = self.fn(a["params"], obs["image"], a["tokens"][tid], a["token_mask"][tid], keys, a["q01"],
+                  a["q99"], a["identity"])
     return out["actions"]
 
   def step(self, state: dict, obs: dict, key: jax.Array) -> tuple[dict, jax.Array]:
@@ -553,5 +602,9 @@ def make_sim_policy(policy: Policy, instructions: Sequence[str] | None = None, *
     instructions = sim_tasks.INSTRUCTIONS
   if ensemble_horizon == "auto":
     ensemble_horizon = ENSEMBLE_HORIZON.get(policy.unnorm_key or "", 7) if replan_every == 1 else None
-  return SimPolicy(policy, instructions, ensemble_horizon=ensemble_horizon,
-                   ensemble_alpha=ensemble_alpha, replan_every=replan_every)
+  tokens, mask = policy.tokenize(tuple(instructions))
+  arrays = dict(params=policy.params, q01=policy.q01, q99=policy.q99, identity=policy.identity,
+                tokens=jnp.asarray(tokens), token_mask=jnp.asarray(mask))
+  return SimPolicy(policy._fn, arrays, horizon=policy.horizon, action_dim=policy.action_dim,
+                   ensemble_horizon=ensemble_horizon, ensemble_alpha=ensemble_alpha,
+                   replan_every=replan_every)

@@ -31,7 +31,16 @@ class TrainState:
 
 
 def learning_rate(config):
+  """Linear warm-up over optim.warmup_steps, then constant (SPEC §1.8) or, with
+  optim.decay="cosine", a cosine decay to optim.lr * optim.final_lr_ratio at num_steps."""
   o = config.optim
+  decay = o.get("decay", "constant")
+  if decay == "cosine":
+    return optax.warmup_cosine_decay_schedule(0.0, o.lr, max(int(o.warmup_steps), 0),
+                                              max(int(config.num_steps), int(o.warmup_steps) + 1),
+                                              end_value=o.lr * o.get("final_lr_ratio", 0.1))
+  if decay != "constant":
+    raise ValueError(f"config.optim.decay must be 'constant' or 'cosine', got {decay!r}")
   if o.warmup_steps > 0:
     return optax.linear_schedule(0.0, o.lr, o.warmup_steps)
   return optax.constant_schedule(o.lr)

@@ -133,23 +133,31 @@ def train(config, workdir: str, *, overwrite: bool = False) -> dict:
   host = lambda x: np.asarray(x.addressable_data(0))  # replicated scalars, any process
   speed = logging_utils.Throughput(config.batch_size)
   last = {}
+  # On CPU every step's result is waited for (ENV-NOTES trap 1: XLA:CPU aborts when many
+  # steps are in flight); on accelerators only logging / eval / checkpoint steps read the
+  # metrics, so the host queues steps ahead of the device. Non-finite values are caught at
+  # the next step that reads them, and parameters are checked before every save.
+  sync_every_step = jax.default_backend() == "cpu"
   try:
     for step in range(start + 1, config.num_steps + 1):
       state, metrics = trainer.train_step(state, put_batch(next(data_iter)))
-      # Waiting on every step's result is required on CPU (ENV-NOTES trap 1) and is what
-      # lets us stop on the first non-finite step.
-      last = {k: float(host(v)) for k, v in metrics.items()}
       speed.tick()
       log.advance()
+      is_log = step % config.log_every == 0 or step == config.num_steps or step == start + 1
+      is_eval = bool(config.eval_every) and step % config.eval_every == 0
+      is_save = step % config.checkpoint_every == 0 or step == config.num_steps
+      if not (sync_every_step or is_log or is_eval or is_save):
+        continue
+      last = {k: float(host(v)) for k, v in metrics.items()}
       if not (math.isfinite(last["loss"]) and math.isfinite(last["grad_norm"])):
         raise NonFiniteError(
             f"step {step}: non-finite loss={last['loss']} grad_norm={last['grad_norm']}; stopped "
             f"before checkpointing this state (last checkpoint: step {ckpt.latest_step()})")
-      if step % config.log_every == 0 or step == config.num_steps or step == start + 1:
+      if is_log:
         log.log(step, {**last, **speed.rate()})
-      if config.eval_every and step % config.eval_every == 0 and evaluator is not None:
+      if is_eval and evaluator is not None:
         log.log(step, {f"eval/{k}": v for k, v in evaluator(state.params, step).items()})
-      if step % config.checkpoint_every == 0 or step == config.num_steps:
+      if is_save:
         if not bool(host(all_finite(state.params))):
           raise NonFiniteError(f"step {step}: parameters contain NaN/Inf; not checkpointed "
                                f"(last checkpoint: step {ckpt.latest_step()})")
@@ -228,7 +236,8 @@ def make_data(config, batch_sharding):
   if config.data.name == "mjx_widowx":  # the embedded default: recorded once if missing
     from damvla_jax.sim import demos
     demos.ensure_dataset(config.data.data_dir, config.data.mjx_episodes_per_task,
-                         config.data.mjx_image_size, split=config.data.split)
+                         config.data.mjx_image_size, split=config.data.split,
+                         batch_size=config.data.mjx_record_batch or None)
   handles = pipeline.open_datasets(config, config.data.split)
   tokenizer = pipeline.make_tokenizer(config, handles)
   it = pipeline.make_dataset(config, split=config.data.split, process_index=jax.process_index(),

@@ -117,6 +117,30 @@ def test_batched_equals_single(setup):
     assert batched["head"][i] == single["head"][0]
 
 
+def test_unrolled_inference_equals_scanned(setup):
+  """The accelerator path (layer stacks and DDIM unrolled, params re-laid out by
+  unstack_layers) gives the scanned program's chunks, router weight and head."""
+  cfg, params, pol = setup
+  assert not pol.unroll  # CPU default: the scanned program
+  fast = P.Policy(cfg, params, STATS, pol.tokenizer, unroll=True)
+  stack = fast.params["llm"]["layers"]
+  assert fast.unroll and sorted(stack) == ["layers_0", "layers_1", "layers_2"]
+  np.testing.assert_array_equal(stack["layers_1"]["block"]["attn"]["q"]["dense"]["kernel"],
+                                np.asarray(pol.params["llm"]["layers"]["layers"]["block"]["attn"]["q"]
+                                           ["dense"]["kernel"][1]))
+  want_tree = jax.tree.structure(jax.eval_shape(lambda: P.init_params(P.inference_config(cfg, True),
+                                                                      jax.random.key(0))))
+  assert jax.tree.structure(fast.params) == want_tree
+  images = np.stack([_image(30 + i) for i in range(2)])
+  keys = jax.random.split(jax.random.key(11), 2)
+  for b in (1, 2):
+    want = pol.act_batch(images[:b], list(INSTRUCTIONS[:b]), keys=keys[:b])
+    got = fast.act_batch(images[:b], list(INSTRUCTIONS[:b]), keys=keys[:b])
+    np.testing.assert_allclose(got["normalized_actions"], want["normalized_actions"], atol=2e-5)
+    np.testing.assert_allclose(got["router_weight"], want["router_weight"], atol=1e-6)
+    assert list(got["head"]) == list(want["head"])
+
+
 def test_adaptive_ensemble_hand_values():
   # K = 3 chunks of H = 4 two-dim actions, index 0 newest. Entry i of chunk i is its guess for now.
   hist = np.zeros((3, 4, 2), np.float32)

@@ -238,6 +238,82 @@ def make_iter_dataset(config, *, split: str | None = None, process_index: int = 
   return batches
 
 
+class _FrameTable:
+  """Random access over frames held as host arrays (data.in_memory)."""
+
+  def __init__(self, arrays: dict[str, np.ndarray]):
+    self.arrays = arrays
+    self.n = len(next(iter(arrays.values())))
+
+  def __len__(self) -> int:
+    return self.n
+
+  def __getitem__(self, i) -> dict:
+    return {k: v[int(i)] for k, v in self.arrays.items()}
+
+
+class PreprocessDecoded(grain.transforms.RandomMap):
+  """A decoded frame -> training example: resize to model.image_size (+ augment, seeded)."""
+
+  def __init__(self, image_size: int, augment: bool):
+    self.image_size, self.augment = image_size, augment
+
+  def random_map(self, frame: dict, rng: np.random.Generator) -> dict:
+    img = frame["image"]
+    if self.augment:
+      box = images.random_crop_box(img.shape[0], img.shape[1], rng)
+      img = images.color_jitter(images.resize(img, self.image_size, "lanczos", box=box), rng)
+    else:
+      img = images.resize(img, self.image_size, "bicubic")
+    return dict(frame, image=img)
+
+
+def load_frames(handle: DatasetHandle, tokenizer: Tokenizer, config, episodes: Sequence[int]) -> dict[str, np.ndarray]:
+  """Every frame of `episodes` of one dataset, images decoded at their stored size, stacked
+  into host arrays (the same per-episode transform as the streaming pipeline)."""
+  to_frames = EpisodeToFrames(handle, tokenizer, horizon=config.model.horizon,
+                              max_text_len=config.data.max_text_len,
+                              sigma_l=config.weights.sigma_l, sigma_r=config.weights.sigma_r)
+  rows = []
+  for i in episodes:
+    for f in to_frames.flat_map(i):
+      img = images.decode_jpeg(f["jpeg"], f["where"])
+      if f["image_shape"] is not None and tuple(img.shape) != tuple(f["image_shape"]):
+        raise ValueError(f"{f['where']}: decoded image has shape {list(img.shape)}, features.json "
+                         f"says {list(f['image_shape'])}")
+      rows.append(dict({k: v for k, v in f.items() if k not in ("jpeg", "where", "image_shape")},
+                       image=img))
+  if not rows:
+    raise ValueError(f"{handle.ds.directory}: no frames in episodes {list(episodes)[:8]}...")
+  return {k: np.stack([r[k] for r in rows]) for k in rows[0]}
+
+
+def make_in_memory_dataset(config, *, split: str | None = None, process_index: int = 0,
+                           process_count: int = 1, seed: int | None = None,
+                           handles: Sequence[DatasetHandle] | None = None,
+                           tokenizer: Tokenizer | None = None) -> grain.MapDataset:
+  """data.in_memory: this process's episodes are read and decoded once into host memory, then
+  frames are sampled (a new shuffle every epoch; mixture weights w_i * num_transitions_i) and
+  resized / augmented per example. For datasets that fit in RAM (the embedded MJX data, a
+  debug shard): no JPEG decode or episode parse per step, so a small model on a GPU is not
+  input bound. Same batches format, same checkpointable iterator state."""
+  d = config.data
+  seed = int(config.seed if seed is None else seed)
+  local_batch = config.batch_size // process_count
+  handles = list(handles) if handles is not None else open_datasets(config, split)
+  tokenizer = tokenizer or make_tokenizer(config, handles)
+  parts, weights = [], []
+  for k, h in enumerate(handles):
+    episodes = range(h.ds.num_episodes)[process_index::process_count]
+    table = grain.MapDataset.source(_FrameTable(load_frames(h, tokenizer, config, episodes)))
+    parts.append(table.shuffle(seed=seed + 7919 * k + 104729 * (process_index + 1)).repeat())
+    weights.append(h.weight * h.num_transitions)
+  mixed = parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights)
+  examples = mixed.random_map(PreprocessDecoded(config.model.image_size, bool(d.augment)),
+                              seed=seed + 15485863 * (process_index + 1))
+  return examples.batch(local_batch, drop_remainder=True)
+
+
 def make_dataset(config, *, split: str | None = None, process_index: int = 0, process_count: int = 1,
                  seed: int | None = None, **kwargs) -> grain.DatasetIterator:
   """An endless iterator of numpy batches in the `damvla_jax.batch` format.
@@ -246,6 +322,11 @@ def make_dataset(config, *, split: str | None = None, process_index: int = 0, pr
   iterator's `get_state()` is a small dict to save with the checkpoint; `set_state(state)` on a
   fresh iterator from the same config continues the exact same sequence.
   """
+  if config.data.get("in_memory", False):
+    kwargs.pop("num_workers", None)
+    ds = make_in_memory_dataset(config, split=split, process_index=process_index,
+                                process_count=process_count, seed=seed, **kwargs)
+    return iter(ds.to_iter_dataset())
   return iter(make_iter_dataset(config, split=split, process_index=process_index,
                                 process_count=process_count, seed=seed, **kwargs))
 

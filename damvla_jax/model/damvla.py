@@ -99,7 +99,8 @@ def sample_head(model: DAMVLA, params, head: str, latents: dict, key, config, x_
   b = f_cog.shape[0]
   return diffusion.ddim_sample(eps_fn, sched, (b, m.horizon, m.action_dim), key,
                                train_steps=d.train_steps, sample_steps=d.ddim_steps,
-                               clip_denoised=d.clip_denoised, x_init=x_init)
+                               clip_denoised=d.clip_denoised, x_init=x_init,
+                               unroll=bool(d.get("ddim_unroll", False)))
 
 
 def predict(model: DAMVLA, params, image, tokens, token_mask, key, config):

@@ -119,11 +119,24 @@ def record_dataset(out_root: str | os.PathLike, episodes_per_task: int = 8, imag
 
 
 def ensure_dataset(data_dir: str | os.PathLike, episodes_per_task: int = 8, image_size: int = 64,
-                   split: str = "train") -> Path:
-  """The embedded dataset under `data_dir`, recorded first if it is not there yet."""
-  path = Path(os.path.expanduser(str(data_dir))) / DATASET_NAME / DATASET_VERSION
+                   split: str = "train", *, batch_size: int | None = None) -> Path:
+  """The embedded dataset under `data_dir`, recorded first if it is not there yet. An existing
+  one recorded with other settings (episode count or image size) is an error, never reused."""
+  root = Path(os.path.expanduser(str(data_dir)))
+  path = root / DATASET_NAME / DATASET_VERSION
   if not (path / "features.json").exists():
     print(f"[record] {path} not found: recording {episodes_per_task} scripted episodes per task "
           f"at {image_size} px (a few minutes on a laptop CPU, once)", file=sys.stderr)
-    record_dataset(Path(os.path.expanduser(str(data_dir))), episodes_per_task, image_size, split=split)
+    record_dataset(root, episodes_per_task, image_size, split=split, batch_size=batch_size)
+    return path
+  from damvla_jax.data import rlds, transforms
+  from damvla_jax.sim import tasks as tasks_lib
+  ds = rlds.open_rlds(root, DATASET_NAME, split, version=DATASET_VERSION)
+  want_eps, want_shape = episodes_per_task * len(tasks_lib.TASKS), (image_size, image_size, 3)
+  have_shape = tuple(ds.image_keys().get(transforms.get_spec(DATASET_NAME).image_key, ()))
+  if ds.num_episodes != want_eps or have_shape != want_shape:
+    raise ValueError(f"{path}: holds {ds.num_episodes} episodes of {list(have_shape)} images, but "
+                     f"data.mjx_episodes_per_task={episodes_per_task} x {len(tasks_lib.TASKS)} tasks "
+                     f"and data.mjx_image_size={image_size} ask for {want_eps} of {list(want_shape)}; "
+                     f"point data.data_dir elsewhere or delete that directory to re-record")
   return path

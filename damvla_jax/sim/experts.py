@@ -27,6 +27,7 @@ def _wrap(a):
   return jnp.mod(a + np.pi, 2 * np.pi) - np.pi
 
 
+@jax.tree_util.register_static  # no arrays: the whole object is static in jitted rollout steps
 @dataclasses.dataclass(frozen=True)
 class ScriptedExpert:
   """policy.init(num_envs) -> {"phase": int32[N], "timer": int32[N], "done_at": int32[N]};

@@ -1,4 +1,4 @@
-"""The tabletop environment in MJX and the jitted, vmapped policy-in-the-loop rollout.
+"""The tabletop environment in MJX and the vmapped policy-in-the-loop rollout.
 
 Control (SPEC §1): 5 Hz; the 7-D action `[dx, dy, dz, droll, dpitch, dyaw, gripper]` moves an
 end-effector target in the base frame (deltas, rpy added to the target's roll/pitch/yaw) and
@@ -10,7 +10,7 @@ State (Bridge convention, SPEC §2): `[ee xyz, ee roll/pitch/yaw, gripper openin
 measured from the simulation, so `state[t+1, :6] - state[t, :6]` is the action the Bridge
 standardisation relabels.
 
-The policy interface (plugs in as pure JAX inside the jitted rollout):
+The policy interface (a pytree; its step is jitted on its own, with the policy as an argument):
 
   policy.init(num_envs: int) -> policy_state (any pytree)
   policy.step(policy_state, obs, key) -> (policy_state, action float32[N, 7], un-normalised)
@@ -173,57 +173,89 @@ def final_metrics(env: EnvState) -> dict[str, jax.Array]:
           "grasped": env.grasped, "progress": env.progress, "on_target_ever": env.on_target_ever}
 
 
+def _batched_env_fns(image_size: int, render_images: bool):
+  """The jitted, vmapped env programs of one image size (compiled once per env count and
+  shared by every policy, checkpoint and task mix): reset(model, keys[N], task_id[N]) ->
+  (envs, obs) and step(model, envs, action[N, 7]) -> (envs, obs)."""
+  return _env_fns_cached(int(image_size), bool(render_images))
+
+
+@functools.lru_cache(maxsize=4)
+def _env_fns_cached(image_size: int, render_images: bool):
+  renderer = render_lib.Renderer(image_size) if render_images else None
+  obs_fn = jax.vmap(lambda e: observe(e, renderer))
+
+  @jax.jit
+  def reset_all(model, keys, task_id):
+    envs = jax.vmap(lambda k, t: reset(model, k, t))(keys, task_id)
+    return envs, obs_fn(envs)
+
+  @jax.jit
+  def step_all(model, envs, action):
+    envs = jax.vmap(lambda e, a: step(model, e, a))(envs, action)
+    return envs, obs_fn(envs)
+
+  return reset_all, step_all, jax.jit(jax.vmap(final_metrics))
+
+
+@jax.jit
+def _policy_step(policy, state, obs, key):
+  """One policy step; the policy is a pytree argument (its params are inputs, not constants),
+  so a new checkpoint of the same model reuses the compiled program."""
+  return policy.step(state, obs, key)
+
+
+def reset_keys(key: jax.Array, n: int) -> jax.Array:
+  """Per-env reset keys [n] from one key (what `rollout` uses when given a single key)."""
+  return jax.random.split(jax.random.fold_in(key, 0), n)
+
+
 def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: int = 224,
             max_steps: int = MAX_STEPS, record: bool = False, render_images: bool = True,
-            model: mjx.Model | None = None) -> dict[str, Any]:
+            model: mjx.Model | None = None, reset_key: jax.Array | None = None) -> dict[str, Any]:
   """Runs N = len(task_id) episodes in parallel (vmapped), `max_steps` control steps each.
-  Pure JAX: jit it (see `make_rollout_fn`). Returns {"metrics": {name: [N]}, and if record:
-  "obs": {name: [T+1, N, ...]} (the observations of steps 0..T, image uint8[T+1, N, S, S, 3]
-  when rendering, plus qpos and mocap_pos for videos) and "action" float32[T, N, 7]},
-  and "policy_state" (the final one)."""
+
+  The env (reset, physics + IK + rendering of all N envs) and the policy are separate jitted
+  programs driven by a host loop over control steps: MJX's GPU compile is paid once per
+  (image size, N) and shared by every policy; the policy step (a pytree whose arrays, e.g. the
+  params, are arguments) compiles once per model structure. `policy` must be a pytree (a
+  registered class, or a `jax.tree_util.register_static` one holding no arrays).
+
+  key: the policy's noise (step t uses fold_in(key, t)); reset_key: per-env reset keys [N]
+  (default: `reset_keys(key, N)`), so an episode's initial poses depend only on its own key.
+
+  Returns {"metrics": {name: [N]}, "policy_state": the final one, and if record: "obs":
+  {name: [T+1, N, ...]} (the observations of steps 0..T, image uint8[T+1, N, S, S, 3] when
+  rendering, plus qpos and mocap_pos for videos) and "action" float32[T, N, 7]}.
+  """
   model = scene.mjx_model() if model is None else model
-  renderer = render_lib.Renderer(image_size) if render_images else None
+  reset_all, step_all, final_all = _batched_env_fns(image_size, render_images)
+  task_id = jnp.asarray(task_id, jnp.int32)
   n = task_id.shape[0]
-  k_reset, k_pol = jax.random.split(key)
-  envs = jax.vmap(lambda k, t: reset(model, k, t))(jax.random.split(k_reset, n), task_id)
+  if reset_key is None:
+    reset_key = reset_keys(key, n)
+  k_pol = jax.random.fold_in(key, 1)
+  envs, obs = reset_all(model, reset_key, task_id)
   pstate = policy.init(n)
-  obs_fn = jax.vmap(lambda e: observe(e, renderer))
-  step_fn = jax.vmap(lambda e, a: step(model, e, a))
-
-  def body(carry, t):
-    envs, pstate, obs = carry
-    obs = dict(obs, step=t)
-    pstate, action = policy.step(pstate, obs, jax.random.fold_in(k_pol, t))
-    envs = step_fn(envs, action)
-    new_obs = obs_fn(envs)
-    out = {}
+  rec_obs, rec_act = [], []
+  for t in range(max_steps):
     if record:
-      out = {"action": action, "obs": dict(new_obs, qpos=envs.data.qpos,
-                                           mocap_pos=envs.data.mocap_pos)}
-    return (envs, pstate, new_obs), out
-
-  obs0 = obs_fn(envs)
-  obs0_rec = dict(obs0, qpos=envs.data.qpos, mocap_pos=envs.data.mocap_pos)
-  (envs, pstate, _), traj = jax.lax.scan(body, (envs, pstate, obs0), jnp.arange(max_steps))
-  result = {"metrics": jax.vmap(final_metrics)(envs), "policy_state": pstate}
+      rec_obs.append(dict(obs, qpos=envs.data.qpos, mocap_pos=envs.data.mocap_pos))
+    pstate, action = _policy_step(policy, pstate, dict(obs, step=jnp.int32(t)),
+                                  jax.random.fold_in(k_pol, t))
+    if record:
+      rec_act.append(action)
+    envs, obs = step_all(model, envs, action)
+  result = {"metrics": final_all(envs), "policy_state": pstate}
   if record:
-    result["obs"] = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b], 0), obs0_rec,
-                                 traj["obs"])
-    result["action"] = traj["action"]
+    rec_obs.append(dict(obs, qpos=envs.data.qpos, mocap_pos=envs.data.mocap_pos))
+    result["obs"] = jax.tree.map(lambda *xs: jnp.stack(xs), *rec_obs)
+    result["action"] = jnp.stack(rec_act)
   return result
-
-
-@functools.lru_cache(maxsize=8)  # bounded: each entry holds a compiled rollout (and its policy)
-def _jitted(policy, image_size: int, max_steps: int, record: bool, render_images: bool):
-  fn = jax.jit(lambda model, task_id, key: rollout(
-      policy, task_id, key, image_size=image_size, max_steps=max_steps, record=record,
-      render_images=render_images, model=model))
-  model = scene.mjx_model()
-  return lambda task_id, key: fn(model, task_id, key)
 
 
 def make_rollout_fn(policy: Policy, *, image_size: int = 224, max_steps: int = MAX_STEPS,
                     record: bool = False, render_images: bool = True):
-  """jit(rollout) for this policy (cached per policy object and settings):
-  fn(task_id int32[N], key) -> rollout result."""
-  return _jitted(policy, image_size, max_steps, record, render_images)
+  """fn(task_id int32[N], key, reset_key=None) -> rollout result for this policy."""
+  return functools.partial(rollout, policy, image_size=image_size, max_steps=max_steps,
+                           record=record, render_images=render_images)

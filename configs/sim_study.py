@@ -1,0 +1,48 @@
+"""The simulation study (issue 10; docs/results.md): a small DAM-VLA trained from scratch on
+the MJX demonstrations on one GPU, then evaluated on the four tasks. Sized so that the whole
+study (record the data once, 4 variants x 2 seeds, train + evaluate each) fits one 10-minute
+GPU command: `python -m damvla_jax.study --config=sim_study`.
+
+Differences from `sim` (the CPU-sized README job): 128 demonstrations per task rendered at the
+model's image size (112 px = 8 x 8 patches of 14 px, so training and evaluation see the same
+renders), wider towers / LLM / heads, bf16, frames decoded once into memory (data.in_memory).
+"""
+
+from damvla_jax import config as cfg
+
+
+def get_config():
+  c = cfg.get_config("sim")
+  c.unlock()
+  c.name = "sim_study"
+  c.num_steps = 4000
+  c.batch_size = 128
+  c.log_every = 500
+  c.checkpoint_every = 4000
+  c.keep_checkpoints = 1
+  c.eval_episodes = 64
+  c.eval_max_steps = 120  # SIMPLER WidowX episode length
+
+  m = c.model
+  m.image_size = 112
+  m.dino.update(width=128, depth=4, heads=4, mlp_dim=512)
+  m.siglip.update(width=128, depth=4, heads=4, mlp_dim=512)
+  m.projector_hidden = (512, 256)
+  m.llm.update(vocab_size=1024, width=256, depth=4, heads=4, kv_heads=2, mlp_dim=688)
+  m.head.update(width=128, depth=4, heads=4)
+  m.diffusion.repeated_steps = 4
+  m.dtype = "bfloat16"
+  m.remat = "none"
+
+  d = c.data
+  d.data_dir = "~/.cache/damvla_jax/datasets/sim_study"
+  d.mjx_episodes_per_task = 128
+  d.mjx_image_size = 112
+  d.mjx_record_batch = 256
+  d.in_memory = True
+  d.augment = False  # fixed camera and lighting in the sim: train on the renders as evaluated
+
+  c.optim.lr = 3e-4
+  c.optim.warmup_steps = 200
+  c.optim.decay = "cosine"
+  return c

@@ -1,0 +1,319 @@
+"""The simulation study (issue 10): DAM-VLA against the single-head baseline and the weighting
+ablations, trained from scratch on the MJX demonstrations and evaluated on the four tasks.
+
+  python -m damvla_jax.study --config=sim_study --workdir=runs/study --out=runs/study/results.json
+
+For each seed, for each variant (full, dam_off = one head, the CogACT baseline; tw_off;
+acw_off): `damvla_jax.train.train` (the real training loop, same data, steps and seed across
+variants) -> `Policy.from_checkpoint` -> `damvla_jax.evaluate.evaluate` on the same randomised
+initial poses for every run -> the router's weight along held-out scripted episodes (the
+"val" split, recorded with another seed) against the trajectory labels it was trained on.
+Results are written atomically after every run (a cut-off study keeps what it finished);
+a rerun resumes: finished workdirs are only re-evaluated.
+
+One process does everything, so the env program (MJX physics + IK + renderer of N envs) is
+compiled once and shared by the recording and every evaluation, and JAX's persistent
+compilation cache (under --workdir) serves the second seed's train steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+import damvla_jax.sim  # noqa: F401  (sets the XLA:CPU flag against the MJX Cholesky hang first)
+import jax
+import jax.numpy as jnp
+
+from damvla_jax import config as config_lib
+
+VARIANTS: dict[str, dict[str, Any]] = {
+    "full": {},
+    "dam_off": {"ablation.dam": False},   # one head, no router: the CogACT baseline
+    "tw_off": {"ablation.tw": False},     # no trajectory-level weights
+    "acw_off": {"ablation.acw": False},   # no chunk-level decay (gamma = 1)
+}
+EVAL_SEED = 2026   # the same initial poses for every variant and training seed
+VAL_SEED = 7777    # held-out demonstrations for the router diagnostics
+
+
+def variant_config(base_name: str, overrides: Sequence[str], variant: str, seed: int):
+  if variant not in VARIANTS:
+    raise KeyError(f"unknown variant {variant!r}; known: {', '.join(VARIANTS)}")
+  extra = [f"--config.{k}={v}" for k, v in VARIANTS[variant].items()] + [f"--config.seed={seed}"]
+  return config_lib.load_config(base_name, list(overrides) + extra)
+
+
+# ----------------------------------------------------------------------------------------
+# Held-out demonstrations and the router diagnostics.
+# ----------------------------------------------------------------------------------------
+def ensure_val_split(config, episodes_per_task: int) -> None:
+  """Adds a "val" split of scripted episodes (another seed) to the embedded dataset."""
+  from damvla_jax.data import rlds_writer
+  from damvla_jax.sim import demos
+  d = config.data
+  root = Path(os.path.expanduser(d.data_dir))
+  info = root / demos.DATASET_NAME / demos.DATASET_VERSION / "dataset_info.json"
+  if info.exists() and any(s["name"] == "val" for s in json.loads(info.read_text()).get("splits", [])):
+    return
+  eps = list(demos.record_episodes(episodes_per_task, d.mjx_image_size, seed=VAL_SEED,
+                                   batch_size=d.mjx_record_batch or None))
+  rlds_writer.write_rlds_dataset(root, demos.DATASET_NAME, eps, split="val",
+                                 version=demos.DATASET_VERSION, features="bridge_dataset",
+                                 image_size=(d.mjx_image_size, d.mjx_image_size))
+
+
+def val_frames(config, tokenizer) -> tuple[dict[str, np.ndarray], np.ndarray]:
+  """Frames of the val split through the training transform (router labels, weights, tokens,
+  images) and the episode index of each frame."""
+  from damvla_jax.data import pipeline
+  (h,) = pipeline.open_datasets(config, "val")
+  frames, episode = [], []
+  for i in range(h.ds.num_episodes):
+    f = pipeline.load_frames(h, tokenizer, config, [i])
+    frames.append(f)
+    episode.append(np.full(len(f["router_label"]), i))
+  out = {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
+  return out, np.concatenate(episode)
+
+
+def router_weights(policy, frames: dict[str, np.ndarray], batch: int = 256) -> np.ndarray:
+  """sigmoid(router logit) of the trained model on each frame (one VLM forward, no heads)."""
+  from damvla_jax.model import damvla
+  from damvla_jax.policy import resize_images
+  model, size = policy.model, policy.image_size
+
+  @jax.jit
+  def weight(params, images, tokens, mask):
+    lat = model.apply({"params": params}, resize_images(images, size), tokens, mask,
+                      method=damvla.DAMVLA.encode)
+    return jax.nn.sigmoid(lat["router_logit"].astype(jnp.float32)).reshape(images.shape[0])
+
+  n = len(frames["router_label"])
+  out = []
+  for s in range(0, n, batch):
+    sl = {k: frames[k][s:s + batch] for k in ("image", "tokens", "token_mask")}
+    m = len(sl["image"])
+    sl = {k: np.concatenate([v, np.repeat(v[-1:], batch - m, 0)]) for k, v in sl.items()}
+    out.append(np.asarray(weight(policy.params, sl["image"], sl["tokens"], sl["token_mask"]))[:m])
+  return np.concatenate(out)
+
+
+def router_report(w: np.ndarray, frames: dict[str, np.ndarray], episode: np.ndarray,
+                  traces: int = 4) -> dict[str, Any]:
+  """Router accuracy against the labels (overall, on gripper / arm frames, near flips) and a
+  few per-episode traces (router weight, label, trajectory weight)."""
+  y = frames["router_label"].astype(np.int32)
+  pred = (w >= 0.5).astype(np.int32)
+  tw = frames["traj_weight"]
+  tw = tw[:, 0] if tw.ndim > 1 else tw  # the chunk's weights: entry 0 is this step's w_t
+  grip = y == 1
+  out = {"frames": int(len(y)), "gripper_label_fraction": float(grip.mean()),
+         "accuracy": float((pred == y).mean()),
+         "accuracy_gripper_frames": float((pred[grip] == 1).mean()) if grip.any() else None,
+         "accuracy_arm_frames": float((pred[~grip] == 0).mean()) if (~grip).any() else None,
+         "mean_weight_gripper_frames": float(w[grip].mean()) if grip.any() else None,
+         "mean_weight_arm_frames": float(w[~grip].mean()) if (~grip).any() else None,
+         "traces": []}
+  for e in np.unique(episode)[:traces]:
+    sel = episode == e
+    out["traces"].append({"episode": int(e), "router_weight": np.round(w[sel], 4).tolist(),
+                          "label": y[sel].tolist(),
+                          "traj_weight": np.round(tw[sel], 4).tolist()})
+  return out
+
+
+def traces_svg(traces: Sequence[dict], title: str, width: int = 720, row_h: int = 120) -> str:
+  """A small SVG: per episode, the router weight (blue line) over the gripper label (grey
+  bars) and the trajectory weight w_t (orange line), against the step."""
+  h = row_h * len(traces) + 30
+  parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{h}" '
+           f'font-family="sans-serif" font-size="11">',
+           f'<text x="8" y="16" font-size="13">{title}</text>']
+  for r, tr in enumerate(traces):
+    y0, T = 30 + r * row_h, len(tr["label"])
+    x = lambda t: 50 + (width - 70) * t / max(T - 1, 1)
+    y = lambda v: y0 + (row_h - 25) * (1.0 - v)
+    bw = (width - 70) / max(T, 1)
+    parts.append(f'<text x="4" y="{y0 + 10}">ep {tr["episode"]}</text>')
+    parts.append(f'<line x1="50" y1="{y(0.5):.1f}" x2="{width - 20}" y2="{y(0.5):.1f}" '
+                 f'stroke="#999" stroke-dasharray="3,3"/>')
+    for t, lab in enumerate(tr["label"]):
+      if lab:
+        parts.append(f'<rect x="{x(t) - bw / 2:.1f}" y="{y(1):.1f}" width="{bw:.1f}" '
+                     f'height="{y(0) - y(1):.1f}" fill="#ddd"/>')
+    for key, color in (("traj_weight", "#e08000"), ("router_weight", "#1f5fbf")):
+      pts = " ".join(f"{x(t):.1f},{y(v):.1f}" for t, v in enumerate(tr[key]))
+      parts.append(f'<polyline points="{pts}" fill="none" stroke="{color}" stroke-width="1.6"/>')
+    parts.append(f'<text x="{width - 18}" y="{y(0) + 12:.1f}" text-anchor="end">step {T - 1}</text>')
+  parts.append(f'<text x="50" y="{h - 4}">grey: gripper label (w_t &gt; 0.5); orange: w_t; '
+               f'blue: router weight sigmoid(logit)</text></svg>')
+  return "\n".join(parts)
+
+
+# ----------------------------------------------------------------------------------------
+# Summary.
+# ----------------------------------------------------------------------------------------
+def summarize(runs: Sequence[dict]) -> dict[str, Any]:
+  """Per variant: mean and spread (half the max - min over seeds, and the std) of the
+  average success and of each task's success."""
+  out: dict[str, Any] = {}
+  for v in dict.fromkeys(r["variant"] for r in runs):
+    rs = [r for r in runs if r["variant"] == v and "eval" in r]
+    if not rs:
+      continue
+    avg = np.asarray([r["eval"]["average"] for r in rs])
+    tasks = {t: np.asarray([r["eval"]["tasks"][t]["success"] for r in rs])
+             for t in rs[0]["eval"]["tasks"]}
+    stat = lambda a: {"mean": float(a.mean()), "half_range": float((a.max() - a.min()) / 2),
+                      "std": float(a.std(ddof=1)) if len(a) > 1 else 0.0, "values": a.tolist()}
+    out[v] = {"seeds": [r["seed"] for r in rs], "average": stat(avg),
+              "tasks": {t: stat(a) for t, a in tasks.items()}}
+    acc = [r["router"]["accuracy"] for r in rs if r.get("router")]
+    if acc:
+      out[v]["router_accuracy"] = stat(np.asarray(acc))
+  return out
+
+
+def markdown_table(summary: dict[str, Any]) -> str:
+  if not summary:
+    return "(no finished runs)"
+  tasks = list(next(iter(summary.values()))["tasks"])
+  pct = lambda s: f"{100 * s['mean']:.1f} ± {100 * s['half_range']:.1f}"
+  lines = ["| variant | seeds | " + " | ".join(tasks) + " | average | router acc. |",
+           "|---" * (len(tasks) + 4) + "|"]
+  for v, s in summary.items():
+    ra = pct(s["router_accuracy"]) if "router_accuracy" in s else "—"
+    lines.append(f"| {v} | {len(s['seeds'])} | " + " | ".join(pct(s["tasks"][t]) for t in tasks)
+                 + f" | **{pct(s['average'])}** | {ra} |")
+  return "\n".join(lines)
+
+
+def _write_json(path: Path, data: dict) -> None:
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_suffix(path.suffix + ".tmp")
+  tmp.write_text(json.dumps(data, indent=1, default=float))
+  os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------
+# The study.
+# ----------------------------------------------------------------------------------------
+def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[str],
+              seeds: Sequence[int], workdir: str, out: str, episodes: int | None = None,
+              val_episodes: int = 8, time_budget_s: float | None = None) -> dict[str, Any]:
+  from damvla_jax import evaluate as eval_lib
+  from damvla_jax import policy as policy_lib
+  from damvla_jax import train as train_lib
+  from damvla_jax.data import pipeline
+
+  t_start = time.time()
+  root = Path(os.path.abspath(os.path.expanduser(workdir)))
+  out_path = Path(out)
+  jax.config.update("jax_compilation_cache_dir", str(root / "jax_cache"))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+  dev = jax.devices()[0]
+  base = variant_config(base_name, overrides, variants[0], seeds[0])
+  episodes = int(episodes or base.eval_episodes)
+  eval_batch = int(base.data.mjx_record_batch or 0) or None
+  results: dict[str, Any] = {
+      "config": base_name, "overrides": list(overrides), "variants": list(variants),
+      "seeds": list(seeds), "episodes_per_task": episodes, "max_steps": int(base.eval_max_steps),
+      "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "jax": jax.__version__,
+      "date": time.strftime("%Y-%m-%d"), "runs": [], "skipped": [], "timing": {}}
+  prev = json.loads(out_path.read_text()) if out_path.exists() else {}
+  done = {(r["variant"], r["seed"]): r for r in prev.get("runs", []) if "eval" in r}
+
+  log = lambda msg: print(f"[study {time.time() - t_start:6.1f}s] {msg}", file=sys.stderr, flush=True)
+  run_times: list[float] = []
+  for seed in seeds:
+    for v in variants:
+      if (v, seed) in done and prev.get("config") == base_name:
+        results["runs"].append(done[(v, seed)])
+        continue
+      elapsed = time.time() - t_start
+      estimate = max(run_times) if run_times else 0.0
+      if time_budget_s is not None and elapsed + estimate > time_budget_s:
+        log(f"skipping {v} seed {seed}: {elapsed:.0f}s used, ~{estimate:.0f}s per run, "
+            f"budget {time_budget_s:.0f}s")
+        results["skipped"].append({"variant": v, "seed": seed})
+        continue
+      t0 = time.time()
+      config = variant_config(base_name, overrides, v, seed)
+      run_dir = root / f"{v}_seed{seed}"
+      log(f"train {v} seed {seed} -> {run_dir}")
+      last = train_lib.train(config, str(run_dir))
+      t_train = time.time() - t0
+      if not last:  # a finished workdir: nothing trained now; report its last logged step
+        from damvla_jax import logging_utils
+        rows = [r for r in logging_utils.read_metrics(str(run_dir)) if "loss" in r]
+        last = rows[-1] if rows else {}
+      if "record_val_s" not in results["timing"]:
+        t1 = time.time()
+        ensure_val_split(config, val_episodes)
+        results["timing"]["record_val_s"] = time.time() - t1
+      policy = policy_lib.Policy.from_checkpoint(str(run_dir))
+      t1 = time.time()
+      ev = eval_lib.evaluate(policy, "all", episodes, EVAL_SEED, config.model.image_size,
+                             config.eval_max_steps, batch_size=eval_batch)
+      t_eval = time.time() - t1
+      run = {"variant": v, "seed": seed, "train": last, "eval": ev,
+             "seconds": {"train": t_train, "eval": t_eval}}
+      if config.ablation.dam:
+        frames, episode = val_frames(config, policy.tokenizer)
+        run["router"] = router_report(router_weights(policy, frames), frames, episode)
+      run["seconds"]["total"] = time.time() - t0
+      run_times.append(run["seconds"]["total"])
+      results["runs"].append(run)
+      results["summary"] = summarize(results["runs"])
+      results["timing"]["elapsed_s"] = time.time() - t_start
+      _write_json(out_path, results)
+      per_task = ", ".join(f"{k} {r['success']:.2f}" for k, r in ev["tasks"].items())
+      log(f"{v} seed {seed}: success {ev['average']:.3f} ({per_task}); "
+          f"router acc {run.get('router', {}).get('accuracy', float('nan')):.3f}; "
+          f"train {t_train:.0f}s eval {t_eval:.0f}s")
+  results["summary"] = summarize(results["runs"])
+  results["timing"]["elapsed_s"] = time.time() - t_start
+  _write_json(out_path, results)
+  table = markdown_table(results["summary"])
+  out_path.with_suffix(".md").write_text(table + "\n")
+  full = [r for r in results["runs"] if r["variant"] == "full" and r.get("router")]
+  if full:
+    out_path.with_name(out_path.stem + "_router.svg").write_text(
+        traces_svg(full[0]["router"]["traces"], f"router weight along held-out demonstrations "
+                   f"(full, seed {full[0]['seed']})"))
+  print(table)
+  return results
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+  name, overrides, rest = config_lib.split_argv(sys.argv[1:] if argv is None else argv)
+  p = argparse.ArgumentParser(prog="python -m damvla_jax.study", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--workdir", required=True, help="one training workdir per run, the JAX cache")
+  p.add_argument("--out", default=None, help="results JSON (default WORKDIR/results.json); "
+                 "a .md table and a _router.svg plot are written next to it")
+  p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
+  p.add_argument("--seeds", default="0,1")
+  p.add_argument("--episodes", type=int, default=None, help="per task (default config.eval_episodes)")
+  p.add_argument("--val-episodes", "--val_episodes", type=int, default=8,
+                 help="held-out demonstrations per task for the router diagnostics")
+  p.add_argument("--time-budget-s", "--time_budget_s", type=float, default=None,
+                 help="start no run that would end past this many seconds")
+  a = p.parse_args(rest)
+  res = run_study(name or "sim_study", overrides, variants=[v for v in a.variants.split(",") if v],
+                  seeds=[int(s) for s in a.seeds.split(",") if s], workdir=a.workdir,
+                  out=a.out or os.path.join(a.workdir, "results.json"), episodes=a.episodes,
+                  val_episodes=a.val_episodes, time_budget_s=a.time_budget_s)
+  return res
+
+
+if __name__ == "__main__":
+  main()

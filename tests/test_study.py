@@ -1,0 +1,67 @@
+"""The simulation study's bookkeeping (damvla_jax/study.py): variant configs, the router
+diagnostics, the seed summary and its table. (Training and evaluation themselves are the
+code of tests/test_train.py and tests/test_in_loop_eval.py.)"""
+
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+from damvla_jax import study
+
+
+def test_variant_configs_change_only_their_switch():
+  full = study.variant_config("sim_study", [], "full", 0)
+  assert full.ablation.dam and full.ablation.tw and full.ablation.acw and full.seed == 0
+  for name, key in (("dam_off", "dam"), ("tw_off", "tw"), ("acw_off", "acw")):
+    c = study.variant_config("sim_study", ["--config.num_steps=7"], name, 1)
+    assert not c.ablation[key] and c.seed == 1 and c.num_steps == 7
+    assert {k for k, v in c.ablation.items() if v != full.ablation[k]} == {key}
+  # the study's data and model: renders at the model's size, decoded once into memory
+  assert full.data.mjx_image_size == full.model.image_size and full.data.in_memory
+  with pytest.raises(KeyError, match="unknown variant"):
+    study.variant_config("sim_study", [], "vt_off", 0)
+
+
+def test_router_report_counts_against_labels():
+  # two episodes: labels 0 0 1 1 | 0 1; router weights right except frame 3 and frame 4
+  labels = np.array([0, 0, 1, 1, 0, 1])
+  w = np.array([0.1, 0.2, 0.9, 0.4, 0.7, 0.8])
+  frames = {"router_label": labels, "traj_weight": np.array([0.1, 0.3, 1.0, 0.6, 0.2, 1.0])}
+  rep = study.router_report(w, frames, np.array([0, 0, 0, 0, 1, 1]), traces=1)
+  assert rep["frames"] == 6 and rep["gripper_label_fraction"] == pytest.approx(0.5)
+  assert rep["accuracy"] == pytest.approx(4 / 6)
+  assert rep["accuracy_gripper_frames"] == pytest.approx(2 / 3)   # frames 2, 3, 5
+  assert rep["accuracy_arm_frames"] == pytest.approx(2 / 3)       # frames 0, 1, 4
+  assert rep["mean_weight_gripper_frames"] == pytest.approx((0.9 + 0.4 + 0.8) / 3)
+  (tr,) = rep["traces"]
+  assert tr["episode"] == 0 and tr["label"] == [0, 0, 1, 1] and tr["router_weight"] == [0.1, 0.2, 0.9, 0.4]
+  svg = study.traces_svg(rep["traces"], "t")
+  root = ET.fromstring(svg)  # well-formed
+  assert len(root.findall("{http://www.w3.org/2000/svg}polyline")) == 2
+  assert len(root.findall("{http://www.w3.org/2000/svg}rect")) == 2  # one bar per gripper frame
+
+
+def _run(variant, seed, avg, tasks, acc=None):
+  r = {"variant": variant, "seed": seed,
+       "eval": {"average": avg, "tasks": {k: {"success": v} for k, v in tasks.items()}}}
+  if acc is not None:
+    r["router"] = {"accuracy": acc}
+  return r
+
+
+def test_summary_mean_spread_and_table():
+  runs = [_run("full", 0, 0.7, {"a": 0.6, "b": 0.8}, 0.9), _run("full", 1, 0.5, {"a": 0.4, "b": 0.6}, 0.8),
+          _run("dam_off", 0, 0.3, {"a": 0.2, "b": 0.4}), {"variant": "tw_off", "seed": 0}]
+  s = study.summarize(runs)
+  assert set(s) == {"full", "dam_off"}  # a run without an evaluation is not summarised
+  assert s["full"]["average"]["mean"] == pytest.approx(0.6)
+  assert s["full"]["average"]["half_range"] == pytest.approx(0.1)
+  assert s["full"]["average"]["std"] == pytest.approx(np.std([0.7, 0.5], ddof=1))
+  assert s["full"]["tasks"]["b"]["values"] == [0.8, 0.6]
+  assert s["full"]["router_accuracy"]["mean"] == pytest.approx(0.85)
+  assert "router_accuracy" not in s["dam_off"] and s["dam_off"]["average"]["half_range"] == 0.0
+  table = study.markdown_table(s).splitlines()
+  assert table[0].startswith("| variant | seeds | a | b | average |")
+  assert table[2] == "| full | 2 | 50.0 ± 10.0 | 70.0 ± 10.0 | **60.0 ± 10.0** | 85.0 ± 5.0 |"
+  assert table[3].endswith("| **30.0 ± 0.0** | — |")
