@@ -53,7 +53,8 @@ def percentile_ms(times_s: list[float], q: float) -> float:
 
 
 def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters: int, warmup: int,
-                 param_dtype: str | None, image_hw: tuple[int, int] | None) -> list[dict]:
+                 param_dtype: str | None, image_hw: tuple[int, int] | None,
+                 unroll: bool | None = None) -> list[dict]:
   config = config_lib.load_config(name, overrides)
   t0 = time.perf_counter()
   params = policy_lib.init_params(config, jax.random.key(0), param_dtype=param_dtype)
@@ -61,8 +62,12 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
   init_s = time.perf_counter() - t0
   n_params = sum(int(x.size) for x in jax.tree.leaves(params))
   n_bytes = sum(int(x.size) * x.dtype.itemsize for x in jax.tree.leaves(params))
-  pol = policy_lib.Policy(config, params, None, None)
+  pol = policy_lib.Policy(config, params, None, None, unroll=unroll)
   del params
+  from damvla_jax.model import damvla
+  encode = jax.jit(lambda p, im, tok, m: pol.model.apply(
+      {"params": p}, policy_lib.resize_images(im, pol.image_size), tok, m,
+      method=damvla.DAMVLA.encode)["router_logit"])
   s = int(config.model.image_size)
   h, w = image_hw or (s, s)
   dev = pol.device
@@ -85,7 +90,16 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
       t0 = time.perf_counter()
       jax.block_until_ready(run(k))
       times.append(time.perf_counter() - t0)
-    row = dict(config=name, batch=b, params=n_params, param_gb=n_bytes / 1e9,
+    enc = None
+    if b == 1:  # the VLM + router alone (no action head): what the DDIM loop adds on top
+      jax.block_until_ready(encode(pol.params, images, tokens, mask))
+      et = []
+      for _ in range(max(iters // 2, 3)):
+        t0 = time.perf_counter()
+        jax.block_until_ready(encode(pol.params, images, tokens, mask))
+        et.append(time.perf_counter() - t0)
+      enc = percentile_ms(et, 50)
+    row = dict(config=name, batch=b, unroll=pol.unroll, encode_ms=enc, params=n_params, param_gb=n_bytes / 1e9,
                param_dtype=param_dtype or "float32", image=f"{h}x{w}", init_s=init_s, compile_s=compile_s,
                median_ms=percentile_ms(times, 50), p99_ms=percentile_ms(times, 99),
                min_ms=percentile_ms(times, 0), iters=iters)
@@ -107,14 +121,15 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
 
 
 def table(rows: list[dict]) -> str:
-  head = (f"{'config':<8} {'batch':>5} {'params':>8} {'dtype':>8} {'compile s':>9} {'median ms':>9} "
-          f"{'p99 ms':>8} {'e2e ms':>7} {'chunks/s':>9}")
+  head = (f"{'config':<8} {'unroll':>6} {'batch':>5} {'params':>8} {'dtype':>8} {'compile s':>9} "
+          f"{'median ms':>9} {'p99 ms':>8} {'e2e ms':>7} {'VLM ms':>7} {'chunks/s':>9}")
   lines = [head, "-" * len(head)]
   for r in rows:
     e2e = f"{r['e2e_median_ms']:.2f}" if "e2e_median_ms" in r else "-"
-    lines.append(f"{r['config']:<8} {r['batch']:>5} {r['params'] / 1e9:>7.2f}B {r['param_dtype']:>8} "
-                 f"{r['compile_s']:>9.1f} {r['median_ms']:>9.2f} {r['p99_ms']:>8.2f} {e2e:>7} "
-                 f"{r['chunks_per_s']:>9.1f}")
+    enc = f"{r['encode_ms']:.2f}" if r.get("encode_ms") is not None else "-"
+    lines.append(f"{r['config']:<8} {str(r['unroll']):>6} {r['batch']:>5} {r['params'] / 1e9:>7.2f}B "
+                 f"{r['param_dtype']:>8} {r['compile_s']:>9.1f} {r['median_ms']:>9.2f} {r['p99_ms']:>8.2f} "
+                 f"{e2e:>7} {enc:>7} {r['chunks_per_s']:>9.1f}")
   return "\n".join(lines)
 
 
@@ -130,6 +145,9 @@ def main(argv=None) -> list[dict]:
   p.add_argument("--param-dtype", default="bfloat16", help="bfloat16 | float32")
   p.add_argument("--image", default="", help="input HxW (default: the model's size, no resize)")
   p.add_argument("--out", default="", help="also write the rows as JSON here")
+  p.add_argument("--unroll", default="auto", choices=("auto", "on", "off", "both"),
+                 help="inference program: unrolled stacks + DDIM (on), scanned (off), the "
+                      "Policy default for the device (auto), or each in turn (both)")
   a = p.parse_args(rest)
   param_dtype = None if a.param_dtype in ("float32", "fp32", "none", "") else a.param_dtype
   image_hw = tuple(int(v) for v in a.image.lower().split("x")) if a.image else None
@@ -137,9 +155,11 @@ def main(argv=None) -> list[dict]:
   print(f"# jax {jax.__version__} on {dev.platform}: {getattr(dev, 'device_kind', dev)}; "
         f"{time.strftime('%Y-%m-%d %H:%M:%S')}", flush=True)
   rows = []
+  unrolls = {"auto": [None], "on": [True], "off": [False], "both": [False, True]}[a.unroll]
   for name in [c.strip() for c in a.configs.split(",") if c.strip()]:
-    rows += bench_config(name, overrides, [int(b) for b in a.batch_sizes.split(",")], a.iters,
-                         max(a.warmup, 1), param_dtype, image_hw)
+    for u in unrolls:
+      rows += bench_config(name, overrides, [int(b) for b in a.batch_sizes.split(",")], a.iters,
+                           max(a.warmup, 1), param_dtype, image_hw, u)
   print()
   print(table(rows))
   if a.out:

@@ -15,10 +15,10 @@ def get_config():
   c = cfg.get_config("sim")
   c.unlock()
   c.name = "sim_study"
-  c.num_steps = 4000
+  c.num_steps = 3000
   c.batch_size = 128
   c.log_every = 500
-  c.checkpoint_every = 4000
+  c.checkpoint_every = 3000
   c.keep_checkpoints = 1
   c.eval_episodes = 64
   c.eval_max_steps = 120  # SIMPLER WidowX episode length

@@ -36,7 +36,8 @@ from damvla_jax.sim import tasks as tasks_lib
 def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", episodes: int = 24,
              key: jax.Array | int = 0, image_size: int = 224,
              max_steps: int = rollout_lib.MAX_STEPS, *, batch_size: int | None = None,
-             video_dir: str | None = None, videos_per_task: int = 1) -> dict[str, Any]:
+             video_dir: str | None = None, videos_per_task: int = 1,
+             timings: dict | None = None) -> dict[str, Any]:
   """Runs `episodes` randomised episodes of each task with `policy` and returns success rates.
 
   Args:
@@ -52,6 +53,7 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
       program compiles once.
     video_dir: if set, writes the first `videos_per_task` episodes of each task as GIF/MP4
       (MuJoCo's renderer when a GL backend works, else the in-loop JAX renderer).
+    timings: optional dict that collects the rollout's timing breakdown (sim.rollout).
   """
   if isinstance(key, int):
     key = jax.random.key(key)
@@ -71,7 +73,7 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
     part = part + [part[-1]] * (bs - n)  # fixed batch shape: one compile
     tid = jnp.asarray([k for k, _ in part], jnp.int32)
     rkeys = jnp.stack([jax.random.fold_in(jax.random.fold_in(key, k), e) for k, e in part])
-    res = fn(tid, jax.random.fold_in(key, 1_000_003 + b), reset_key=rkeys)
+    res = fn(tid, jax.random.fold_in(key, 1_000_003 + b), reset_key=rkeys, timings=timings)
     for name, v in res["metrics"].items():
       metrics.setdefault(name, []).append(np.asarray(v)[:n])
     if video_dir is not None:

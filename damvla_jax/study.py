@@ -232,6 +232,17 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
   done = {(r["variant"], r["seed"]): r for r in prev.get("runs", []) if "eval" in r}
 
   log = lambda msg: print(f"[study {time.time() - t_start:6.1f}s] {msg}", file=sys.stderr, flush=True)
+  # The demonstrations (train split, as train.py would record them) and the held-out split.
+  from damvla_jax.sim import demos
+  t1 = time.time()
+  d = base.data
+  demos.ensure_dataset(d.data_dir, d.mjx_episodes_per_task, d.mjx_image_size, split=d.split,
+                       batch_size=d.mjx_record_batch or None)
+  results["timing"]["record_train_s"] = time.time() - t1
+  t1 = time.time()
+  ensure_val_split(base, val_episodes)
+  results["timing"]["record_val_s"] = time.time() - t1
+  log(f"data ready: {results['timing']}")
   run_times: list[float] = []
   for seed in seeds:
     for v in variants:
@@ -255,17 +266,16 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
         from damvla_jax import logging_utils
         rows = [r for r in logging_utils.read_metrics(str(run_dir)) if "loss" in r]
         last = rows[-1] if rows else {}
-      if "record_val_s" not in results["timing"]:
-        t1 = time.time()
-        ensure_val_split(config, val_episodes)
-        results["timing"]["record_val_s"] = time.time() - t1
-      policy = policy_lib.Policy.from_checkpoint(str(run_dir))
+      # Scanned inference program: for this small model the unrolled one compiles for over a
+      # minute (docs/results.md) and saves little per step.
+      policy = policy_lib.Policy.from_checkpoint(str(run_dir), unroll=False)
       t1 = time.time()
+      eval_times: dict[str, float] = {}
       ev = eval_lib.evaluate(policy, "all", episodes, EVAL_SEED, config.model.image_size,
-                             config.eval_max_steps, batch_size=eval_batch)
+                             config.eval_max_steps, batch_size=eval_batch, timings=eval_times)
       t_eval = time.time() - t1
       run = {"variant": v, "seed": seed, "train": last, "eval": ev,
-             "seconds": {"train": t_train, "eval": t_eval}}
+             "seconds": {"train": t_train, "eval": t_eval, "eval_breakdown": eval_times}}
       if config.ablation.dam:
         frames, episode = val_frames(config, policy.tokenizer)
         run["router"] = router_report(router_weights(policy, frames), frames, episode)

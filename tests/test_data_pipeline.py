@@ -163,6 +163,44 @@ def test_batches_validate_and_iterator_state_round_trips(bridge, cache):
   assert not np.array_equal(other["image"], b["image"])
 
 
+def test_in_memory_frames_match_streaming_and_state_round_trips(bridge, cache):
+  """data.in_memory on the real shard: the same frames as the streaming pipeline (same
+  per-episode transform), a per-host share, and a resumable iterator."""
+  c = debug_config(OXE_DEBUG, cache, in_memory=True, augment=False)
+  ds, st, lengths, _ = bridge
+  handles = pipeline.open_datasets(c)
+  tok = pipeline.make_tokenizer(c, handles)
+  table = pipeline.load_frames(handles[0], tok, c, range(ds.num_episodes))
+  assert len(table["image"]) == st["num_transitions"] == int(np.sum(lengths))
+  assert table["image"].shape[1:] == (64, 64, 3) and table["image"].dtype == np.uint8
+  it = pipeline.make_dataset(c, split="train", seed=3, handles=handles, tokenizer=tok)
+  b = next(it)
+  batch_lib.validate(b, c)
+  # every in-memory example is a frame of the streaming pipeline (actions + tokens equal)
+  stream = pipeline.make_dataset(debug_config(OXE_DEBUG, cache, augment=False), split="train", seed=0)
+  seen = set()
+  for _ in range(60):
+    sb = next(stream)
+    seen |= {np.concatenate([sb["actions"][i].ravel(), sb["tokens"][i]]).tobytes()
+             for i in range(len(sb["actions"]))}
+  rows = [np.concatenate([b["actions"][i].ravel(), b["tokens"][i]]).tobytes() for i in range(8)]
+  assert sum(r in seen for r in rows) >= 6  # 480 of ~1.1k frames streamed: most rows seen
+  for _ in range(3):
+    next(it)
+  state = it.get_state()
+  json.dumps(state)
+  expected = [next(it) for _ in range(3)]
+  resumed = pipeline.make_dataset(c, split="train", seed=3, handles=handles, tokenizer=tok)
+  resumed.set_state(state)
+  for a, r in zip(expected, (next(resumed) for _ in range(3))):
+    for k in batch_lib.KEYS:
+      np.testing.assert_array_equal(a[k], r[k], err_msg=k)
+  with pytest.raises(ValueError, match="in_memory"):
+    resumed.set_state({"epoch": 0})
+  half = pipeline.make_in_memory_dataset(c, process_index=1, process_count=2, handles=handles, tokenizer=tok)
+  assert half.batch_size == 4 and half.n == int(np.sum(lengths[1::2]))
+
+
 def test_per_host_shards_are_disjoint_and_local_batch(bridge, cache):
   c = debug_config(OXE_DEBUG, cache, shuffle_buffer=0, augment=False)
   seen = []

@@ -137,6 +137,32 @@ def test_states_follow_actions(rolled):
   assert ((st[..., 6] >= 0) & (st[..., 6] <= 1)).all()
 
 
+def test_dataset_labels_replayed_open_loop_succeed(rolled):
+  """A perfect imitator of the embedded dataset's labels succeeds: the mjx_widowx
+  standardisation's actions, replayed open loop from the same initial states (same reset
+  keys, same compiled env program as `rolled`), redo every expert episode."""
+  from damvla_jax.data import transforms
+  from damvla_jax.sim import demos as rec
+  spec = transforms.get_spec("mjx_widowx")
+  expert = [i for i, mode in enumerate(MODES) if mode == 0]
+  acts = np.array(rolled["action"])  # the others replay their own (failing) commands
+  extra = 10
+  acts = np.concatenate([acts, np.repeat(acts[-1:] * [0, 0, 0, 0, 0, 0, 1], extra, 0)])
+  sub = jax.tree.map(lambda x: x, rolled)
+  eps = list(rec.episodes_from_result(sub, [int(k) if MODES[i] == 0 else 0
+                                            for i, k in enumerate(rolled["task_ids"])]))
+  for i, ep in zip(expert, eps):
+    ep = {"steps": dict(ep["steps"], observation=dict(ep["steps"]["observation"]))}
+    traj = spec.standardize(ep, f"episode {i}")
+    n = len(traj.actions)
+    assert n == len(ep["steps"]["action"])  # every recorded step is a labelled frame
+    acts[:n, i] = traj.actions
+    acts[n:, i] = np.concatenate([np.zeros(6), traj.actions[-1, 6:]])
+  res = rollout.rollout(rollout.ActionReplay(jnp.asarray(acts)), jnp.asarray(rolled["task_ids"]),
+                        jax.random.key(3), image_size=S, max_steps=T + extra)
+  assert np.asarray(res["metrics"]["success"])[expert].all(), np.asarray(res["metrics"]["success"])
+
+
 def test_recorded_dataset_round_trips_through_data_pipeline(rolled, tmp_path):
   data = pytest.importorskip("damvla_jax.data.rlds")
   from damvla_jax.data import rlds_writer, transforms

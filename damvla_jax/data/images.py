@@ -78,6 +78,12 @@ def preprocess(data: bytes, size: int, rng: np.random.Generator | None = None, *
   if expected_shape is not None and tuple(img.shape) != tuple(expected_shape):
     raise ValueError(f"{where}: decoded image has shape {list(img.shape)}, features.json says "
                      f"{list(expected_shape)}")
+  return preprocess_decoded(img, size, rng, augment=augment)
+
+
+def preprocess_decoded(img: np.ndarray, size: int, rng: np.random.Generator | None = None, *,
+                       augment: bool = False) -> np.ndarray:
+  """uint8[H, W, 3] -> uint8[size, size, 3]: (crop,) resize, (jitter); `preprocess` after decoding."""
   if not augment:
     return resize(img, size, "bicubic")
   if rng is None:

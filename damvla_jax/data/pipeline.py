@@ -238,36 +238,6 @@ def make_iter_dataset(config, *, split: str | None = None, process_index: int = 
   return batches
 
 
-class _FrameTable:
-  """Random access over frames held as host arrays (data.in_memory)."""
-
-  def __init__(self, arrays: dict[str, np.ndarray]):
-    self.arrays = arrays
-    self.n = len(next(iter(arrays.values())))
-
-  def __len__(self) -> int:
-    return self.n
-
-  def __getitem__(self, i) -> dict:
-    return {k: v[int(i)] for k, v in self.arrays.items()}
-
-
-class PreprocessDecoded(grain.transforms.RandomMap):
-  """A decoded frame -> training example: resize to model.image_size (+ augment, seeded)."""
-
-  def __init__(self, image_size: int, augment: bool):
-    self.image_size, self.augment = image_size, augment
-
-  def random_map(self, frame: dict, rng: np.random.Generator) -> dict:
-    img = frame["image"]
-    if self.augment:
-      box = images.random_crop_box(img.shape[0], img.shape[1], rng)
-      img = images.color_jitter(images.resize(img, self.image_size, "lanczos", box=box), rng)
-    else:
-      img = images.resize(img, self.image_size, "bicubic")
-    return dict(frame, image=img)
-
-
 def load_frames(handle: DatasetHandle, tokenizer: Tokenizer, config, episodes: Sequence[int]) -> dict[str, np.ndarray]:
   """Every frame of `episodes` of one dataset, images decoded at their stored size, stacked
   into host arrays (the same per-episode transform as the streaming pipeline)."""
@@ -288,30 +258,72 @@ def load_frames(handle: DatasetHandle, tokenizer: Tokenizer, config, episodes: S
   return {k: np.stack([r[k] for r in rows]) for k in rows[0]}
 
 
+class InMemoryIterator:
+  """data.in_memory: batches of frames held in host memory (see make_in_memory_dataset).
+
+  Batch k draws its frames i.i.d. from numpy's default_rng((seed, process_index, k)): dataset
+  i of a mixture gets w_i n_i / sum_j w_j n_j of the draws (the mixture rule, n = transitions),
+  uniform over its frames. The iterator state is the batch counter alone.
+  Gathering a batch is one fancy index per key; only augmentation (or a size change) runs
+  per example.
+  """
+
+  def __init__(self, arrays: dict[str, np.ndarray], probs: np.ndarray | None, batch_size: int, *,
+               seed: int, process_index: int, image_size: int, augment: bool):
+    self.arrays, self.probs, self.batch_size = arrays, probs, int(batch_size)
+    self.n = len(arrays["image"])
+    self.seed, self.process_index = int(seed), int(process_index)
+    self.image_size, self.augment = int(image_size), bool(augment)
+    self.step = 0
+
+  def __iter__(self):
+    return self
+
+  def __next__(self) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng((self.seed, self.process_index, self.step))
+    idx = (rng.integers(0, self.n, self.batch_size) if self.probs is None
+           else rng.choice(self.n, self.batch_size, p=self.probs))
+    out = {k: v[idx] for k, v in self.arrays.items()}
+    if self.augment or out["image"].shape[1:3] != (self.image_size, self.image_size):
+      out["image"] = np.stack([images.preprocess_decoded(im, self.image_size, rng, augment=self.augment)
+                               for im in out["image"]])
+    self.step += 1
+    return out
+
+  def get_state(self) -> dict:
+    return {"in_memory_step": self.step, "seed": self.seed}
+
+  def set_state(self, state: dict) -> None:
+    if "in_memory_step" not in state:
+      raise ValueError(f"data iterator state {sorted(state)} is not an in-memory one: the run was "
+                       f"started with data.in_memory=False (keep the setting when resuming)")
+    self.step = int(state["in_memory_step"])
+
+
 def make_in_memory_dataset(config, *, split: str | None = None, process_index: int = 0,
                            process_count: int = 1, seed: int | None = None,
                            handles: Sequence[DatasetHandle] | None = None,
-                           tokenizer: Tokenizer | None = None) -> grain.MapDataset:
-  """data.in_memory: this process's episodes are read and decoded once into host memory, then
-  frames are sampled (a new shuffle every epoch; mixture weights w_i * num_transitions_i) and
-  resized / augmented per example. For datasets that fit in RAM (the embedded MJX data, a
-  debug shard): no JPEG decode or episode parse per step, so a small model on a GPU is not
-  input bound. Same batches format, same checkpointable iterator state."""
-  d = config.data
+                           tokenizer: Tokenizer | None = None) -> InMemoryIterator:
+  """data.in_memory: this process's episodes are read once through the same per-episode
+  transform as the streaming pipeline and their images decoded into host memory; batches are
+  then gathered from those arrays (InMemoryIterator). For datasets that fit in RAM (the
+  embedded MJX data, a debug shard): no JPEG decode or episode parse per step, so a small
+  model on a GPU is not input bound."""
   seed = int(config.seed if seed is None else seed)
-  local_batch = config.batch_size // process_count
   handles = list(handles) if handles is not None else open_datasets(config, split)
   tokenizer = tokenizer or make_tokenizer(config, handles)
-  parts, weights = [], []
-  for k, h in enumerate(handles):
-    episodes = range(h.ds.num_episodes)[process_index::process_count]
-    table = grain.MapDataset.source(_FrameTable(load_frames(h, tokenizer, config, episodes)))
-    parts.append(table.shuffle(seed=seed + 7919 * k + 104729 * (process_index + 1)).repeat())
-    weights.append(h.weight * h.num_transitions)
-  mixed = parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights)
-  examples = mixed.random_map(PreprocessDecoded(config.model.image_size, bool(d.augment)),
-                              seed=seed + 15485863 * (process_index + 1))
-  return examples.batch(local_batch, drop_remainder=True)
+  tables = [load_frames(h, tokenizer, config, range(h.ds.num_episodes)[process_index::process_count])
+            for h in handles]
+  arrays = {k: np.concatenate([t[k] for t in tables]) for k in tables[0]}
+  sizes = np.asarray([len(t["image"]) for t in tables], np.float64)
+  w = np.asarray([h.weight * h.num_transitions for h in handles], np.float64)
+  probs = None
+  if len(handles) > 1:  # dataset i gets w_i n_i / sum, spread evenly over its frames here
+    probs = np.concatenate([np.full(int(n), wi / w.sum() / n) for n, wi in zip(sizes, w)])
+    probs /= probs.sum()
+  return InMemoryIterator(arrays, probs, config.batch_size // process_count, seed=seed,
+                          process_index=process_index, image_size=config.model.image_size,
+                          augment=bool(config.data.augment))
 
 
 def make_dataset(config, *, split: str | None = None, process_index: int = 0, process_count: int = 1,
@@ -324,9 +336,8 @@ def make_dataset(config, *, split: str | None = None, process_index: int = 0, pr
   """
   if config.data.get("in_memory", False):
     kwargs.pop("num_workers", None)
-    ds = make_in_memory_dataset(config, split=split, process_index=process_index,
-                                process_count=process_count, seed=seed, **kwargs)
-    return iter(ds.to_iter_dataset())
+    return make_in_memory_dataset(config, split=split, process_index=process_index,
+                                  process_count=process_count, seed=seed, **kwargs)
   return iter(make_iter_dataset(config, split=split, process_index=process_index,
                                 process_count=process_count, seed=seed, **kwargs))
 

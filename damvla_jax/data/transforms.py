@@ -194,8 +194,26 @@ BRIDGE = register(DatasetSpec(
                    "steps/language_instruction"),
     ensemble_horizon=7, control_hz=5.0, notes="WidowX 250, BridgeData V2 (RAIL release)."))
 
+def standardize_commanded(episode: dict, where: str) -> Trajectory:
+  """The MJX demonstrations (Bridge layout): the recorded steps/action are the controller's
+  exact commands, so they are the labels (arm deltas as recorded, gripper binarised), all T
+  steps. Bridge's relabelling as state differences is for a real robot's noisy action log;
+  on the simulated arm the measured end effector lags its target by a few mm per step, and
+  replaying those differences open loop grasps nothing (tests/test_sim_suite.py)."""
+  state = np.asarray(get_key(episode, "steps/observation/state", where), np.float32)
+  action = np.asarray(get_key(episode, "steps/action", where), np.float32)
+  images = get_key(episode, "steps/observation/image_0", where)
+  lang = get_key(episode, "steps/language_instruction", where)
+  if action.ndim != 2 or action.shape[1] != 7:
+    raise RLDSError(f"{where}: expected steps/action [T, 7], got {list(action.shape)}")
+  actions = np.concatenate([action[:, :6], binarize_gripper(action[:, 6])[:, None]], axis=1)
+  instruction = _text(lang[0]) if len(lang) else ""
+  return Trajectory(actions=actions.astype(np.float32), images=np.asarray(images, object),
+                    instruction=instruction, state=state)
+
+
 MJX_WIDOWX = register(DatasetSpec(
-    name="mjx_widowx", aliases=(), standardize=standardize_bridge,
+    name="mjx_widowx", aliases=(), standardize=standardize_commanded,
     image_key=BRIDGE.image_key, instruction_key=BRIDGE.instruction_key,
     required_keys=BRIDGE.required_keys, ensemble_horizon=7, control_hz=5.0,
     notes="Scripted demonstrations of the MJX WidowX tabletop suite (damvla_jax.sim), Bridge layout."))

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 from typing import Any, Protocol
 
 import numpy as np
@@ -173,6 +174,28 @@ def final_metrics(env: EnvState) -> dict[str, jax.Array]:
           "grasped": env.grasped, "progress": env.progress, "on_target_ever": env.on_target_ever}
 
 
+@jax.tree_util.register_pytree_node_class
+class ActionReplay:
+  """Open-loop policy: step t executes actions[min(t, T - 1)] (float32[T, N, 7]), e.g. a
+  dataset's labels replayed from the episode's initial state."""
+
+  def __init__(self, actions: jax.Array):
+    self.actions = actions
+
+  def tree_flatten(self):
+    return (self.actions,), None
+
+  @classmethod
+  def tree_unflatten(cls, _, children):
+    return cls(*children)
+
+  def init(self, num_envs: int):
+    return jnp.zeros((), jnp.int32)
+
+  def step(self, state, obs: dict, key: jax.Array):
+    return state, self.actions[jnp.minimum(obs["step"], self.actions.shape[0] - 1)]
+
+
 def _batched_env_fns(image_size: int, render_images: bool):
   """The jitted, vmapped env programs of one image size (compiled once per env count and
   shared by every policy, checkpoint and task mix): reset(model, keys[N], task_id[N]) ->
@@ -212,7 +235,8 @@ def reset_keys(key: jax.Array, n: int) -> jax.Array:
 
 def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: int = 224,
             max_steps: int = MAX_STEPS, record: bool = False, render_images: bool = True,
-            model: mjx.Model | None = None, reset_key: jax.Array | None = None) -> dict[str, Any]:
+            model: mjx.Model | None = None, reset_key: jax.Array | None = None,
+            timings: dict | None = None) -> dict[str, Any]:
   """Runs N = len(task_id) episodes in parallel (vmapped), `max_steps` control steps each.
 
   The env (reset, physics + IK + rendering of all N envs) and the policy are separate jitted
@@ -223,6 +247,8 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
 
   key: the policy's noise (step t uses fold_in(key, t)); reset_key: per-env reset keys [N]
   (default: `reset_keys(key, N)`), so an episode's initial poses depend only on its own key.
+  timings: if a dict, seconds are added to its "reset_s", "first_step_s" (compiles, if any)
+  and "other_steps_s" (waiting on the device at those points).
 
   Returns {"metrics": {name: [N]}, "policy_state": the final one, and if record: "obs":
   {name: [T+1, N, ...]} (the observations of steps 0..T, image uint8[T+1, N, S, S, 3] when
@@ -238,6 +264,17 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
   envs, obs = reset_all(model, reset_key, task_id)
   pstate = policy.init(n)
   rec_obs, rec_act = [], []
+  clock = time.perf_counter()
+
+  def lap(name):  # only when asked: waiting on the device costs the host loop its lead
+    nonlocal clock
+    if timings is not None:
+      jax.block_until_ready((envs, pstate))
+      now = time.perf_counter()
+      timings[name] = timings.get(name, 0.0) + now - clock
+      clock = now
+
+  lap("reset_s")
   for t in range(max_steps):
     if record:
       rec_obs.append(dict(obs, qpos=envs.data.qpos, mocap_pos=envs.data.mocap_pos))
@@ -246,6 +283,9 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
     if record:
       rec_act.append(action)
     envs, obs = step_all(model, envs, action)
+    if t == 0:
+      lap("first_step_s")  # includes compiling the policy step (and the env step) if new
+  lap("other_steps_s")
   result = {"metrics": final_all(envs), "policy_state": pstate}
   if record:
     rec_obs.append(dict(obs, qpos=envs.data.qpos, mocap_pos=envs.data.mocap_pos))
