@@ -102,8 +102,17 @@ def adaptive_ensemble(history: jax.Array, num_valid: jax.Array | int, alpha: flo
   return jnp.sum(w[..., None] * preds, axis=-2)
 
 
+def ensembled_action(history: jax.Array, num_valid: jax.Array | int, alpha: float) -> jax.Array:
+  """The action to execute from un-normalised chunks: `adaptive_ensemble`, then the gripper
+  (last dim) binarised again (< 0.5 -> 0, else 1), as SIMPLER's CogACT policy does. Averaging
+  0/1 gripper commands of K chunks otherwise half-closes the fingers for several steps around
+  every flip (the learned policy then lifts before it has a grip)."""
+  a = adaptive_ensemble(history, num_valid, alpha)
+  return jnp.concatenate([a[..., :-1], jnp.where(a[..., -1:] < 0.5, 0.0, 1.0)], axis=-1)
+
+
 class ActionEnsembler:
-  """Host-side state around `adaptive_ensemble` (one robot): `__call__(chunk [H, A]) -> [A]`."""
+  """Host-side state around `ensembled_action` (one robot): `__call__(chunk [H, A]) -> [A]`."""
 
   def __init__(self, horizon: int, alpha: float = 0.1):
     if horizon < 1:
@@ -126,7 +135,7 @@ class ActionEnsembler:
 
 @functools.partial(jax.jit, static_argnums=(2,))
 def _ensemble_jit(history, count, alpha):
-  return adaptive_ensemble(history, count, alpha)
+  return ensembled_action(history, count, alpha)
 
 
 def cast_params(params, dtype: str | None, keep_fp32: Sequence[str] = FP32_SUBTREES):
@@ -583,7 +592,7 @@ class SimPolicy:
     if self.ensemble_horizon is not None:
       history = push_chunk(state["history"], self._predict(obs, key))
       count = jnp.minimum(state["count"] + 1, self.ensemble_horizon)
-      action = adaptive_ensemble(history, count, self.ensemble_alpha)
+      action = ensembled_action(history, count, self.ensemble_alpha)
       return dict(history=history, count=count), action
     t = jnp.asarray(obs["step"], jnp.int32)
     j = t % self.replan_every

@@ -208,7 +208,8 @@ def _write_json(path: Path, data: dict) -> None:
 # ----------------------------------------------------------------------------------------
 def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[str],
               seeds: Sequence[int], workdir: str, out: str, episodes: int | None = None,
-              val_episodes: int = 8, time_budget_s: float | None = None) -> dict[str, Any]:
+              val_episodes: int = 8, time_budget_s: float | None = None,
+              no_ensemble_eval: bool = True) -> dict[str, Any]:
   from damvla_jax import evaluate as eval_lib
   from damvla_jax import policy as policy_lib
   from damvla_jax import train as train_lib
@@ -244,55 +245,68 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
   results["timing"]["record_val_s"] = time.time() - t1
   log(f"data ready: {results['timing']}")
   run_times: list[float] = []
-  for seed in seeds:
-    for v in variants:
-      if (v, seed) in done and prev.get("config") == base_name:
-        results["runs"].append(done[(v, seed)])
-        continue
-      elapsed = time.time() - t_start
-      estimate = max(run_times) if run_times else 0.0
-      if time_budget_s is not None and elapsed + estimate > time_budget_s:
-        log(f"skipping {v} seed {seed}: {elapsed:.0f}s used, ~{estimate:.0f}s per run, "
-            f"budget {time_budget_s:.0f}s")
-        results["skipped"].append({"variant": v, "seed": seed})
-        continue
-      t0 = time.time()
-      config = variant_config(base_name, overrides, v, seed)
-      run_dir = root / f"{v}_seed{seed}"
-      log(f"train {v} seed {seed} -> {run_dir}")
-      last = train_lib.train(config, str(run_dir))
-      t_train = time.time() - t0
-      if not last:  # a finished workdir: nothing trained now; report its last logged step
-        from damvla_jax import logging_utils
-        rows = [r for r in logging_utils.read_metrics(str(run_dir)) if "loss" in r]
-        last = rows[-1] if rows else {}
-      # Scanned inference program: for this small model the unrolled one compiles for over a
-      # minute (docs/results.md) and saves little per step.
-      policy = policy_lib.Policy.from_checkpoint(str(run_dir), unroll=False)
-      t1 = time.time()
-      eval_times: dict[str, float] = {}
-      ev = eval_lib.evaluate(policy, "all", episodes, EVAL_SEED, config.model.image_size,
-                             config.eval_max_steps, batch_size=eval_batch, timings=eval_times)
-      t_eval = time.time() - t1
-      run = {"variant": v, "seed": seed, "train": last, "eval": ev,
-             "seconds": {"train": t_train, "eval": t_eval, "eval_breakdown": eval_times}}
-      if config.ablation.dam:
-        frames, episode = val_frames(config, policy.tokenizer)
-        run["router"] = router_report(router_weights(policy, frames), frames, episode)
-      run["seconds"]["total"] = time.time() - t0
-      run_times.append(run["seconds"]["total"])
-      results["runs"].append(run)
-      results["summary"] = summarize(results["runs"])
-      results["timing"]["elapsed_s"] = time.time() - t_start
-      _write_json(out_path, results)
-      per_task = ", ".join(f"{k} {r['success']:.2f}" for k, r in ev["tasks"].items())
-      log(f"{v} seed {seed}: success {ev['average']:.3f} ({per_task}); "
-          f"router acc {run.get('router', {}).get('accuracy', float('nan')):.3f}; "
-          f"train {t_train:.0f}s eval {t_eval:.0f}s")
+  # The headline comparison first (the first two variants, every seed), then the rest, so a
+  # cut-off study still has seeds for DAM-VLA against the baseline.
+  order = ([(v, s) for s in seeds for v in variants[:2]] +
+           [(v, s) for s in seeds for v in variants[2:]])
+  for v, seed in order:
+    if (v, seed) in done and prev.get("config") == base_name:
+      results["runs"].append(done[(v, seed)])
+      continue
+    elapsed = time.time() - t_start
+    estimate = run_times[-1] if run_times else 0.0  # the first run also paid the compiles
+    if time_budget_s is not None and elapsed + estimate > time_budget_s:
+      log(f"skipping {v} seed {seed}: {elapsed:.0f}s used, ~{estimate:.0f}s per run, "
+          f"budget {time_budget_s:.0f}s")
+      results["skipped"].append({"variant": v, "seed": seed})
+      continue
+    t0 = time.time()
+    config = variant_config(base_name, overrides, v, seed)
+    run_dir = root / f"{v}_seed{seed}"
+    log(f"train {v} seed {seed} -> {run_dir}")
+    last = train_lib.train(config, str(run_dir))
+    t_train = time.time() - t0
+    if not last:  # a finished workdir: nothing trained now; report its last logged step
+      from damvla_jax import logging_utils
+      rows = [r for r in logging_utils.read_metrics(str(run_dir)) if "loss" in r]
+      last = rows[-1] if rows else {}
+    # Scanned inference program: for this small model the unrolled one compiles for over a
+    # minute (docs/results.md) and saves little per step.
+    policy = policy_lib.Policy.from_checkpoint(str(run_dir), unroll=False)
+    t1 = time.time()
+    eval_times: dict[str, float] = {}
+    ev = eval_lib.evaluate(policy, "all", episodes, EVAL_SEED, config.model.image_size,
+                           config.eval_max_steps, batch_size=eval_batch, timings=eval_times)
+    t_eval = time.time() - t1
+    run = {"variant": v, "seed": seed, "train": last, "eval": ev,
+           "seconds": {"train": t_train, "eval": t_eval, "eval_breakdown": eval_times}}
+    if seed == seeds[0] and no_ensemble_eval:  # diagnostic: execute chunk[0], re-plan every step
+      run["eval_no_ensemble"] = eval_lib.evaluate(
+          policy_lib.make_sim_policy(policy, ensemble_horizon=None), "all", episodes, EVAL_SEED,
+          config.model.image_size, config.eval_max_steps, batch_size=eval_batch)
+    if config.ablation.dam:
+      frames, episode = val_frames(config, policy.tokenizer)
+      run["router"] = router_report(router_weights(policy, frames), frames, episode)
+    run["seconds"]["total"] = time.time() - t0
+    run_times.append(run["seconds"]["total"])
+    results["runs"].append(run)
+    results["summary"] = summarize(results["runs"])
+    results["timing"]["elapsed_s"] = time.time() - t_start
+    _write_json(out_path, results)
+    per_task = ", ".join(f"{k} {r['success']:.2f}" for k, r in ev["tasks"].items())
+    log(f"{v} seed {seed}: success {ev['average']:.3f} ({per_task}); "
+        f"router acc {run.get('router', {}).get('accuracy', float('nan')):.3f}; "
+        f"train {t_train:.0f}s eval {t_eval:.0f}s")
   results["summary"] = summarize(results["runs"])
   results["timing"]["elapsed_s"] = time.time() - t_start
   _write_json(out_path, results)
   table = markdown_table(results["summary"])
+  plain = [dict(r, eval=r["eval_no_ensemble"]) for r in results["runs"] if "eval_no_ensemble" in r]
+  if plain:
+    results["summary_no_ensemble"] = summarize(plain)
+    _write_json(out_path, results)
+    table += ("\n\nWithout the action ensemble (chunk[0] executed, a new chunk every step; "
+              "first seed only):\n\n" + markdown_table(results["summary_no_ensemble"]))
   out_path.with_suffix(".md").write_text(table + "\n")
   full = [r for r in results["runs"] if r["variant"] == "full" and r.get("router")]
   if full:
@@ -317,11 +331,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
                  help="held-out demonstrations per task for the router diagnostics")
   p.add_argument("--time-budget-s", "--time_budget_s", type=float, default=None,
                  help="start no run that would end past this many seconds")
+  p.add_argument("--skip-no-ensemble-eval", action="store_true",
+                 help="evaluate the first seed's runs with the ensemble only")
   a = p.parse_args(rest)
   res = run_study(name or "sim_study", overrides, variants=[v for v in a.variants.split(",") if v],
                   seeds=[int(s) for s in a.seeds.split(",") if s], workdir=a.workdir,
                   out=a.out or os.path.join(a.workdir, "results.json"), episodes=a.episodes,
-                  val_episodes=a.val_episodes, time_budget_s=a.time_budget_s)
+                  val_episodes=a.val_episodes, time_budget_s=a.time_budget_s,
+                  no_ensemble_eval=not a.skip_no_ensemble_eval)
   return res
 
 

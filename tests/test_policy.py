@@ -175,9 +175,13 @@ def test_ensembler_matches_cogact_history_rule():
     cos = preds @ ref / (np.linalg.norm(preds, axis=1) * np.linalg.norm(ref) + 1e-7)
     w = np.exp(0.1 * cos)
     w /= w.sum()
-    np.testing.assert_allclose(ens(c), (w[:, None] * preds).sum(0), rtol=1e-5, atol=1e-6)
+    want = (w[:, None] * preds).sum(0)
+    want[6] = float(want[6] >= 0.5)  # the executed gripper command is binarised again
+    np.testing.assert_allclose(ens(c), want, rtol=1e-5, atol=1e-6)
   ens.reset()
-  np.testing.assert_allclose(ens(chunks[0]), chunks[0][0])
+  want = chunks[0][0].copy()
+  want[6] = float(want[6] >= 0.5)
+  np.testing.assert_allclose(ens(chunks[0]), want)
 
 
 def test_act_with_ensemble_uses_the_previous_chunk(setup):
@@ -189,7 +193,9 @@ def test_act_with_ensemble_uses_the_previous_chunk(setup):
   a0, a1 = second["actions"][0], first["actions"][1]
   cos = a1 @ a0 / (np.linalg.norm(a1) * np.linalg.norm(a0) + 1e-7)
   w0, w1 = math.exp(0.1), math.exp(0.1 * cos)
-  np.testing.assert_allclose(second["action"], (w0 * a0 + w1 * a1) / (w0 + w1), rtol=1e-5, atol=1e-6)
+  want = (w0 * a0 + w1 * a1) / (w0 + w1)
+  np.testing.assert_allclose(second["action"][:6], want[:6], rtol=1e-5, atol=1e-6)
+  assert second["action"][6] == float(want[6] >= 0.5)
   p.reset()
   third = p.act(_image(5), INSTRUCTIONS[0])
   np.testing.assert_allclose(third["action"], third["actions"][0])
@@ -232,8 +238,9 @@ def test_sim_policy_step_matches_act_and_ensembles(setup):
   c0 = pol.act_tokens(images, tokens, mask, keys=jax.random.split(key0, 3))["actions"]
   c1 = pol.act_tokens(images[::-1].copy(), tokens, mask, keys=jax.random.split(key1, 3))["actions"]
   np.testing.assert_allclose(a0, c0[:, 0], atol=2e-5)
-  want = P.adaptive_ensemble(np.stack([c1, c0], axis=1), 2, 0.1)
-  np.testing.assert_allclose(a1, want, atol=2e-5)
+  want = np.asarray(P.adaptive_ensemble(np.stack([c1, c0], axis=1), 2, 0.1))
+  np.testing.assert_allclose(a1[:, :6], want[:, :6], atol=2e-5)
+  np.testing.assert_array_equal(a1[:, 6], (want[:, 6] >= 0.5).astype(np.float32))  # re-binarised
 
 
 def test_from_checkpoint_round_trip(setup, tokenizer_path, tmp_path):
