@@ -146,20 +146,17 @@ def test_dataset_labels_replayed_open_loop_succeed(rolled):
   spec = transforms.get_spec("mjx_widowx")
   expert = [i for i, mode in enumerate(MODES) if mode == 0]
   acts = np.array(rolled["action"])  # the others replay their own (failing) commands
-  extra = 10
-  acts = np.concatenate([acts, np.repeat(acts[-1:] * [0, 0, 0, 0, 0, 0, 1], extra, 0)])
-  sub = jax.tree.map(lambda x: x, rolled)
-  eps = list(rec.episodes_from_result(sub, [int(k) if MODES[i] == 0 else 0
-                                            for i, k in enumerate(rolled["task_ids"])]))
+  eps = list(rec.episodes_from_result(rolled, [int(k) for k in rolled["task_ids"]]))
+  lengths = []
   for i, ep in zip(expert, eps):
-    ep = {"steps": dict(ep["steps"], observation=dict(ep["steps"]["observation"]))}
     traj = spec.standardize(ep, f"episode {i}")
     n = len(traj.actions)
     assert n == len(ep["steps"]["action"])  # every recorded step is a labelled frame
     acts[:n, i] = traj.actions
-    acts[n:, i] = np.concatenate([np.zeros(6), traj.actions[-1, 6:]])
+    acts[n:, i] = np.concatenate([np.zeros(6), traj.actions[-1, 6:]])  # then hold still
+    lengths.append(n)
   res = rollout.rollout(rollout.ActionReplay(jnp.asarray(acts)), jnp.asarray(rolled["task_ids"]),
-                        jax.random.key(3), image_size=S, max_steps=T + extra)
+                        jax.random.key(3), image_size=S, max_steps=min(max(lengths) + 2, T))
   assert np.asarray(res["metrics"]["success"])[expert].all(), np.asarray(res["metrics"]["success"])
 
 
