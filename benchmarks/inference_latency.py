@@ -64,10 +64,6 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
   n_bytes = sum(int(x.size) * x.dtype.itemsize for x in jax.tree.leaves(params))
   pol = policy_lib.Policy(config, params, None, None, unroll=unroll)
   del params
-  from damvla_jax.model import damvla
-  encode = jax.jit(lambda p, im, tok, m: pol.model.apply(
-      {"params": p}, policy_lib.resize_images(im, pol.image_size), tok, m,
-      method=damvla.DAMVLA.encode)["router_logit"])
   s = int(config.model.image_size)
   h, w = image_hw or (s, s)
   dev = pol.device
@@ -92,11 +88,11 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
       times.append(time.perf_counter() - t0)
     enc = None
     if b == 1:  # the VLM + router alone (no action head): what the DDIM loop adds on top
-      jax.block_until_ready(encode(pol.params, images, tokens, mask))
+      jax.block_until_ready(pol.router_weight(images, tokens, mask))
       et = []
       for _ in range(max(iters // 2, 3)):
         t0 = time.perf_counter()
-        jax.block_until_ready(encode(pol.params, images, tokens, mask))
+        jax.block_until_ready(pol.router_weight(images, tokens, mask))
         et.append(time.perf_counter() - t0)
       enc = percentile_ms(et, 50)
     row = dict(config=name, batch=b, unroll=pol.unroll, encode_ms=enc, params=n_params, param_gb=n_bytes / 1e9,

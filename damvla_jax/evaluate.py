@@ -100,11 +100,8 @@ def as_sim_policy(policy):
   """A damvla_jax.policy.Policy (params + stats + tokenizer, e.g. from train.py's in-loop
   validation) becomes its SimPolicy (the suite's instructions); other objects with init/step
   (pytrees, e.g. the scripted expert) pass through."""
-  try:
-    from damvla_jax import policy as policy_lib
-  except ImportError:
-    policy_lib = None
-  if policy_lib is not None and isinstance(policy, policy_lib.Policy):
+  from damvla_jax import policy as policy_lib
+  if isinstance(policy, policy_lib.Policy):
     return policy.sim_policy()
   if hasattr(policy, "init") and hasattr(policy, "step"):
     return policy

@@ -249,6 +249,13 @@ class InferenceFn:
     self.image_size = int(config.model.image_size)
     self.trace_count = 0
     self.jitted = jax.jit(self.__call__)
+    self.router_jitted = jax.jit(self.router_weight)
+
+  def router_weight(self, params, images, tokens, token_mask):
+    """The VLM + router alone (no action head): sigmoid(router logit) float32[B]."""
+    lat = self.model.apply({"params": params}, resize_images(images, self.image_size), tokens,
+                           token_mask, method=damvla.DAMVLA.encode)
+    return jax.nn.sigmoid(lat["router_logit"].astype(jnp.float32)).reshape(images.shape[0])
 
   def __call__(self, params, images, tokens, token_mask, keys, q01, q99, identity):
     """images uint8[B, H, W, 3]; tokens int32[B, L]; token_mask bool[B, L]; keys: PRNG keys [B]
@@ -410,6 +417,11 @@ class Policy:
   def trace_count(self) -> int:
     """How many times the inference function of this config was traced (= compiled)."""
     return self._fn.trace_count
+
+  def router_weight(self, images, tokens, token_mask) -> jax.Array:
+    """sigmoid(router logit) float32[B] of images uint8[B, H, W, 3] and token ids (one VLM
+    forward, no action head), jitted once per config and batch size."""
+    return self._fn.router_jitted(self.params, images, tokens, token_mask)
 
   def infer(self, params, images, tokens, token_mask, keys, q01, q99, identity):
     """The whole inference path, pure (see `InferenceFn.__call__`); for use inside other jits."""

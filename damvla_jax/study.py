@@ -30,7 +30,6 @@ import numpy as np
 
 import damvla_jax.sim  # noqa: F401  (sets the XLA:CPU flag against the MJX Cholesky hang first)
 import jax
-import jax.numpy as jnp
 
 from damvla_jax import config as config_lib
 
@@ -75,34 +74,19 @@ def val_frames(config, tokenizer) -> tuple[dict[str, np.ndarray], np.ndarray]:
   images) and the episode index of each frame."""
   from damvla_jax.data import pipeline
   (h,) = pipeline.open_datasets(config, "val")
-  frames, episode = [], []
-  for i in range(h.ds.num_episodes):
-    f = pipeline.load_frames(h, tokenizer, config, [i])
-    frames.append(f)
-    episode.append(np.full(len(f["router_label"]), i))
-  out = {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
-  return out, np.concatenate(episode)
+  return pipeline.load_frames(h, tokenizer, config, range(h.ds.num_episodes)), h.step_index()[:, 0]
 
 
 def router_weights(policy, frames: dict[str, np.ndarray], batch: int = 256) -> np.ndarray:
-  """sigmoid(router logit) of the trained model on each frame (one VLM forward, no heads)."""
-  from damvla_jax.model import damvla
-  from damvla_jax.policy import resize_images
-  model, size = policy.model, policy.image_size
-
-  @jax.jit
-  def weight(params, images, tokens, mask):
-    lat = model.apply({"params": params}, resize_images(images, size), tokens, mask,
-                      method=damvla.DAMVLA.encode)
-    return jax.nn.sigmoid(lat["router_logit"].astype(jnp.float32)).reshape(images.shape[0])
-
+  """sigmoid(router logit) of the trained model on each frame (Policy.router_weight, in
+  fixed-size batches: one compile)."""
   n = len(frames["router_label"])
   out = []
   for s in range(0, n, batch):
     sl = {k: frames[k][s:s + batch] for k in ("image", "tokens", "token_mask")}
     m = len(sl["image"])
     sl = {k: np.concatenate([v, np.repeat(v[-1:], batch - m, 0)]) for k, v in sl.items()}
-    out.append(np.asarray(weight(policy.params, sl["image"], sl["tokens"], sl["token_mask"]))[:m])
+    out.append(np.asarray(policy.router_weight(sl["image"], sl["tokens"], sl["token_mask"]))[:m])
   return np.concatenate(out)
 
 
@@ -213,7 +197,6 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
   from damvla_jax import evaluate as eval_lib
   from damvla_jax import policy as policy_lib
   from damvla_jax import train as train_lib
-  from damvla_jax.data import pipeline
 
   t_start = time.time()
   root = Path(os.path.abspath(os.path.expanduser(workdir)))
@@ -245,6 +228,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
   results["timing"]["record_val_s"] = time.time() - t1
   log(f"data ready: {results['timing']}")
   run_times: list[float] = []
+  val = None  # the held-out frames, loaded at the first run with a router (same for every run)
   # The headline comparison first (the first two variants, every seed), then the rest, so a
   # cut-off study still has seeds for DAM-VLA against the baseline.
   order = ([(v, s) for s in seeds for v in variants[:2]] +
@@ -285,8 +269,9 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
           policy_lib.make_sim_policy(policy, ensemble_horizon=None), "all", episodes, EVAL_SEED,
           config.model.image_size, config.eval_max_steps, batch_size=eval_batch)
     if config.ablation.dam:
-      frames, episode = val_frames(config, policy.tokenizer)
-      run["router"] = router_report(router_weights(policy, frames), frames, episode)
+      if val is None:
+        val = val_frames(config, policy.tokenizer)
+      run["router"] = router_report(router_weights(policy, val[0]), *val)
     run["seconds"]["total"] = time.time() - t0
     run_times.append(run["seconds"]["total"])
     results["runs"].append(run)
@@ -299,12 +284,12 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
         f"train {t_train:.0f}s eval {t_eval:.0f}s")
   results["summary"] = summarize(results["runs"])
   results["timing"]["elapsed_s"] = time.time() - t_start
-  _write_json(out_path, results)
-  table = markdown_table(results["summary"])
   plain = [dict(r, eval=r["eval_no_ensemble"]) for r in results["runs"] if "eval_no_ensemble" in r]
   if plain:
     results["summary_no_ensemble"] = summarize(plain)
-    _write_json(out_path, results)
+  _write_json(out_path, results)
+  table = markdown_table(results["summary"])
+  if plain:
     table += ("\n\nWithout the action ensemble (chunk[0] executed, a new chunk every step; "
               "first seed only):\n\n" + markdown_table(results["summary_no_ensemble"]))
   out_path.with_suffix(".md").write_text(table + "\n")

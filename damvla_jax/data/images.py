@@ -24,12 +24,17 @@ _RGB2YIQ = np.array([[0.299, 0.587, 0.114],
 _YIQ2RGB = np.linalg.inv(_RGB2YIQ).astype(np.float32)
 
 
-def decode_jpeg(data: bytes, where: str = "image") -> np.ndarray:
-  """JPEG bytes -> uint8[H, W, 3] RGB."""
+def decode_jpeg(data: bytes, where: str = "image",
+                expected_shape: tuple[int, ...] | None = None) -> np.ndarray:
+  """JPEG bytes -> uint8[H, W, 3] RGB; `expected_shape` (from features.json) is checked."""
   try:
-    return simplejpeg.decode_jpeg(bytes(data), colorspace="rgb")
+    img = simplejpeg.decode_jpeg(bytes(data), colorspace="rgb")
   except Exception as e:  # simplejpeg raises ValueError with little context
     raise ValueError(f"{where}: cannot decode JPEG ({len(data)} bytes): {e}") from e
+  if expected_shape is not None and tuple(img.shape) != tuple(expected_shape):
+    raise ValueError(f"{where}: decoded image has shape {list(img.shape)}, features.json says "
+                     f"{list(expected_shape)}")
+  return img
 
 
 def resize(image: np.ndarray, size: int, method: str = "lanczos",
@@ -74,11 +79,7 @@ def preprocess(data: bytes, size: int, rng: np.random.Generator | None = None, *
   Training (augment=True) resizes with lanczos, evaluation with bicubic (SPEC §2, §1.1).
   `expected_shape` (from features.json) is checked after decoding.
   """
-  img = decode_jpeg(data, where)
-  if expected_shape is not None and tuple(img.shape) != tuple(expected_shape):
-    raise ValueError(f"{where}: decoded image has shape {list(img.shape)}, features.json says "
-                     f"{list(expected_shape)}")
-  return preprocess_decoded(img, size, rng, augment=augment)
+  return preprocess_decoded(decode_jpeg(data, where, expected_shape), size, rng, augment=augment)
 
 
 def preprocess_decoded(img: np.ndarray, size: int, rng: np.random.Generator | None = None, *,

@@ -247,10 +247,7 @@ def load_frames(handle: DatasetHandle, tokenizer: Tokenizer, config, episodes: S
   rows = []
   for i in episodes:
     for f in to_frames.flat_map(i):
-      img = images.decode_jpeg(f["jpeg"], f["where"])
-      if f["image_shape"] is not None and tuple(img.shape) != tuple(f["image_shape"]):
-        raise ValueError(f"{f['where']}: decoded image has shape {list(img.shape)}, features.json "
-                         f"says {list(f['image_shape'])}")
+      img = images.decode_jpeg(f["jpeg"], f["where"], f["image_shape"])
       rows.append(dict({k: v for k, v in f.items() if k not in ("jpeg", "where", "image_shape")},
                        image=img))
   if not rows:

@@ -153,12 +153,19 @@ def relative_to_absolute_gripper(cmd: np.ndarray, threshold: float = 0.1) -> np.
 # ----------------------------------------------------------------------------------------
 # Datasets.
 # ----------------------------------------------------------------------------------------
-def standardize_bridge(episode: dict, where: str) -> Trajectory:
-  """bridge_dataset 1.0.0 -> Trajectory (SPEC §2). T steps give T - 2 transitions."""
+def _bridge_layout(episode: dict, where: str):
+  """(state float32[T, 7], action float32[T, 7], image_0 JPEGs [T], instruction) of a
+  Bridge-layout episode."""
   state = np.asarray(get_key(episode, "steps/observation/state", where), np.float32)
   action = np.asarray(get_key(episode, "steps/action", where), np.float32)
   images = get_key(episode, "steps/observation/image_0", where)
   lang = get_key(episode, "steps/language_instruction", where)
+  return state, action, images, (_text(lang[0]) if len(lang) else "")
+
+
+def standardize_bridge(episode: dict, where: str) -> Trajectory:
+  """bridge_dataset 1.0.0 -> Trajectory (SPEC §2). T steps give T - 2 transitions."""
+  state, action, images, instruction = _bridge_layout(episode, where)
   if state.ndim != 2 or state.shape[1] < 6 or action.ndim != 2 or action.shape[1] != 7:
     raise RLDSError(f"{where}: expected steps/observation/state [T, 7] and steps/action [T, 7], "
                     f"got {list(state.shape)} and {list(action.shape)}")
@@ -166,7 +173,6 @@ def standardize_bridge(episode: dict, where: str) -> Trajectory:
   t = np.arange(1, state.shape[0] - 1)  # drop step 0 and the last step
   arm = state[t + 1, :6] - state[t, :6]
   actions = np.concatenate([arm, gripper[t, None]], axis=1).astype(np.float32)
-  instruction = _text(lang[0]) if len(lang) else ""
   return Trajectory(actions=actions, images=np.asarray(images, object)[t], instruction=instruction,
                     state=state[t])
 
@@ -194,20 +200,17 @@ BRIDGE = register(DatasetSpec(
                    "steps/language_instruction"),
     ensemble_horizon=7, control_hz=5.0, notes="WidowX 250, BridgeData V2 (RAIL release)."))
 
+
 def standardize_commanded(episode: dict, where: str) -> Trajectory:
   """The MJX demonstrations (Bridge layout): the recorded steps/action are the controller's
   exact commands, so they are the labels (arm deltas as recorded, gripper binarised), all T
   steps. Bridge's relabelling as state differences is for a real robot's noisy action log;
   on the simulated arm the measured end effector lags its target by a few mm per step, and
   replaying those differences open loop grasps nothing (tests/test_sim_suite.py)."""
-  state = np.asarray(get_key(episode, "steps/observation/state", where), np.float32)
-  action = np.asarray(get_key(episode, "steps/action", where), np.float32)
-  images = get_key(episode, "steps/observation/image_0", where)
-  lang = get_key(episode, "steps/language_instruction", where)
+  state, action, images, instruction = _bridge_layout(episode, where)
   if action.ndim != 2 or action.shape[1] != 7:
     raise RLDSError(f"{where}: expected steps/action [T, 7], got {list(action.shape)}")
   actions = np.concatenate([action[:, :6], binarize_gripper(action[:, 6])[:, None]], axis=1)
-  instruction = _text(lang[0]) if len(lang) else ""
   return Trajectory(actions=actions.astype(np.float32), images=np.asarray(images, object),
                     instruction=instruction, state=state)
 

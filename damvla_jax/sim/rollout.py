@@ -196,15 +196,11 @@ class ActionReplay:
     return state, self.actions[jnp.minimum(obs["step"], self.actions.shape[0] - 1)]
 
 
+@functools.lru_cache(maxsize=4)
 def _batched_env_fns(image_size: int, render_images: bool):
   """The jitted, vmapped env programs of one image size (compiled once per env count and
   shared by every policy, checkpoint and task mix): reset(model, keys[N], task_id[N]) ->
-  (envs, obs) and step(model, envs, action[N, 7]) -> (envs, obs)."""
-  return _env_fns_cached(int(image_size), bool(render_images))
-
-
-@functools.lru_cache(maxsize=4)
-def _env_fns_cached(image_size: int, render_images: bool):
+  (envs, obs), step(model, envs, action[N, 7]) -> (envs, obs) and the final metrics."""
   renderer = render_lib.Renderer(image_size) if render_images else None
   obs_fn = jax.vmap(lambda e: observe(e, renderer))
 
@@ -255,7 +251,7 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
   rendering, plus qpos and mocap_pos for videos) and "action" float32[T, N, 7]}.
   """
   model = scene.mjx_model() if model is None else model
-  reset_all, step_all, final_all = _batched_env_fns(image_size, render_images)
+  reset_all, step_all, final_all = _batched_env_fns(int(image_size), bool(render_images))
   task_id = jnp.asarray(task_id, jnp.int32)
   n = task_id.shape[0]
   if reset_key is None:
@@ -264,6 +260,7 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
   envs, obs = reset_all(model, reset_key, task_id)
   pstate = policy.init(n)
   rec_obs, rec_act = [], []
+  snapshot = lambda: dict(obs, qpos=envs.data.qpos, mocap_pos=envs.data.mocap_pos)
   clock = time.perf_counter()
 
   def lap(name):  # only when asked: waiting on the device costs the host loop its lead
@@ -277,7 +274,7 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
   lap("reset_s")
   for t in range(max_steps):
     if record:
-      rec_obs.append(dict(obs, qpos=envs.data.qpos, mocap_pos=envs.data.mocap_pos))
+      rec_obs.append(snapshot())
     pstate, action = _policy_step(policy, pstate, dict(obs, step=jnp.int32(t)),
                                   jax.random.fold_in(k_pol, t))
     if record:
@@ -288,7 +285,7 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
   lap("other_steps_s")
   result = {"metrics": final_all(envs), "policy_state": pstate}
   if record:
-    rec_obs.append(dict(obs, qpos=envs.data.qpos, mocap_pos=envs.data.mocap_pos))
+    rec_obs.append(snapshot())
     result["obs"] = jax.tree.map(lambda *xs: jnp.stack(xs), *rec_obs)
     result["action"] = jnp.stack(rec_act)
   return result
