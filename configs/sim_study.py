@@ -15,10 +15,12 @@ def get_config():
   c = cfg.get_config("sim")
   c.unlock()
   c.name = "sim_study"
-  c.num_steps = 3000
-  c.batch_size = 128
+  # 6000 x 256 = 1.5M samples, ~90 passes over the 16.8k frames (session 2 ran 3000 x 128,
+  # 23 passes, and its loss was still falling: docs/results.md).
+  c.num_steps = 6000
+  c.batch_size = 256
   c.log_every = 500
-  c.checkpoint_every = 3000
+  c.checkpoint_every = 6000
   c.keep_checkpoints = 1
   c.eval_episodes = 64
   c.eval_max_steps = 120  # SIMPLER WidowX episode length
@@ -42,7 +44,7 @@ def get_config():
   d.in_memory = True
   d.augment = False  # fixed camera and lighting in the sim: train on the renders as evaluated
 
-  c.optim.lr = 3e-4
-  c.optim.warmup_steps = 200
+  c.optim.lr = 5e-4
+  c.optim.warmup_steps = 300
   c.optim.decay = "cosine"
   return c

@@ -114,6 +114,58 @@ def router_report(w: np.ndarray, frames: dict[str, np.ndarray], episode: np.ndar
   return out
 
 
+def predict_chunks(policy, frames: dict[str, np.ndarray], batch: int = 256) -> dict[str, np.ndarray]:
+  """The trained policy's full inference (VLM, router, routed head's DDIM with CFG) on each
+  frame, in fixed-size batches (one compile): normalized_actions [N, H, A], head [N]."""
+  n = len(frames["router_label"])
+  acts, heads = [], []
+  for s in range(0, n, batch):
+    sl = {k: frames[k][s:s + batch] for k in ("image", "tokens", "token_mask")}
+    m = len(sl["image"])
+    sl = {k: np.concatenate([v, np.repeat(v[-1:], batch - m, 0)]) for k, v in sl.items()}
+    out = policy.act_tokens(sl["image"], sl["tokens"], sl["token_mask"])
+    acts.append(out["normalized_actions"][:m])
+    heads.append(out["head"][:m])
+  return {"normalized_actions": np.concatenate(acts), "head": np.concatenate(heads)}
+
+
+def action_report(pred: np.ndarray, frames: dict[str, np.ndarray], scale: np.ndarray) -> dict[str, Any]:
+  """Offline imitation quality on held-out demonstrations: the predicted chunk `pred`
+  [N, H, A] (normalised, as sampled at inference) against the labels frames["actions"].
+  `scale` [A-1]: action units per normalised unit of each arm dim ((q99 - q01) / 2).
+
+  arm_r2_step0: 1 - SSE / SST of the arm dims of the action executed now (per dim and pooled);
+  translation_err_mm_step0: median / mean |dxyz| error of that action; gripper_acc_step0:
+  the binarised gripper against the label; *_on_{arm,gripper}_frames: the same split by the
+  router label. A low R^2 means the policy does not imitate (under-fitting or poor
+  generalisation); a high one with low closed-loop success points at compounding errors."""
+  y = np.asarray(frames["actions"], np.float32)
+  p = np.asarray(pred, np.float32)
+  a_arm = y.shape[-1] - 1
+  lab = np.asarray(frames["router_label"]).astype(bool)
+
+  def r2(sel):
+    yy, pp = y[sel, 0, :a_arm], p[sel, 0, :a_arm]
+    sse = ((pp - yy) ** 2).sum(0)
+    sst = ((yy - yy.mean(0)) ** 2).sum(0)
+    return 1.0 - sse / np.maximum(sst, 1e-12), 1.0 - sse.sum() / max(sst.sum(), 1e-12)
+
+  per_dim, pooled = r2(slice(None))
+  dxyz = (p[:, 0, :3] - y[:, 0, :3]) * np.asarray(scale, np.float32)[:3]
+  err_mm = 1000.0 * np.linalg.norm(dxyz, axis=-1)
+  grip_ok = (p[:, 0, a_arm] >= 0.5) == (y[:, 0, a_arm] >= 0.5)
+  out = {"frames": int(len(y)), "arm_r2_step0": float(pooled),
+         "arm_r2_step0_per_dim": [float(v) for v in per_dim],
+         "arm_rmse_chunk": float(np.sqrt(((p[..., :a_arm] - y[..., :a_arm]) ** 2).mean())),
+         "translation_err_mm_step0": {"median": float(np.median(err_mm)), "mean": float(err_mm.mean())},
+         "gripper_acc_step0": float(grip_ok.mean())}
+  for name, sel in (("arm", ~lab), ("gripper", lab)):
+    if sel.sum() > 1:
+      out[f"arm_r2_step0_on_{name}_frames"] = float(r2(sel)[1])
+      out[f"gripper_acc_step0_on_{name}_frames"] = float(grip_ok[sel].mean())
+  return out
+
+
 def traces_svg(traces: Sequence[dict], title: str, width: int = 720, row_h: int = 120) -> str:
   """A small SVG: per episode, the router weight (blue line) over the gripper label (grey
   bars) and the trajectory weight w_t (orange line), against the step."""
@@ -163,6 +215,9 @@ def summarize(runs: Sequence[dict]) -> dict[str, Any]:
     acc = [r["router"]["accuracy"] for r in rs if r.get("router")]
     if acc:
       out[v]["router_accuracy"] = stat(np.asarray(acc))
+    r2 = [r["imitation"]["arm_r2_step0"] for r in rs if r.get("imitation")]
+    if r2:
+      out[v]["heldout_arm_r2"] = stat(np.asarray(r2))
   return out
 
 
@@ -171,12 +226,14 @@ def markdown_table(summary: dict[str, Any]) -> str:
     return "(no finished runs)"
   tasks = list(next(iter(summary.values()))["tasks"])
   pct = lambda s: f"{100 * s['mean']:.1f} ± {100 * s['half_range']:.1f}"
-  lines = ["| variant | seeds | " + " | ".join(tasks) + " | average | router acc. |",
-           "|---" * (len(tasks) + 4) + "|"]
+  lines = ["| variant | seeds | " + " | ".join(tasks) + " | average | router acc. | held-out arm R² |",
+           "|---" * (len(tasks) + 5) + "|"]
   for v, s in summary.items():
     ra = pct(s["router_accuracy"]) if "router_accuracy" in s else "—"
+    r2 = (f"{s['heldout_arm_r2']['mean']:.3f} ± {s['heldout_arm_r2']['half_range']:.3f}"
+          if "heldout_arm_r2" in s else "—")
     lines.append(f"| {v} | {len(s['seeds'])} | " + " | ".join(pct(s["tasks"][t]) for t in tasks)
-                 + f" | **{pct(s['average'])}** | {ra} |")
+                 + f" | **{pct(s['average'])}** | {ra} | {r2} |")
   return "\n".join(lines)
 
 
@@ -272,6 +329,12 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
       if val is None:
         val = val_frames(config, policy.tokenizer)
       run["router"] = router_report(router_weights(policy, val[0]), *val)
+    if val is None:
+      val = val_frames(config, policy.tokenizer)
+    n_arm = config.model.action_dim - 1
+    scale = np.where(np.asarray(policy.identity), 1.0,
+                     0.5 * (np.asarray(policy.q99) - np.asarray(policy.q01))[:n_arm])
+    run["imitation"] = action_report(predict_chunks(policy, val[0])["normalized_actions"], val[0], scale)
     run["seconds"]["total"] = time.time() - t0
     run_times.append(run["seconds"]["total"])
     results["runs"].append(run)
@@ -281,6 +344,8 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
     per_task = ", ".join(f"{k} {r['success']:.2f}" for k, r in ev["tasks"].items())
     log(f"{v} seed {seed}: success {ev['average']:.3f} ({per_task}); "
         f"router acc {run.get('router', {}).get('accuracy', float('nan')):.3f}; "
+        f"held-out arm R2 {run['imitation']['arm_r2_step0']:.3f}, "
+        f"gripper acc {run['imitation']['gripper_acc_step0']:.3f}; "
         f"train {t_train:.0f}s eval {t_eval:.0f}s")
   results["summary"] = summarize(results["runs"])
   results["timing"]["elapsed_s"] = time.time() - t_start

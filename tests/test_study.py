@@ -63,5 +63,31 @@ def test_summary_mean_spread_and_table():
   assert "router_accuracy" not in s["dam_off"] and s["dam_off"]["average"]["half_range"] == 0.0
   table = study.markdown_table(s).splitlines()
   assert table[0].startswith("| variant | seeds | a | b | average |")
-  assert table[2] == "| full | 2 | 50.0 ± 10.0 | 70.0 ± 10.0 | **60.0 ± 10.0** | 85.0 ± 5.0 |"
-  assert table[3].endswith("| **30.0 ± 0.0** | — |")
+  assert table[2] == "| full | 2 | 50.0 ± 10.0 | 70.0 ± 10.0 | **60.0 ± 10.0** | 85.0 ± 5.0 | — |"
+  assert table[3].endswith("| **30.0 ± 0.0** | — | — |")
+
+
+def test_action_report_r2_translation_and_gripper():
+  rng = np.random.default_rng(0)
+  n, h = 200, 4
+  y = rng.uniform(-1, 1, (n, h, 7)).astype(np.float32)
+  y[..., 6] = (rng.uniform(size=(n, h)) > 0.5)
+  labels = (np.arange(n) % 2).astype(np.int32)
+  frames = {"actions": y, "router_label": labels}
+  scale = np.full(6, 0.01, np.float32)  # 1 normalised unit = 1 cm
+  perfect = study.action_report(y.copy(), frames, scale)
+  assert perfect["arm_r2_step0"] == pytest.approx(1.0)
+  assert perfect["translation_err_mm_step0"]["mean"] == pytest.approx(0.0, abs=1e-6)
+  assert perfect["gripper_acc_step0"] == 1.0
+  # predicting the label mean scores R^2 = 0; an x error of 0.5 normalised units is 5 mm
+  mean = np.broadcast_to(y.mean(0, keepdims=True), y.shape).copy()
+  mean[..., 6] = y[..., 6]
+  assert study.action_report(mean, frames, scale)["arm_r2_step0"] == pytest.approx(0.0, abs=1e-5)
+  off = y.copy()
+  off[:, 0, 0] += 0.5
+  off[labels == 1, 0, 6] = 1 - off[labels == 1, 0, 6]  # gripper wrong on every "gripper" frame
+  rep = study.action_report(off, frames, scale)
+  assert rep["translation_err_mm_step0"]["median"] == pytest.approx(5.0, rel=1e-4)
+  assert rep["gripper_acc_step0"] == pytest.approx(0.5)
+  assert rep["gripper_acc_step0_on_arm_frames"] == 1.0 and rep["gripper_acc_step0_on_gripper_frames"] == 0.0
+  assert rep["arm_r2_step0_per_dim"][1] == pytest.approx(1.0) and rep["arm_r2_step0_per_dim"][0] < 1.0
