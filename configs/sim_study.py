@@ -1,7 +1,8 @@
 """The simulation study (issue 10; docs/results.md): a small DAM-VLA trained from scratch on
-the MJX demonstrations on one GPU, then evaluated on the four tasks. Sized so that the whole
-study (record the data once, 4 variants x 2 seeds, train + evaluate each) fits one 10-minute
-GPU command: `python -m damvla_jax.study --config=sim_study`.
+the MJX demonstrations on one GPU, then evaluated on the four tasks. One 10-minute GPU
+command records the data and trains + evaluates the headline pair (full DAM-VLA and the
+single-head baseline) for a seed or two; `python -m damvla_jax.study --config=sim_study`
+resumes from its results file for the rest (docs/results.md).
 
 Differences from `sim` (the CPU-sized README job): 128 demonstrations per task rendered at the
 model's image size (112 px = 8 x 8 patches of 14 px, so training and evaluation see the same
