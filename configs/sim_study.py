@@ -43,7 +43,8 @@ def get_config():
   d.mjx_image_size = 112
   d.mjx_record_batch = 256
   d.in_memory = True
-  d.augment = False  # fixed camera and lighting in the sim: train on the renders as evaluated
+  d.augment = False  # fixed camera and lighting in the sim: no crop-resize or colour jitter
+  d.shift_pad = 6  # but DrQ's random shift (+-6 px, on device): position generalisation
 
   c.optim.lr = 5e-4
   c.optim.warmup_steps = 300

@@ -68,6 +68,20 @@ def fake_batch(config, batch_size: int | None = None, seed: int = 0) -> dict[str
   }
 
 
+def random_shift(images: jax.Array, key: jax.Array, pad: int) -> jax.Array:
+  """Device-side augmentation (DrQ's random shift): each image of uint8[B, S, S, 3] padded by
+  `pad` pixels (edges repeated) and cropped back to S x S at its own random offset in
+  [0, 2 pad]^2, i.e. translated by up to +-pad pixels. pad = 0 is the identity. Runs inside
+  the jitted train step (data.shift_pad), so the in-memory pipeline stays a pure gather."""
+  if pad <= 0:
+    return images
+  b, h, w, _ = images.shape
+  padded = jnp.pad(images, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+  off = jax.random.randint(key, (b, 2), 0, 2 * pad + 1)
+  crop = lambda img, o: jax.lax.dynamic_slice(img, (o[0], o[1], 0), (h, w, img.shape[-1]))
+  return jax.vmap(crop)(padded, off)
+
+
 def validate(batch: dict, config, where: str = "batch") -> None:
   """Raises a ValueError naming the key, the expected and the actual shape/dtype."""
   spec = batch_spec(config, batch_size=np.shape(batch.get("tokens", np.zeros((0, 0))))[0])

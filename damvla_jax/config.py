@@ -129,6 +129,7 @@ def base_config() -> ConfigDict:
   d.augment = True
   d.num_workers = 0
   d.in_memory = False  # decode every frame once into host RAM (small datasets: the MJX data)
+  d.shift_pad = 0  # > 0: random shift of every image by up to +-shift_pad px in the train step
   d.stats_path = ""
   # The embedded MJX demonstration dataset (data.name = "mjx_widowx"): recorded into
   # data.data_dir on first use when it is not there.

@@ -22,6 +22,8 @@ from damvla_jax import batch as batch_lib
 from damvla_jax import losses, sharding
 from damvla_jax.model import damvla
 
+SHIFT_STREAM = 1000  # fold_in index of the augmentation's key (the loss folds in 0, 1 per head)
+
 
 @flax.struct.dataclass
 class TrainState:
@@ -114,6 +116,9 @@ class Trainer:
   def _train_step(self, state: TrainState, batch):
     with sharding.use_mesh(self.mesh):
       rng = jax.random.fold_in(jax.random.key(self.config.seed), state.step)
+      if self.config.data.shift_pad:
+        batch = dict(batch, image=batch_lib.random_shift(
+            batch["image"], jax.random.fold_in(rng, SHIFT_STREAM), self.config.data.shift_pad))
       metrics, grads = self.loss_and_grads(state.params, batch, rng)
       updates, opt_state = self.tx.update(grads, state.opt_state, state.params)
       params = optax.apply_updates(state.params, updates)

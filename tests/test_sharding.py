@@ -73,3 +73,28 @@ def test_make_mesh_errors():
   with pytest.raises(ValueError, match="at most one axis"):
     sharding.make_mesh(dict(data=-1, fsdp=-1, tensor=1))
   assert sharding.make_mesh(dict(data=2, fsdp=-1, tensor=1)).shape["fsdp"] == 4
+
+
+def test_random_shift_translates_each_image_within_pad():
+  rng = np.random.default_rng(0)
+  imgs = np.zeros((16, 20, 20, 3), np.uint8)
+  imgs[:, 10, 10] = 255  # one bright pixel, away from the edges
+  imgs[:, :, :, 1] = rng.integers(0, 255, (16, 20, 20))  # channel 1: texture to match
+  key = jax.random.key(3)
+  assert np.array_equal(np.asarray(B.random_shift(jnp.asarray(imgs), key, 0)), imgs)
+  # on the 8-device mesh, batch sharded over data: same result as on one device
+  mesh = sharding.make_mesh(dict(data=8, fsdp=1, tensor=1))
+  sharded = jax.device_put(imgs, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data")))
+  out = np.asarray(jax.jit(B.random_shift, static_argnums=2)(sharded, key, 3))
+  assert np.array_equal(out, np.asarray(B.random_shift(jnp.asarray(imgs), key, 3)))
+  assert out.shape == imgs.shape
+  shifts = []
+  for i in range(16):
+    (y,), (x,) = np.nonzero(out[i, :, :, 0] == 255)
+    dy, dx = 10 - y, 10 - x
+    assert abs(dy) <= 3 and abs(dx) <= 3
+    # the whole image moved by the same offset (the texture channel agrees)
+    assert np.array_equal(out[i, 3:17, 3:17, 1], imgs[i, 3 + dy:17 + dy, 3 + dx:17 + dx, 1])
+    shifts.append((dy, dx))
+  assert len(set(shifts)) > 4  # each image draws its own offset
+  assert not np.array_equal(out, np.asarray(B.random_shift(jnp.asarray(imgs), jax.random.key(4), 3)))
