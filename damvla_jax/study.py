@@ -77,17 +77,21 @@ def val_frames(config, tokenizer) -> tuple[dict[str, np.ndarray], np.ndarray]:
   return pipeline.load_frames(h, tokenizer, config, range(h.ds.num_episodes)), h.step_index()[:, 0]
 
 
-def router_weights(policy, frames: dict[str, np.ndarray], batch: int = 256) -> np.ndarray:
-  """sigmoid(router logit) of the trained model on each frame (Policy.router_weight, in
-  fixed-size batches: one compile)."""
-  n = len(frames["router_label"])
-  out = []
+def padded_batches(frames: dict[str, np.ndarray], batch: int = 256):
+  """Yields (images, tokens, token_mask, m): consecutive frames in fixed-size batches (the
+  last padded by repeating its final frame, so every call has one shape: one compile), m =
+  how many rows are real."""
+  n = len(frames["image"])
   for s in range(0, n, batch):
-    sl = {k: frames[k][s:s + batch] for k in ("image", "tokens", "token_mask")}
-    m = len(sl["image"])
-    sl = {k: np.concatenate([v, np.repeat(v[-1:], batch - m, 0)]) for k, v in sl.items()}
-    out.append(np.asarray(policy.router_weight(sl["image"], sl["tokens"], sl["token_mask"]))[:m])
-  return np.concatenate(out)
+    sl = [frames[k][s:s + batch] for k in ("image", "tokens", "token_mask")]
+    m = len(sl[0])
+    yield (*(np.concatenate([v, np.repeat(v[-1:], batch - m, 0)]) for v in sl), m)
+
+
+def router_weights(policy, frames: dict[str, np.ndarray], batch: int = 256) -> np.ndarray:
+  """sigmoid(router logit) of the trained model on each frame (Policy.router_weight)."""
+  return np.concatenate([np.asarray(policy.router_weight(img, tok, mask))[:m]
+                         for img, tok, mask, m in padded_batches(frames, batch)])
 
 
 def router_report(w: np.ndarray, frames: dict[str, np.ndarray], episode: np.ndarray,
@@ -116,17 +120,9 @@ def router_report(w: np.ndarray, frames: dict[str, np.ndarray], episode: np.ndar
 
 def predict_chunks(policy, frames: dict[str, np.ndarray], batch: int = 256) -> dict[str, np.ndarray]:
   """The trained policy's full inference (VLM, router, routed head's DDIM with CFG) on each
-  frame, in fixed-size batches (one compile): normalized_actions [N, H, A], head [N]."""
-  n = len(frames["router_label"])
-  acts, heads = [], []
-  for s in range(0, n, batch):
-    sl = {k: frames[k][s:s + batch] for k in ("image", "tokens", "token_mask")}
-    m = len(sl["image"])
-    sl = {k: np.concatenate([v, np.repeat(v[-1:], batch - m, 0)]) for k, v in sl.items()}
-    out = policy.act_tokens(sl["image"], sl["tokens"], sl["token_mask"])
-    acts.append(out["normalized_actions"][:m])
-    heads.append(out["head"][:m])
-  return {"normalized_actions": np.concatenate(acts), "head": np.concatenate(heads)}
+  frame: normalized_actions [N, H, A], head [N]."""
+  outs = [(policy.act_tokens(img, tok, mask), m) for img, tok, mask, m in padded_batches(frames, batch)]
+  return {k: np.concatenate([o[k][:m] for o, m in outs]) for k in ("normalized_actions", "head")}
 
 
 def action_report(pred: np.ndarray, frames: dict[str, np.ndarray], scale: np.ndarray) -> dict[str, Any]:

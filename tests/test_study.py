@@ -91,3 +91,14 @@ def test_action_report_r2_translation_and_gripper():
   assert rep["gripper_acc_step0"] == pytest.approx(0.5)
   assert rep["gripper_acc_step0_on_arm_frames"] == 1.0 and rep["gripper_acc_step0_on_gripper_frames"] == 0.0
   assert rep["arm_r2_step0_per_dim"][1] == pytest.approx(1.0) and rep["arm_r2_step0_per_dim"][0] < 1.0
+
+
+def test_padded_batches_cover_every_frame_once_with_one_shape():
+  frames = {"image": np.arange(10)[:, None], "tokens": np.arange(10)[:, None] * 2,
+            "token_mask": np.ones((10, 1), bool)}
+  got = list(study.padded_batches(frames, batch=4))
+  assert [m for *_, m in got] == [4, 4, 2]
+  assert all(img.shape == (4, 1) for img, *_ in got)
+  real = np.concatenate([img[:m, 0] for img, _, _, m in got])
+  assert real.tolist() == list(range(10))
+  assert got[-1][0][:, 0].tolist() == [8, 9, 9, 9] and got[-1][1][:, 0].tolist() == [16, 18, 18, 18]
