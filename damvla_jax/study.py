@@ -281,7 +281,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
   results["timing"]["record_val_s"] = time.time() - t1
   log(f"data ready: {results['timing']}")
   run_times: list[float] = []
-  val = None  # the held-out frames, loaded at the first run with a router (same for every run)
+  val = None  # the held-out frames, loaded at the first run (the same for every run)
   # The headline comparison first (the first two variants, every seed), then the rest, so a
   # cut-off study still has seeds for DAM-VLA against the baseline.
   order = ([(v, s) for s in seeds for v in variants[:2]] +
@@ -321,12 +321,10 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
       run["eval_no_ensemble"] = eval_lib.evaluate(
           policy_lib.make_sim_policy(policy, ensemble_horizon=None), "all", episodes, EVAL_SEED,
           config.model.image_size, config.eval_max_steps, batch_size=eval_batch)
-    if config.ablation.dam:
-      if val is None:
-        val = val_frames(config, policy.tokenizer)
-      run["router"] = router_report(router_weights(policy, val[0]), *val)
     if val is None:
       val = val_frames(config, policy.tokenizer)
+    if config.ablation.dam:
+      run["router"] = router_report(router_weights(policy, val[0]), *val)
     n_arm = config.model.action_dim - 1
     scale = np.where(np.asarray(policy.identity), 1.0,
                      0.5 * (np.asarray(policy.q99) - np.asarray(policy.q01))[:n_arm])

@@ -8,9 +8,8 @@ actions (held-out R^2 near 0 and below 0). This probe asks the narrower question
 depend on. Frames are episode starts (`rollout.reset` + the JAX renderer, all four tasks, random
 layouts; the arm at its home pose). A DINOv2-style tower of `vision.ViT` (CLS + registers), the
 same module as the policy's, is trained with a linear read-out of the CLS token and the mean
-patch to regress the object's x, y (scaled to [-1, 1] over the layout ranges of
-`tasks.sample_layout`) and its yaw modulo the object's symmetry, as (cos, sin) of
-2 pi yaw / period. Test frames come from another seed.
+patch to regress the object's x, y (scaled to [-1, 1] over `tasks.sample_layout`'s ranges)
+and its yaw modulo the object's symmetry, as (cos, sin) of 2 pi yaw / period. Test frames come from another seed.
 
 Reported per patch size: R^2 of x and y, and the median yaw error in degrees (a guess that
 ignores the image scores period / 4: 45 degrees for the elongated objects, 22.5 for the block).
@@ -31,11 +30,6 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 import optax
-
-# The object's x, y ranges of tasks.sample_layout (either side of the workspace in y).
-X_RANGE = (0.24, 0.36)
-Y_RANGE = (-0.13, 0.13)
-
 
 def render_layouts(n: int, image_size: int, seed: int, batch: int = 64) -> dict[str, np.ndarray]:
   """n episode-start frames (tasks cycled) -> image uint8[n, S, S, 3], obj_pos [n, 3],
@@ -59,7 +53,9 @@ def targets(frames: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
   period = np.asarray([t.grasp_yaw_period for t in tasks.TASKS], np.float32)[frames["task_id"]]
   scale = lambda v, lo, hi: 2.0 * (v - lo) / (hi - lo) - 1.0
   ang = 2.0 * np.pi * frames["obj_yaw"] / period
-  y = np.stack([scale(frames["obj_pos"][:, 0], *X_RANGE), scale(frames["obj_pos"][:, 1], *Y_RANGE),
+  y_max = tasks.OBJ_ABS_Y_RANGE[1]  # either side of the workspace
+  y = np.stack([scale(frames["obj_pos"][:, 0], *tasks.OBJ_X_RANGE),
+                scale(frames["obj_pos"][:, 1], -y_max, y_max),
                 np.cos(ang), np.sin(ang)], -1)
   return y.astype(np.float32), period
 

@@ -68,14 +68,19 @@ def _table(field: str) -> jax.Array:
   return jnp.asarray(np.array([getattr(t, field) for t in TASKS], np.float32))
 
 
+# Where sample_layout puts the object: x (depth) range, and |y| range on either side.
+OBJ_X_RANGE = (0.24, 0.36)
+OBJ_ABS_Y_RANGE = (0.05, 0.13)
+
+
 def sample_layout(key: jax.Array, task_id: jax.Array) -> dict[str, jax.Array]:
   """Initial poses for one episode. Object and target on opposite sides of the workspace
   (y), each at a random depth (x); the object gets a random yaw, the target a small one.
   Returns obj_pos float[3], obj_yaw float[], target_pos float[3]."""
   k1, k2, k3, k4, k5 = jax.random.split(key, 5)
   side = jnp.where(jax.random.bernoulli(k1), 1.0, -1.0)
-  ox = jax.random.uniform(k2, (), minval=0.24, maxval=0.36)
-  oy = side * jax.random.uniform(k3, (), minval=0.05, maxval=0.13)
+  ox = jax.random.uniform(k2, (), minval=OBJ_X_RANGE[0], maxval=OBJ_X_RANGE[1])
+  oy = side * jax.random.uniform(k3, (), minval=OBJ_ABS_Y_RANGE[0], maxval=OBJ_ABS_Y_RANGE[1])
   tx = jax.random.uniform(k4, (), minval=0.25, maxval=0.36)
   ty = -side * jax.random.uniform(k5, (), minval=0.07, maxval=0.13)
   yaw = jax.random.uniform(jax.random.fold_in(key, 7), (), minval=-np.pi, maxval=np.pi)
