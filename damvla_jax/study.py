@@ -41,6 +41,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 EVAL_SEED = 2026   # the same initial poses for every variant and training seed
 VAL_SEED = 7777    # held-out demonstrations for the router diagnostics
+TRAIN_REPORT_EPISODES = 32  # training episodes scored like the held-out ones (imitation_train)
 
 
 def variant_config(base_name: str, overrides: Sequence[str], variant: str, seed: int):
@@ -69,12 +70,22 @@ def ensure_val_split(config, episodes_per_task: int) -> None:
                                  image_size=(d.mjx_image_size, d.mjx_image_size))
 
 
-def val_frames(config, tokenizer) -> tuple[dict[str, np.ndarray], np.ndarray]:
-  """Frames of the val split through the training transform (router labels, weights, tokens,
-  images) and the episode index of each frame."""
+def split_frames(config, tokenizer, split: str, episodes: int | None = None
+                 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+  """Frames of one split through the training transform (router labels, weights, tokens,
+  images) and the episode index of each frame: every episode, or `episodes` of them spread
+  evenly over the split (the splits are recorded task by task)."""
   from damvla_jax.data import pipeline
-  (h,) = pipeline.open_datasets(config, "val")
-  return pipeline.load_frames(h, tokenizer, config, range(h.ds.num_episodes)), h.step_index()[:, 0]
+  (h,) = pipeline.open_datasets(config, split)
+  n = h.ds.num_episodes
+  chosen = range(n) if episodes is None or episodes >= n else np.linspace(0, n - 1, episodes).astype(int)
+  ep = h.step_index()[:, 0]
+  return pipeline.load_frames(h, tokenizer, config, chosen), ep[np.isin(ep, chosen)]
+
+
+def val_frames(config, tokenizer) -> tuple[dict[str, np.ndarray], np.ndarray]:
+  """Every frame of the held-out "val" split (split_frames)."""
+  return split_frames(config, tokenizer, "val")
 
 
 def padded_batches(frames: dict[str, np.ndarray], batch: int = 256):
@@ -214,6 +225,9 @@ def summarize(runs: Sequence[dict]) -> dict[str, Any]:
     r2 = [r["imitation"]["arm_r2_step0"] for r in rs if r.get("imitation")]
     if r2:
       out[v]["heldout_arm_r2"] = stat(np.asarray(r2))
+    r2 = [r["imitation_train"]["arm_r2_step0"] for r in rs if r.get("imitation_train")]
+    if r2:
+      out[v]["train_arm_r2"] = stat(np.asarray(r2))
   return out
 
 
@@ -282,6 +296,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
   log(f"data ready: {results['timing']}")
   run_times: list[float] = []
   val = None  # the held-out frames, loaded at the first run (the same for every run)
+  train_frames = None  # as many training episodes, for the same report on fitted data
   # The headline comparison first (the first two variants, every seed), then the rest, so a
   # cut-off study still has seeds for DAM-VLA against the baseline.
   order = ([(v, s) for s in seeds for v in variants[:2]] +
@@ -329,6 +344,11 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
     scale = np.where(np.asarray(policy.identity), 1.0,
                      0.5 * (np.asarray(policy.q99) - np.asarray(policy.q01))[:n_arm])
     run["imitation"] = action_report(predict_chunks(policy, val[0])["normalized_actions"], val[0], scale)
+    # The same on training demonstrations: fitting (train) against generalising (held out).
+    if train_frames is None:
+      train_frames = split_frames(config, policy.tokenizer, config.data.split, TRAIN_REPORT_EPISODES)[0]
+    run["imitation_train"] = action_report(
+        predict_chunks(policy, train_frames)["normalized_actions"], train_frames, scale)
     run["seconds"]["total"] = time.time() - t0
     run_times.append(run["seconds"]["total"])
     results["runs"].append(run)
@@ -338,7 +358,8 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
     per_task = ", ".join(f"{k} {r['success']:.2f}" for k, r in ev["tasks"].items())
     log(f"{v} seed {seed}: success {ev['average']:.3f} ({per_task}); "
         f"router acc {run.get('router', {}).get('accuracy', float('nan')):.3f}; "
-        f"held-out arm R2 {run['imitation']['arm_r2_step0']:.3f}, "
+        f"arm R2 held-out {run['imitation']['arm_r2_step0']:.3f} / "
+        f"train {run['imitation_train']['arm_r2_step0']:.3f}, "
         f"gripper acc {run['imitation']['gripper_acc_step0']:.3f}; "
         f"train {t_train:.0f}s eval {t_eval:.0f}s")
   results["summary"] = summarize(results["runs"])

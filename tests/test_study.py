@@ -102,3 +102,27 @@ def test_padded_batches_cover_every_frame_once_with_one_shape():
   real = np.concatenate([img[:m, 0] for img, _, _, m in got])
   assert real.tolist() == list(range(10))
   assert got[-1][0][:, 0].tolist() == [8, 9, 9, 9] and got[-1][1][:, 0].tolist() == [16, 18, 18, 18]
+
+
+def test_split_frames_spreads_chosen_episodes_over_the_split(oxe_debug_dir, tmp_path):
+  """study.split_frames on the real Bridge shard: `episodes` of them spread from the first to
+  the last, every frame of each, and the episode index matching the frames."""
+  from damvla_jax import config as cfg
+  from damvla_jax.data import pipeline
+  c = cfg.get_config("debug")
+  c.unlock()
+  c.data.update(name="bridge", data_dir=str(oxe_debug_dir), cache_dir=str(tmp_path))
+  handles = pipeline.open_datasets(c)
+  tok = pipeline.make_tokenizer(c, handles)
+  lengths = np.asarray(handles[0].episode_lengths)
+  frames, ep = study.split_frames(c, tok, "train", episodes=4)
+  chosen = np.linspace(0, len(lengths) - 1, 4).astype(int)
+  assert chosen[0] == 0 and chosen[-1] == len(lengths) - 1
+  np.testing.assert_array_equal(np.unique(ep), chosen)
+  assert len(frames["image"]) == len(ep) == lengths[chosen].sum()
+  for e in chosen:  # each chosen episode's frames are contiguous, in step order
+    assert (ep == e).sum() == lengths[e]
+  whole, ep_all = study.split_frames(c, tok, "train", episodes=None)
+  assert len(ep_all) == lengths.sum() and len(whole["actions"]) == lengths.sum()
+  first = ep_all == chosen[1]
+  np.testing.assert_array_equal(whole["actions"][first], frames["actions"][ep == chosen[1]])
