@@ -236,14 +236,14 @@ def markdown_table(summary: dict[str, Any]) -> str:
     return "(no finished runs)"
   tasks = list(next(iter(summary.values()))["tasks"])
   pct = lambda s: f"{100 * s['mean']:.1f} ± {100 * s['half_range']:.1f}"
-  lines = ["| variant | seeds | " + " | ".join(tasks) + " | average | router acc. | held-out arm R² |",
-           "|---" * (len(tasks) + 5) + "|"]
+  lines = ["| variant | seeds | " + " | ".join(tasks)
+           + " | average | router acc. | held-out arm R² | train arm R² |",
+           "|---" * (len(tasks) + 6) + "|"]
   for v, s in summary.items():
     ra = pct(s["router_accuracy"]) if "router_accuracy" in s else "—"
-    r2 = (f"{s['heldout_arm_r2']['mean']:.3f} ± {s['heldout_arm_r2']['half_range']:.3f}"
-          if "heldout_arm_r2" in s else "—")
+    r2 = lambda k: f"{s[k]['mean']:.3f} ± {s[k]['half_range']:.3f}" if k in s else "—"
     lines.append(f"| {v} | {len(s['seeds'])} | " + " | ".join(pct(s["tasks"][t]) for t in tasks)
-                 + f" | **{pct(s['average'])}** | {ra} | {r2} |")
+                 + f" | **{pct(s['average'])}** | {ra} | {r2('heldout_arm_r2')} | {r2('train_arm_r2')} |")
   return "\n".join(lines)
 
 

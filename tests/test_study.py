@@ -42,16 +42,18 @@ def test_router_report_counts_against_labels():
   assert len(root.findall("{http://www.w3.org/2000/svg}rect")) == 2  # one bar per gripper frame
 
 
-def _run(variant, seed, avg, tasks, acc=None):
+def _run(variant, seed, avg, tasks, acc=None, r2=None):
   r = {"variant": variant, "seed": seed,
        "eval": {"average": avg, "tasks": {k: {"success": v} for k, v in tasks.items()}}}
   if acc is not None:
     r["router"] = {"accuracy": acc}
+  if r2 is not None:  # (held-out, train) arm R^2
+    r["imitation"], r["imitation_train"] = ({"arm_r2_step0": x} for x in r2)
   return r
 
 
 def test_summary_mean_spread_and_table():
-  runs = [_run("full", 0, 0.7, {"a": 0.6, "b": 0.8}, 0.9), _run("full", 1, 0.5, {"a": 0.4, "b": 0.6}, 0.8),
+  runs = [_run("full", 0, 0.7, {"a": 0.6, "b": 0.8}, 0.9), _run("full", 1, 0.5, {"a": 0.4, "b": 0.6}, 0.8, r2=(0.2, 0.5)),
           _run("dam_off", 0, 0.3, {"a": 0.2, "b": 0.4}), {"variant": "tw_off", "seed": 0}]
   s = study.summarize(runs)
   assert set(s) == {"full", "dam_off"}  # a run without an evaluation is not summarised
@@ -63,8 +65,10 @@ def test_summary_mean_spread_and_table():
   assert "router_accuracy" not in s["dam_off"] and s["dam_off"]["average"]["half_range"] == 0.0
   table = study.markdown_table(s).splitlines()
   assert table[0].startswith("| variant | seeds | a | b | average |")
-  assert table[2] == "| full | 2 | 50.0 ± 10.0 | 70.0 ± 10.0 | **60.0 ± 10.0** | 85.0 ± 5.0 | — |"
-  assert table[3].endswith("| **30.0 ± 0.0** | — | — |")
+  assert s["full"]["heldout_arm_r2"]["values"] == [0.2] and s["full"]["train_arm_r2"]["mean"] == 0.5
+  assert table[2] == ("| full | 2 | 50.0 ± 10.0 | 70.0 ± 10.0 | **60.0 ± 10.0** | 85.0 ± 5.0 "
+                      "| 0.200 ± 0.000 | 0.500 ± 0.000 |")
+  assert table[3].endswith("| **30.0 ± 0.0** | — | — | — |")
 
 
 def test_action_report_r2_translation_and_gripper():
