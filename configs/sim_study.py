@@ -5,8 +5,14 @@ single-head baseline) for a seed or two; `python -m damvla_jax.study --config=si
 resumes from its results file for the rest (docs/results.md).
 
 Differences from `sim` (the CPU-sized README job): 128 demonstrations per task rendered at the
-model's image size (112 px = 8 x 8 patches of 14 px, so training and evaluation see the same
-renders), wider towers / LLM / heads, bf16, frames decoded once into memory (data.in_memory).
+model's image size (112 px, so training and evaluation see the same renders), 7 px patches
+(16 x 16 tokens per tower), wider towers / LLM / heads, bf16, frames decoded once into memory
+(data.in_memory).
+
+Patches: session 4 (docs/results.md) measured 7 px against the 14 px of sessions 2-3 (8 x 8
+tokens, ~8 cm of table per patch) with everything else equal: average success rose from 6.4%
+to 18.6% (DAM-VLA) and from 5.5% to 18.9% (single head). To rerun the 14 px study, add
+--config.model.dino.patch_size=14 --config.model.siglip.patch_size=14.
 """
 
 from damvla_jax import config as cfg
@@ -28,8 +34,8 @@ def get_config():
 
   m = c.model
   m.image_size = 112
-  m.dino.update(width=128, depth=4, heads=4, mlp_dim=512)
-  m.siglip.update(width=128, depth=4, heads=4, mlp_dim=512)
+  m.dino.update(width=128, depth=4, heads=4, mlp_dim=512, patch_size=7)
+  m.siglip.update(width=128, depth=4, heads=4, mlp_dim=512, patch_size=7)
   m.projector_hidden = (512, 256)
   m.llm.update(vocab_size=1024, width=256, depth=4, heads=4, kv_heads=2, mlp_dim=688)
   m.head.update(width=128, depth=4, heads=4)
