@@ -42,6 +42,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
 EVAL_SEED = 2026   # the same initial poses for every variant and training seed
 VAL_SEED = 7777    # held-out demonstrations for the router diagnostics
 TRAIN_REPORT_EPISODES = 32  # training episodes scored like the held-out ones (imitation_train)
+MEAN_SAMPLES = 4  # diffusion samples averaged per frame for the *_mean imitation reports
 
 
 def variant_config(base_name: str, overrides: Sequence[str], variant: str, seed: int):
@@ -136,6 +137,14 @@ def predict_chunks(policy, frames: dict[str, np.ndarray], batch: int = 256) -> d
   return {k: np.concatenate([o[k][:m] for o, m in outs]) for k in ("normalized_actions", "head")}
 
 
+def sample_predictions(policy, frames: dict[str, np.ndarray], samples: int, batch: int = 256
+                       ) -> tuple[np.ndarray, np.ndarray]:
+  """`samples` independent inference passes over `frames` (fresh diffusion noise each; the
+  VLM and router are deterministic): (the first pass's chunks, their mean) [N, H, A]."""
+  preds = [predict_chunks(policy, frames, batch)["normalized_actions"] for _ in range(max(1, samples))]
+  return preds[0], np.mean(preds, axis=0)
+
+
 def action_report(pred: np.ndarray, frames: dict[str, np.ndarray], scale: np.ndarray) -> dict[str, Any]:
   """Offline imitation quality on held-out demonstrations: the predicted chunk `pred`
   [N, H, A] (normalised, as sampled at inference) against the labels frames["actions"].
@@ -225,9 +234,11 @@ def summarize(runs: Sequence[dict]) -> dict[str, Any]:
     r2 = [r["imitation"]["arm_r2_step0"] for r in rs if r.get("imitation")]
     if r2:
       out[v]["heldout_arm_r2"] = stat(np.asarray(r2))
-    r2 = [r["imitation_train"]["arm_r2_step0"] for r in rs if r.get("imitation_train")]
-    if r2:
-      out[v]["train_arm_r2"] = stat(np.asarray(r2))
+    for key, name in (("imitation_train", "train_arm_r2"), ("imitation_mean", "heldout_arm_r2_mean"),
+                      ("imitation_train_mean", "train_arm_r2_mean")):
+      r2 = [r[key]["arm_r2_step0"] for r in rs if r.get(key)]
+      if r2:
+        out[v][name] = stat(np.asarray(r2))
   return out
 
 
@@ -237,13 +248,16 @@ def markdown_table(summary: dict[str, Any]) -> str:
   tasks = list(next(iter(summary.values()))["tasks"])
   pct = lambda s: f"{100 * s['mean']:.1f} ± {100 * s['half_range']:.1f}"
   lines = ["| variant | seeds | " + " | ".join(tasks)
-           + " | average | router acc. | held-out arm R² | train arm R² |",
-           "|---" * (len(tasks) + 6) + "|"]
+           + " | average | router acc. | held-out arm R² | train arm R² | held-out, mean of samples"
+           " | train, mean of samples |",
+           "|---" * (len(tasks) + 8) + "|"]
   for v, s in summary.items():
     ra = pct(s["router_accuracy"]) if "router_accuracy" in s else "—"
     r2 = lambda k: f"{s[k]['mean']:.3f} ± {s[k]['half_range']:.3f}" if k in s else "—"
     lines.append(f"| {v} | {len(s['seeds'])} | " + " | ".join(pct(s["tasks"][t]) for t in tasks)
-                 + f" | **{pct(s['average'])}** | {ra} | {r2('heldout_arm_r2')} | {r2('train_arm_r2')} |")
+                 + f" | **{pct(s['average'])}** | {ra} | "
+                 + " | ".join(r2(k) for k in ("heldout_arm_r2", "train_arm_r2", "heldout_arm_r2_mean",
+                                              "train_arm_r2_mean")) + " |")
   return "\n".join(lines)
 
 
@@ -343,12 +357,17 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
     n_arm = config.model.action_dim - 1
     scale = np.where(np.asarray(policy.identity), 1.0,
                      0.5 * (np.asarray(policy.q99) - np.asarray(policy.q01))[:n_arm])
-    run["imitation"] = action_report(predict_chunks(policy, val[0])["normalized_actions"], val[0], scale)
+    # The executed action is one diffusion sample; the mean of MEAN_SAMPLES samples estimates
+    # the policy's conditional mean, so the gap between the two reports is sampling noise.
+    one, mean = sample_predictions(policy, val[0], MEAN_SAMPLES)
+    run["imitation"] = action_report(one, val[0], scale)
+    run["imitation_mean"] = dict(action_report(mean, val[0], scale), samples=MEAN_SAMPLES)
     # The same on training demonstrations: fitting (train) against generalising (held out).
     if train_frames is None:
       train_frames = split_frames(config, policy.tokenizer, config.data.split, TRAIN_REPORT_EPISODES)[0]
-    run["imitation_train"] = action_report(
-        predict_chunks(policy, train_frames)["normalized_actions"], train_frames, scale)
+    one, mean = sample_predictions(policy, train_frames, MEAN_SAMPLES)
+    run["imitation_train"] = action_report(one, train_frames, scale)
+    run["imitation_train_mean"] = dict(action_report(mean, train_frames, scale), samples=MEAN_SAMPLES)
     run["seconds"]["total"] = time.time() - t0
     run_times.append(run["seconds"]["total"])
     results["runs"].append(run)
@@ -358,8 +377,10 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
     per_task = ", ".join(f"{k} {r['success']:.2f}" for k, r in ev["tasks"].items())
     log(f"{v} seed {seed}: success {ev['average']:.3f} ({per_task}); "
         f"router acc {run.get('router', {}).get('accuracy', float('nan')):.3f}; "
-        f"arm R2 held-out {run['imitation']['arm_r2_step0']:.3f} / "
-        f"train {run['imitation_train']['arm_r2_step0']:.3f}, "
+        f"arm R2 held-out {run['imitation']['arm_r2_step0']:.3f} "
+        f"(mean of {MEAN_SAMPLES}: {run['imitation_mean']['arm_r2_step0']:.3f}) / "
+        f"train {run['imitation_train']['arm_r2_step0']:.3f} "
+        f"({run['imitation_train_mean']['arm_r2_step0']:.3f}), "
         f"gripper acc {run['imitation']['gripper_acc_step0']:.3f}; "
         f"train {t_train:.0f}s eval {t_eval:.0f}s")
   results["summary"] = summarize(results["runs"])

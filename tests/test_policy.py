@@ -272,3 +272,22 @@ def test_from_checkpoint_round_trip(setup, tokenizer_path, tmp_path):
   assert bf16.params["arm_head"]["final_proj"]["dense"]["bias"].dtype == jnp.float32
   with pytest.raises(FileNotFoundError, match="no checkpoint for step 7"):
     P.Policy.from_checkpoint(str(tmp_path), step=7)
+
+
+def test_study_sample_predictions_average_fresh_noise(setup):
+  """study.sample_predictions: the first pass is one draw, the second output the mean of
+  `samples` draws with fresh diffusion noise (a second Policy of the same seed replays them)."""
+  from damvla_jax import study
+  cfg, params, pol = setup
+  n, s = 3, cfg.model.image_size
+  tokens, mask = pol.tokenize(INSTRUCTIONS[:n])
+  frames = {"image": np.stack([_image(i, s, s) for i in range(n)]), "tokens": tokens, "token_mask": mask}
+  a = P.Policy(cfg, params, STATS, pol.tokenizer, seed=5)
+  first, mean = study.sample_predictions(a, frames, samples=3, batch=n)
+  b = P.Policy(cfg, params, STATS, pol.tokenizer, seed=5)
+  draws = [study.predict_chunks(b, frames, batch=n)["normalized_actions"] for _ in range(3)]
+  np.testing.assert_allclose(first, draws[0], atol=1e-6)
+  np.testing.assert_allclose(mean, np.mean(draws, 0), atol=1e-6)
+  assert np.abs(draws[1] - draws[0]).max() > 1e-3  # each pass draws new noise
+  one, same = study.sample_predictions(a, frames, samples=1, batch=n)
+  np.testing.assert_array_equal(one, same)

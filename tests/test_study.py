@@ -47,13 +47,14 @@ def _run(variant, seed, avg, tasks, acc=None, r2=None):
        "eval": {"average": avg, "tasks": {k: {"success": v} for k, v in tasks.items()}}}
   if acc is not None:
     r["router"] = {"accuracy": acc}
-  if r2 is not None:  # (held-out, train) arm R^2
-    r["imitation"], r["imitation_train"] = ({"arm_r2_step0": x} for x in r2)
+  if r2 is not None:  # arm R^2: held-out, train (one sample), held-out, train (mean of samples)
+    keys = ("imitation", "imitation_train", "imitation_mean", "imitation_train_mean")
+    r.update({k: {"arm_r2_step0": x} for k, x in zip(keys, r2)})
   return r
 
 
 def test_summary_mean_spread_and_table():
-  runs = [_run("full", 0, 0.7, {"a": 0.6, "b": 0.8}, 0.9), _run("full", 1, 0.5, {"a": 0.4, "b": 0.6}, 0.8, r2=(0.2, 0.5)),
+  runs = [_run("full", 0, 0.7, {"a": 0.6, "b": 0.8}, 0.9), _run("full", 1, 0.5, {"a": 0.4, "b": 0.6}, 0.8, r2=(0.2, 0.5, 0.3, 0.6)),
           _run("dam_off", 0, 0.3, {"a": 0.2, "b": 0.4}), {"variant": "tw_off", "seed": 0}]
   s = study.summarize(runs)
   assert set(s) == {"full", "dam_off"}  # a run without an evaluation is not summarised
@@ -66,9 +67,10 @@ def test_summary_mean_spread_and_table():
   table = study.markdown_table(s).splitlines()
   assert table[0].startswith("| variant | seeds | a | b | average |")
   assert s["full"]["heldout_arm_r2"]["values"] == [0.2] and s["full"]["train_arm_r2"]["mean"] == 0.5
+  assert s["full"]["heldout_arm_r2_mean"]["mean"] == 0.3 and s["full"]["train_arm_r2_mean"]["mean"] == 0.6
   assert table[2] == ("| full | 2 | 50.0 ± 10.0 | 70.0 ± 10.0 | **60.0 ± 10.0** | 85.0 ± 5.0 "
-                      "| 0.200 ± 0.000 | 0.500 ± 0.000 |")
-  assert table[3].endswith("| **30.0 ± 0.0** | — | — | — |")
+                      "| 0.200 ± 0.000 | 0.500 ± 0.000 | 0.300 ± 0.000 | 0.600 ± 0.000 |")
+  assert table[3].endswith("| **30.0 ± 0.0** | — | — | — | — | — |")
 
 
 def test_action_report_r2_translation_and_gripper():
