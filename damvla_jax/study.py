@@ -55,6 +55,22 @@ def variant_config(base_name: str, overrides: Sequence[str], variant: str, seed:
 # ----------------------------------------------------------------------------------------
 # Held-out demonstrations and the router diagnostics.
 # ----------------------------------------------------------------------------------------
+def study_setup(base_name: str, overrides: Sequence[str]) -> dict[str, Any]:
+  """The resolved config every run of a study shares (the variants' and seeds' switches
+  reset), as stored in its results file: a rerun reuses runs only when this matches."""
+  c = variant_config(base_name, overrides, "full", 0).to_dict()
+  return json.loads(json.dumps(c, sort_keys=True, default=str))
+
+
+def same_setup(prev: dict, base_name: str, overrides: Sequence[str]) -> bool:
+  """Whether a results file's runs were made with this config. Files that store their resolved
+  setup are compared by it; older ones by config name and the exact override list (a default
+  may have changed since, so an equivalent but differently spelled command does not match)."""
+  if "setup" in prev:
+    return prev["setup"] == study_setup(base_name, overrides)
+  return prev.get("config") == base_name and list(prev.get("overrides", [])) == list(overrides)
+
+
 def ensure_val_split(config, episodes_per_task: int) -> None:
   """Adds a "val" split of scripted episodes (another seed) to the embedded dataset."""
   from damvla_jax.data import rlds_writer
@@ -293,10 +309,15 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
       "seeds": list(seeds), "episodes_per_task": episodes, "max_steps": int(base.eval_max_steps),
       "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "jax": jax.__version__,
       "date": time.strftime("%Y-%m-%d"), "runs": [], "skipped": [], "timing": {}}
+  results["setup"] = study_setup(base_name, overrides)
   prev = json.loads(out_path.read_text()) if out_path.exists() else {}
-  done = {(r["variant"], r["seed"]): r for r in prev.get("runs", []) if "eval" in r}
-
   log = lambda msg: print(f"[study {time.time() - t_start:6.1f}s] {msg}", file=sys.stderr, flush=True)
+  done = {}
+  if prev and same_setup(prev, base_name, overrides):
+    done = {(r["variant"], r["seed"]): r for r in prev.get("runs", []) if "eval" in r}
+  elif prev:
+    log(f"{out_path}: its runs used another config or overrides; they are not reused "
+        f"(theirs: {prev.get('config')} {prev.get('overrides')})")
   # The demonstrations (train split, as train.py would record them) and the held-out split.
   from damvla_jax.sim import demos
   t1 = time.time()
@@ -316,7 +337,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
   order = ([(v, s) for s in seeds for v in variants[:2]] +
            [(v, s) for s in seeds for v in variants[2:]])
   for v, seed in order:
-    if (v, seed) in done and prev.get("config") == base_name:
+    if (v, seed) in done:
       results["runs"].append(done[(v, seed)])
       continue
     elapsed = time.time() - t_start

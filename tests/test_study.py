@@ -132,3 +132,20 @@ def test_split_frames_spreads_chosen_episodes_over_the_split(oxe_debug_dir, tmp_
   assert len(ep_all) == lengths.sum() and len(whole["actions"]) == lengths.sum()
   first = ep_all == chosen[1]
   np.testing.assert_array_equal(whole["actions"][first], frames["actions"][ep == chosen[1]])
+
+
+def test_results_are_reused_only_for_the_same_setup():
+  """A rerun reuses a results file's runs only when their resolved config is this one's."""
+  setup = study.study_setup("sim_study", ["--config.num_steps=7"])
+  assert setup == study.study_setup("sim_study", ["--config.num_steps=7", "--config.seed=3"])  # seeds reset
+  prev = {"config": "sim_study", "overrides": ["--config.num_steps=7"], "setup": setup}
+  assert study.same_setup(prev, "sim_study", ["--config.num_steps=7"])
+  # the same config spelled differently matches by the stored setup ...
+  patch = study.variant_config("sim_study", [], "full", 0).model.dino.patch_size
+  assert study.same_setup(prev, "sim_study", ["--config.num_steps=7", f"--config.model.dino.patch_size={patch}"])
+  assert not study.same_setup(prev, "sim_study", ["--config.num_steps=8"])
+  assert not study.same_setup(prev, "sim", ["--config.num_steps=7"])
+  # ... files without one (older) need the exact name and overrides
+  old = {"config": "sim_study", "overrides": ["--config.num_steps=7"]}
+  assert study.same_setup(old, "sim_study", ["--config.num_steps=7"])
+  assert not study.same_setup(old, "sim_study", ["--config.num_steps=7", f"--config.model.dino.patch_size={patch}"])
