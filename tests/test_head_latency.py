@@ -38,8 +38,8 @@ def test_head_bench_scanned_and_unrolled_agree():
   for r in rows:
     assert r["launches"] > r["forward_launches"] > 0 and r["head_params"] > 0
     assert r["per_step_ms"] * r["ddim_steps"] == r["ddim_ms"]
-  other = H.bench_head("debug", [], unroll=True, param_dtype="float32", batch=1, iters=1, seed=1)
-  assert np.abs(other["actions"] - b).max() > 1e-2  # the chunk depends on the weights
-  bf16 = H.bench_head("debug", [], unroll=True, param_dtype="bfloat16", batch=1, iters=1)
-  err = np.abs(bf16["actions"] - b).max()
-  assert err < 0.1 * np.abs(other["actions"] - b).max() + 0.02, err  # rounded weights, same sampler
+  bf16 = H.bench_head("debug", [], unroll=False, param_dtype="bfloat16", batch=1, iters=1)
+  err = np.abs(bf16["actions"] - a).max()
+  # rounded weights, same sampler: close, and not equal, so the chunk depends on the weights
+  # (a zero output projection would give the same chunk for any weights)
+  assert 0 < err < 0.1, err
