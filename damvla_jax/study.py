@@ -43,6 +43,10 @@ EVAL_SEED = 2026   # the same initial poses for every variant and training seed
 VAL_SEED = 7777    # held-out demonstrations for the router diagnostics
 TRAIN_REPORT_EPISODES = 32  # training episodes scored like the held-out ones (imitation_train)
 MEAN_SAMPLES = 4  # diffusion samples averaged per frame for the *_mean imitation reports
+# A run's imitation reports (one diffusion sample, and the mean of MEAN_SAMPLES; held-out and
+# training frames) -> the summary key of their pooled arm R^2, in the table's column order.
+IMITATION_R2 = {"imitation": "heldout_arm_r2", "imitation_train": "train_arm_r2",
+                "imitation_mean": "heldout_arm_r2_mean", "imitation_train_mean": "train_arm_r2_mean"}
 
 
 def variant_config(base_name: str, overrides: Sequence[str], variant: str, seed: int):
@@ -247,11 +251,7 @@ def summarize(runs: Sequence[dict]) -> dict[str, Any]:
     acc = [r["router"]["accuracy"] for r in rs if r.get("router")]
     if acc:
       out[v]["router_accuracy"] = stat(np.asarray(acc))
-    r2 = [r["imitation"]["arm_r2_step0"] for r in rs if r.get("imitation")]
-    if r2:
-      out[v]["heldout_arm_r2"] = stat(np.asarray(r2))
-    for key, name in (("imitation_train", "train_arm_r2"), ("imitation_mean", "heldout_arm_r2_mean"),
-                      ("imitation_train_mean", "train_arm_r2_mean")):
+    for key, name in IMITATION_R2.items():
       r2 = [r[key]["arm_r2_step0"] for r in rs if r.get(key)]
       if r2:
         out[v][name] = stat(np.asarray(r2))
@@ -272,8 +272,7 @@ def markdown_table(summary: dict[str, Any]) -> str:
     r2 = lambda k: f"{s[k]['mean']:.3f} ± {s[k]['half_range']:.3f}" if k in s else "—"
     lines.append(f"| {v} | {len(s['seeds'])} | " + " | ".join(pct(s["tasks"][t]) for t in tasks)
                  + f" | **{pct(s['average'])}** | {ra} | "
-                 + " | ".join(r2(k) for k in ("heldout_arm_r2", "train_arm_r2", "heldout_arm_r2_mean",
-                                              "train_arm_r2_mean")) + " |")
+                 + " | ".join(r2(k) for k in IMITATION_R2.values()) + " |")
   return "\n".join(lines)
 
 
@@ -378,17 +377,15 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
     n_arm = config.model.action_dim - 1
     scale = np.where(np.asarray(policy.identity), 1.0,
                      0.5 * (np.asarray(policy.q99) - np.asarray(policy.q01))[:n_arm])
-    # The executed action is one diffusion sample; the mean of MEAN_SAMPLES samples estimates
-    # the policy's conditional mean, so the gap between the two reports is sampling noise.
-    one, mean = sample_predictions(policy, val[0], MEAN_SAMPLES)
-    run["imitation"] = action_report(one, val[0], scale)
-    run["imitation_mean"] = dict(action_report(mean, val[0], scale), samples=MEAN_SAMPLES)
-    # The same on training demonstrations: fitting (train) against generalising (held out).
+    # Held-out and training demonstrations: generalising against fitting. The executed action
+    # is one diffusion sample; the mean of MEAN_SAMPLES samples estimates the policy's
+    # conditional mean, so the gap between those two reports is sampling noise.
     if train_frames is None:
       train_frames = split_frames(config, policy.tokenizer, config.data.split, TRAIN_REPORT_EPISODES)[0]
-    one, mean = sample_predictions(policy, train_frames, MEAN_SAMPLES)
-    run["imitation_train"] = action_report(one, train_frames, scale)
-    run["imitation_train_mean"] = dict(action_report(mean, train_frames, scale), samples=MEAN_SAMPLES)
+    for name, frames in (("imitation", val[0]), ("imitation_train", train_frames)):
+      one, mean = sample_predictions(policy, frames, MEAN_SAMPLES)
+      run[name] = action_report(one, frames, scale)
+      run[name + "_mean"] = dict(action_report(mean, frames, scale), samples=MEAN_SAMPLES)
     run["seconds"]["total"] = time.time() - t0
     run_times.append(run["seconds"]["total"])
     results["runs"].append(run)
