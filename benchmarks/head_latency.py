@@ -38,6 +38,8 @@ from damvla_jax import config as config_lib  # noqa: E402
 from damvla_jax import policy as policy_lib  # noqa: E402
 from damvla_jax.model import damvla  # noqa: E402
 
+import profile_trace  # noqa: E402  (benchmarks/)
+
 # Ops that launch nothing (or are folded into their users) on XLA's GPU backend.
 _FREE = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all",
          "partition-id", "replica-id", "opt-barrier", "add-dependency"}
@@ -69,38 +71,73 @@ def parse_hlo(text: str) -> tuple[str, dict[str, list[tuple[str, str]]]]:
   return entry, comps
 
 
-def count_launches(text: str) -> int:
-  """Kernel launches per execution of an optimised HLO module (see the module docstring)."""
+def launch_kind(op: str, rest: str) -> str:
+  """gemm (cuBLAS / Triton GEMM fusions), attention (cuDNN), fusion, or the opcode."""
+  target = re.search(r'custom_call_target="([^"]+)"', rest)
+  if op == "custom-call" and target:
+    t = target.group(1).lower()
+    if "gemm" in t or "matmul" in t:
+      return "gemm"
+    if "cudnn" in t or "fmha" in t or "attention" in t:
+      return "attention"
+    return "custom-call"
+  if op == "fusion":
+    if re.search(r"triton_gemm|__triton_nested_gemm|\"kind\":\"__(triton_)?gemm|__cublas", rest):
+      return "gemm"
+    return "fusion"
+  return op
+
+
+def launch_counts(text: str) -> dict[str, int]:
+  """Kernel launches per execution of an optimised HLO module (see the module docstring), by
+  kind (launch_kind), plus their "total"."""
   entry, comps = parse_hlo(text)
   ref = lambda rest, key: re.findall(key + r"=%?([\w.\-]+)", rest)
-  memo: dict[str, int] = {}
+  memo: dict[str, dict[str, int]] = {}
 
-  def count(name: str) -> int:
+  def add(acc, other, times=1):
+    for k, v in other.items():
+      acc[k] = acc.get(k, 0) + times * v
+
+  def count(name: str) -> dict[str, int]:
     if name in memo:
       return memo[name]
-    n = 0
+    n: dict[str, int] = {}
     for op, rest in comps.get(name, []):
       if op in _FREE:
         continue
       if op == "while":
         trips = re.search(r'"known_trip_count":\{"n":"(\d+)"', rest)
-        body = sum(count(c) for c in ref(rest, "body") + ref(rest, "condition"))
-        n += (int(trips.group(1)) if trips else 1) * body
+        for c in ref(rest, "body") + ref(rest, "condition"):
+          add(n, count(c), int(trips.group(1)) if trips else 1)
       elif op == "conditional":
         branches = re.search(r"branch_computations=\{([^}]*)\}", rest)
         names = ([b.strip().lstrip("%") for b in branches.group(1).split(",")] if branches else
                  ref(rest, "true_computation") + ref(rest, "false_computation"))
-        n += 1 + max((count(b) for b in names), default=0)  # + the predicate's round trip
+        add(n, {"conditional": 1})  # the predicate's round trip
+        if names:
+          add(n, max((count(b) for b in names), key=lambda c: sum(c.values())))
       elif op in ("call", "async-start"):
-        n += sum(count(c) for c in ref(rest, "to_apply") + ref(rest, "calls")) or 1
+        called = ref(rest, "to_apply") + ref(rest, "calls")
+        for c in called:
+          add(n, count(c))
+        if not called:
+          add(n, {op: 1})
       elif op in ("async-done", "async-update"):
         continue
       else:  # fusion, custom-call (GEMM / attention), copy, transpose, sort, ...
-        n += 1
+        add(n, {launch_kind(op, rest): 1})
     memo[name] = n
     return n
 
-  return count(entry)
+  out = dict(sorted(count(entry).items()))
+  out["total"] = sum(out.values())
+  return out
+
+
+def count_launches(text: str) -> int:
+  """Kernel launches per execution of an optimised HLO module (see the module docstring)."""
+  return launch_counts(text)["total"]
 
 
 def _median_ms(fn, iters: int) -> float:
@@ -113,7 +150,8 @@ def _median_ms(fn, iters: int) -> float:
 
 
 def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: str, batch: int,
-               iters: int, head: str = damvla.ARM_HEAD, seed: int = 0) -> dict:
+               iters: int, head: str = damvla.ARM_HEAD, seed: int = 0, profile_dir: str = "",
+               profile_calls: int = 5, dump_hlo: str = "") -> dict:
   base = config_lib.load_config(name, overrides)
   config = policy_lib.inference_config(base, unroll)
   model = damvla.build_model(config)
@@ -166,12 +204,23 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
   fwd_ms = _median_ms(lambda: fwd_c(params, x), iters)
   ddim_ms = _median_ms(lambda: ddim_c(params, lat, key), iters)
   steps = int(m.diffusion.ddim_steps)
-  launches = count_launches(ddim_c.as_text())
+  if dump_hlo:
+    with open(dump_hlo, "w") as f:
+      f.write(ddim_c.as_text())
+  kinds = launch_counts(ddim_c.as_text())
+  launches = kinds["total"]
+  profile = None
+  if profile_dir:
+    with profile_trace.capture(profile_dir):
+      for _ in range(profile_calls):
+        jax.block_until_ready(ddim_c(params, lat, key))
+    profile = profile_trace.summarize(profile_dir, calls=profile_calls)
   return dict(config=name, head=head, unroll=unroll, param_dtype=param_dtype, batch=batch,
               compute_dtype=str(m.dtype), head_params=n_params, compile_s=compile_s,
               forward_ms=fwd_ms, ddim_ms=ddim_ms, ddim_steps=steps, per_step_ms=ddim_ms / steps,
               forward_launches=count_launches(fwd_c.as_text()), launches=launches,
-              us_per_launch=1e3 * ddim_ms / max(launches, 1), iters=iters,
+              us_per_launch=1e3 * ddim_ms / max(launches, 1), iters=iters, launch_kinds=kinds,
+              overrides=list(overrides), profile=profile,
               actions=np.asarray(out, np.float32))
 
 
@@ -198,6 +247,9 @@ def main(argv=None) -> list[dict]:
   p.add_argument("--iters", type=int, default=50)
   p.add_argument("--head", default=damvla.ARM_HEAD, choices=(damvla.ARM_HEAD, damvla.GRIPPER_HEAD))
   p.add_argument("--out", default="", help="also write the rows as JSON here")
+  p.add_argument("--profile", default="", help="trace 5 DDIM calls per variant under this "
+                 "directory and add profile_trace's kernel summary to each row")
+  p.add_argument("--dump-hlo", default="", help="write each variant's optimised DDIM HLO here")
   args = p.parse_args([a for a in argv if not a.startswith("--config.")])
   dev = jax.devices()[0]
   print(f"# jax {jax.__version__} on {dev.platform}: {getattr(dev, 'device_kind', '')}; "
@@ -207,8 +259,13 @@ def main(argv=None) -> list[dict]:
   for name in args.configs.split(","):
     for unroll in unrolls:
       for pd in args.param_dtypes.split(","):
+        tag = f"{name}_{args.head}_{'unrolled' if unroll else 'scanned'}_{pd}"
+        prof = os.path.join(args.profile, tag) if args.profile else ""
+        hlo = os.path.join(args.dump_hlo, tag + ".hlo.txt") if args.dump_hlo else ""
+        if hlo:
+          os.makedirs(args.dump_hlo, exist_ok=True)
         r = bench_head(name, overrides, unroll=unroll, param_dtype=pd, batch=args.batch,
-                       iters=args.iters, head=args.head)
+                       iters=args.iters, head=args.head, profile_dir=prof, dump_hlo=hlo)
         rows.append(r)
         print(json.dumps({k: v for k, v in r.items() if k != "actions"}), flush=True)
   print()
