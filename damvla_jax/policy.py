@@ -36,9 +36,11 @@ import flax.linen as nn
 from damvla_jax.model import damvla
 
 HEAD_NAMES = {0: damvla.ARM_HEAD, 1: damvla.GRIPPER_HEAD}
-# Parameter subtrees kept in float32 when the rest is cast to bf16: the heads and the router
-# are small, run 10x per chunk, and their outputs are compared against 0.5 thresholds.
-FP32_SUBTREES = ("arm_head", "gripper_head", "action_head", "router")
+# Parameter subtrees kept in float32 when the rest is cast to bf16: the router (its fp32 logit
+# is compared against the 0.5 threshold) and, unless they compute in that dtype anyway, the
+# heads (see fp32_subtrees).
+HEAD_SUBTREES = ("arm_head", "gripper_head", "action_head")
+FP32_SUBTREES = HEAD_SUBTREES + ("router",)
 # CogACT's ensemble window per dataset (SPEC §1.7), also in data.transforms' registry.
 ENSEMBLE_HORIZON = {"bridge_dataset": 7, "bridge_orig": 7, "fractal20220817_data": 2, "fractal": 2,
                     "rt_1": 2}
@@ -136,6 +138,16 @@ class ActionEnsembler:
 @functools.partial(jax.jit, static_argnums=(2,))
 def _ensemble_jit(history, count, alpha):
   return ensembled_action(history, count, alpha)
+
+
+def fp32_subtrees(config, dtype: str | None) -> tuple[str, ...]:
+  """The subtrees `cast_params(..., dtype)` keeps in float32 for this config. The router always.
+  The heads only when their compute dtype (model.dtype) differs from `dtype`: a DiT with
+  model.dtype bfloat16 casts every weight to bf16 where it uses it, so storing its weights in
+  bf16 changes no output bit and halves the bytes its 10 DDIM steps read."""
+  if dtype is not None and jnp.dtype(config.model.dtype) == jnp.dtype(dtype):
+    return ("router",)
+  return FP32_SUBTREES
 
 
 def cast_params(params, dtype: str | None, keep_fp32: Sequence[str] = FP32_SUBTREES):
@@ -339,7 +351,8 @@ class Policy:
     stats: dataset statistics as checkpoints save them ({dataset: {"action": {...}}}) or None.
     tokenizer: Tokenizer / SentencePiece bytes / path; needed for string instructions.
     unnorm_key: which dataset's statistics to un-normalise with (required if several).
-    param_dtype: e.g. "bfloat16" to cast the VLM params (heads and router stay fp32).
+    param_dtype: e.g. "bfloat16" to cast the params (the router stays fp32, and the heads too
+      unless they compute in that dtype: fp32_subtrees).
     ensemble_horizon: K of the adaptive ensemble in `act` (None = off; "auto" = the dataset's:
       7 Bridge, 2 Fractal); ensemble_alpha: its alpha (0.1).
     seed: base of the diffusion noise (call i draws its B keys from numpy's rng((seed, i))).
@@ -361,7 +374,8 @@ class Policy:
     self._fn = inference_fn(self.config, self.unroll)
     self.model = self._fn.model
     # One canonical placement, so every Policy of a config hits the same compiled program.
-    params = jax.device_put(cast_params(nn.meta.unbox(params), param_dtype),
+    params = jax.device_put(cast_params(nn.meta.unbox(params), param_dtype,
+                                        fp32_subtrees(self.config, param_dtype)),
                             jax.sharding.SingleDeviceSharding(self.device))
     self.params = unstack_layers(params) if self.unroll and m.scan_layers else params
     self.statistics = None if stats is None else dict(stats)
@@ -399,7 +413,7 @@ class Policy:
     from damvla_jax import checkpoints as ckpt_lib
     assets = ckpt_lib.load_assets(path, step=step)
     config = as_config(assets["config"])
-    abstract = cast_params(abstract_params(config), param_dtype)
+    abstract = cast_params(abstract_params(config), param_dtype, fp32_subtrees(config, param_dtype))
     dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev), abstract)
     try:
@@ -536,10 +550,11 @@ def init_params(config, key: jax.Array, *, param_dtype: str | None = None, devic
   materialises on the host), optionally cast to `param_dtype` inside the same program."""
   model = damvla.build_model(config)
   dev = device or jax.local_devices()[0]
-  abstract = cast_params(abstract_params(config), param_dtype)
+  keep = fp32_subtrees(config, param_dtype)
+  abstract = cast_params(abstract_params(config), param_dtype, keep)
   shardings = jax.tree.map(lambda _: jax.sharding.SingleDeviceSharding(dev), abstract)
   fn = lambda r: cast_params(nn.meta.unbox(model.init(r, *damvla.init_inputs(config, 1))["params"]),
-                             param_dtype)
+                             param_dtype, keep)
   return jax.jit(fn, out_shardings=shardings)(key)
 
 

@@ -274,6 +274,35 @@ def test_from_checkpoint_round_trip(setup, tokenizer_path, tmp_path):
     P.Policy.from_checkpoint(str(tmp_path), step=7)
 
 
+def test_bf16_policy_casts_bf16_heads_without_changing_a_bit(tokenizer_path):
+  """With model.dtype bfloat16 the heads already compute in bf16, so param_dtype="bfloat16"
+  stores them in bf16 too (half the bytes per DDIM step) and every chunk stays bit for bit the
+  one of fp32-stored heads; the router stays fp32."""
+  cfg = C.load_config("debug", ["--config.model.dtype=bfloat16"])
+  params = P.init_params(cfg, jax.random.key(1))
+  # A trained head's output projection is not zero (init's is: every chunk would be the noise).
+  proj = params["arm_head"]["final_proj"]["dense"]
+  proj["kernel"] = 0.05 * jax.random.normal(jax.random.key(2), proj["kernel"].shape)
+  grip = params["gripper_head"]["final_proj"]["dense"]
+  grip["kernel"] = 0.05 * jax.random.normal(jax.random.key(3), grip["kernel"].shape)
+  assert P.fp32_subtrees(cfg, "bfloat16") == ("router",)
+  assert P.fp32_subtrees(C.load_config("debug"), "bfloat16") == P.FP32_SUBTREES  # fp32 compute
+  for bias in (-4.0, 4.0):  # both heads
+    p = _with_router_bias(params, bias)
+    narrow = P.Policy(cfg, p, STATS, tokenizer_path, param_dtype="bfloat16")
+    wide = P.Policy(cfg, P.cast_params(p, "bfloat16", P.FP32_SUBTREES), STATS, tokenizer_path)
+    assert narrow.params["arm_head"]["final_proj"]["dense"]["kernel"].dtype == jnp.bfloat16
+    assert wide.params["arm_head"]["final_proj"]["dense"]["kernel"].dtype == jnp.float32
+    assert narrow.params["router"]["fc"]["dense"]["kernel"].dtype == jnp.float32
+    key = jax.random.key(4)
+    a = narrow.act(_image(2), INSTRUCTIONS[0], key=key)
+    b = wide.act(_image(2), INSTRUCTIONS[0], key=key)
+    assert a["head"] == b["head"] == ("gripper" if bias > 0 else "arm")
+    np.testing.assert_array_equal(a["normalized_actions"], b["normalized_actions"])
+    assert np.abs(a["normalized_actions"] - narrow.act(_image(2), INSTRUCTIONS[0], key=jax.random.key(5))[
+        "normalized_actions"]).max() > 1e-3  # the chunk depends on the noise: not a constant
+
+
 def test_study_sample_predictions_average_fresh_noise(setup):
   """study.sample_predictions: the first pass is one draw, the second output the mean of
   `samples` draws with fresh diffusion noise (a second Policy of the same seed replays them)."""
