@@ -66,12 +66,25 @@ def study_setup(base_name: str, overrides: Sequence[str]) -> dict[str, Any]:
   return json.loads(json.dumps(c, sort_keys=True, default=str))
 
 
+def _setup_matches(prev: Any, cur: Any, default: Any) -> bool:
+  """prev == cur, except that a key prev lacks (a config field added since) matches when cur
+  holds the config's default for it (an added field defaults to the old behaviour)."""
+  if isinstance(prev, dict) and isinstance(cur, dict):
+    default = default if isinstance(default, dict) else {}
+    if set(prev) - set(cur):
+      return False  # a field was removed or renamed: not the same code
+    return all(_setup_matches(prev[k], cur[k], default.get(k)) if k in prev else cur[k] == default.get(k)
+               for k in cur)
+  return prev == cur
+
+
 def same_setup(prev: dict, base_name: str, overrides: Sequence[str]) -> bool:
   """Whether a results file's runs were made with this config. Files that store their resolved
-  setup are compared by it; older ones by config name and the exact override list (a default
-  may have changed since, so an equivalent but differently spelled command does not match)."""
+  setup are compared by it (fields added to the code since match at their defaults); older ones
+  by config name and the exact override list (a default may have changed since, so an
+  equivalent but differently spelled command does not match)."""
   if "setup" in prev:
-    return prev["setup"] == study_setup(base_name, overrides)
+    return _setup_matches(prev["setup"], study_setup(base_name, overrides), study_setup(base_name, []))
   return prev.get("config") == base_name and list(prev.get("overrides", [])) == list(overrides)
 
 

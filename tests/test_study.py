@@ -145,6 +145,15 @@ def test_results_are_reused_only_for_the_same_setup():
   assert study.same_setup(prev, "sim_study", ["--config.num_steps=7", f"--config.model.dino.patch_size={patch}"])
   assert not study.same_setup(prev, "sim_study", ["--config.num_steps=8"])
   assert not study.same_setup(prev, "sim", ["--config.num_steps=7"])
+  # a field added to the code since the file was written matches at its default only
+  import copy
+  older = copy.deepcopy(prev)
+  del older["setup"]["model"]["head"]["mlp_ratio"]  # as if the file predates model.head.mlp_ratio
+  assert study.same_setup(older, "sim_study", ["--config.num_steps=7"])
+  assert not study.same_setup(older, "sim_study", ["--config.num_steps=7", "--config.model.head.mlp_ratio=2"])
+  renamed = copy.deepcopy(prev)
+  renamed["setup"]["model"]["head"]["old_field"] = 1  # a field the code no longer has
+  assert not study.same_setup(renamed, "sim_study", ["--config.num_steps=7"])
   # ... files without one (older) need the exact name and overrides
   old = {"config": "sim_study", "overrides": ["--config.num_steps=7"]}
   assert study.same_setup(old, "sim_study", ["--config.num_steps=7"])
