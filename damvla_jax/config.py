@@ -59,7 +59,9 @@ def llama(size: str = "7B") -> dict:
 def dit(size: str = "B") -> dict:
   """CogACT DiT action-head sizes (SPEC §1.4)."""
   width, depth, heads = {"S": (384, 6, 4), "B": (768, 12, 12), "L": (1024, 24, 16)}[size]
-  return dict(width=width, depth=depth, heads=heads, mlp_ratio=4)
+  # fused_qkv: one q/k/v projection per layer (one GEMM launch instead of three; the layout
+  # layers.fuse_qkv converts separate-projection params to).
+  return dict(width=width, depth=depth, heads=heads, mlp_ratio=4, fused_qkv=False)
 
 
 def base_config() -> ConfigDict:

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-from damvla_jax.model import damvla
+from damvla_jax.model import damvla, layers
 
 HEAD_NAMES = {0: damvla.ARM_HEAD, 1: damvla.GRIPPER_HEAD}
 # Parameter subtrees kept in float32 when the rest is cast to bf16: the router (its fp32 logit
@@ -377,6 +377,8 @@ class Policy:
     params = jax.device_put(cast_params(nn.meta.unbox(params), param_dtype,
                                         fp32_subtrees(self.config, param_dtype)),
                             jax.sharding.SingleDeviceSharding(self.device))
+    if self._fn.config.model.head.fused_qkv:  # separate q / k / v -> one projection per layer
+      params = {k: layers.fuse_qkv(v) if k in HEAD_SUBTREES else v for k, v in params.items()}
     self.params = unstack_layers(params) if self.unroll and m.scan_layers else params
     self.statistics = None if stats is None else dict(stats)
     self.unnorm_key, q01, q99, identity = resolve_stats(stats, unnorm_key, self.action_dim)

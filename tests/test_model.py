@@ -5,6 +5,7 @@ import pytest
 
 import jax
 import jax.numpy as jnp
+import flax
 import flax.linen as nn
 
 from damvla_jax import batch as B, config as C, losses, step
@@ -189,3 +190,27 @@ def test_cfg_dropout_uses_the_null_vector(debug):
   null = jnp.broadcast_to(p["arm_head"]["null_cond"], f_cog.shape)
   np.testing.assert_allclose(dropped, run(null, jnp.array([False, False])), rtol=1e-5, atol=1e-6)
   assert not np.allclose(dropped, run(f_cog, jnp.array([False, False])))
+
+
+@pytest.mark.parametrize("scan", [True, False])
+def test_fused_qkv_dit_equals_separate_projections(scan):
+  """model.head.fused_qkv: one [E, 3, N, H] projection per layer; layers.fuse_qkv maps the
+  separate q / k / v params onto it (scanned and unrolled stacks) and the output is the same."""
+  from damvla_jax.model import dit, layers
+  kw = dict(width=32, depth=2, heads=4, num_vis_tokens=2, scan=scan)
+  sep, fused = dit.DiT(**kw), dit.DiT(**kw, fused_qkv=True)
+  rng = np.random.default_rng(0)
+  x = jnp.asarray(rng.standard_normal((3, 16, 7)), jnp.float32)
+  t = jnp.asarray([0, 5, 99])
+  f = jnp.asarray(rng.standard_normal((3, 24)), jnp.float32)
+  vis = jnp.asarray(rng.standard_normal((3, 2, 40)), jnp.float32)
+  params = flax.core.unfreeze(nn.meta.unbox(sep.init(jax.random.key(0), x, t, f, vis)["params"]))
+  params["final_proj"]["dense"]["kernel"] = jnp.asarray(rng.standard_normal((32, 7)) * 0.1, jnp.float32)
+  converted = layers.fuse_qkv(params)
+  shapes = jax.tree.map(jnp.shape, nn.meta.unbox(fused.init(jax.random.key(1), x, t, f, vis)["params"]))
+  assert jax.tree.map(jnp.shape, converted) == shapes  # exactly the fused module's layout
+  a = sep.apply({"params": params}, x, t, f, vis)
+  b = fused.apply({"params": converted}, x, t, f, vis)
+  assert float(jnp.abs(a).max()) > 1e-2
+  np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+  assert layers.fuse_qkv(converted) == converted  # already fused: unchanged

@@ -47,6 +47,7 @@ class DiT(nn.Module):
   scan: bool = True
   remat: str = "none"
   attention: str = "xla"
+  fused_qkv: bool = False
 
   @nn.compact
   def __call__(self, x_t, t, f_cog, vis=None, drop=None):
@@ -72,7 +73,7 @@ class DiT(nn.Module):
     x = x + pos.astype(self.dtype)
     block = dict(num_heads=self.heads, mlp_dim=self.mlp_ratio * self.width,
                  norm="layernorm_noaffine", norm_eps=1e-6, mlp="gelu_tanh", use_bias=True,
-                 attention=self.attention, dtype=self.dtype)
+                 attention=self.attention, fused_qkv=self.fused_qkv, dtype=self.dtype)
     x, _ = Stack(self.depth, block, scan=self.scan, remat="none", name="blocks")(x)
     x = Norm("layernorm_noaffine", eps=1e-6, dtype=self.dtype, name="final_norm")(x)
     out = dense(self.action_dim, "final_proj", kernel_init=nn.initializers.zeros_init())(x)
@@ -83,4 +84,5 @@ def make_head(model_cfg, num_vis_tokens: int, name: str) -> DiT:
   h, m = model_cfg.head, model_cfg
   return DiT(width=h.width, depth=h.depth, heads=h.heads, mlp_ratio=h.mlp_ratio,
              action_dim=m.action_dim, horizon=m.horizon, num_vis_tokens=num_vis_tokens,
-             dtype=_dtype(m.dtype), scan=m.scan_layers, attention=m.attention, name=name)
+             dtype=_dtype(m.dtype), scan=m.scan_layers, attention=m.attention,
+             fused_qkv=bool(h.fused_qkv), name=name)

@@ -142,15 +142,24 @@ class Attention(nn.Module):
   rope_theta: float = 10000.0
   causal: bool = False
   implementation: str = "xla"
+  fused_qkv: bool = False  # one [embed, 3, heads, head_dim] projection (fuse_qkv's layout)
   dtype: Dtype = jnp.float32
 
   @nn.compact
   def __call__(self, x, positions=None):
     d = x.shape[-1]
     dense = functools.partial(Dense, use_bias=self.use_bias, dtype=self.dtype)
-    q = dense((self.num_heads, self.head_dim), kernel_axes=("embed", "heads", "head_dim"), name="q")(x)
-    k = dense((self.num_kv_heads, self.head_dim), kernel_axes=("embed", "kv_heads", "head_dim"), name="k")(x)
-    v = dense((self.num_kv_heads, self.head_dim), kernel_axes=("embed", "kv_heads", "head_dim"), name="v")(x)
+    if self.fused_qkv:
+      if self.num_kv_heads != self.num_heads:
+        raise ValueError(f"fused_qkv needs as many kv heads as heads, got {self.num_kv_heads} "
+                         f"and {self.num_heads}")
+      qkv = dense((3, self.num_heads, self.head_dim), kernel_axes=("embed", None, "heads", "head_dim"),
+                  name="qkv")(x)
+      q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
+    else:
+      q = dense((self.num_heads, self.head_dim), kernel_axes=("embed", "heads", "head_dim"), name="q")(x)
+      k = dense((self.num_kv_heads, self.head_dim), kernel_axes=("embed", "kv_heads", "head_dim"), name="k")(x)
+      v = dense((self.num_kv_heads, self.head_dim), kernel_axes=("embed", "kv_heads", "head_dim"), name="v")(x)
     q, k, v = (checkpoint_name(t, "qkv") for t in (q, k, v))
     if self.use_rope:
       q, k = rope(q, positions, self.rope_theta), rope(k, positions, self.rope_theta)
@@ -195,6 +204,7 @@ class Block(nn.Module):
   rope_theta: float = 10000.0
   causal: bool = False
   attention: str = "xla"
+  fused_qkv: bool = False
   dtype: Dtype = jnp.float32
 
   @nn.compact
@@ -205,7 +215,7 @@ class Block(nn.Module):
     h = Attention(num_heads=self.num_heads, num_kv_heads=self.num_kv_heads or self.num_heads,
                   head_dim=d // self.num_heads, use_bias=self.use_bias, use_rope=self.use_rope,
                   rope_theta=self.rope_theta, causal=self.causal, implementation=self.attention,
-                  dtype=self.dtype, name="attn")(norm(name="norm1")(x), positions)
+                  fused_qkv=self.fused_qkv, dtype=self.dtype, name="attn")(norm(name="norm1")(x), positions)
     if self.layerscale:
       h = h * self.param("ls1", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
     x = x + h
@@ -214,6 +224,23 @@ class Block(nn.Module):
     if self.layerscale:
       h = h * self.param("ls2", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
     return x + h
+
+
+def fuse_qkv(tree):
+  """Params of separate q / k / v projections -> the fused_qkv layout, wherever an attention
+  subtree holds all three (scanned stacks too: leading axes are kept). kernel [..., E, N, H] x3
+  -> [..., E, 3, N, H]; bias [..., N, H] x3 -> [..., 3, N, H]. Anything else is unchanged."""
+  if not isinstance(tree, dict):
+    return tree
+  out = {k: fuse_qkv(v) for k, v in tree.items() if k not in ("q", "k", "v") or
+         not all(n in tree for n in ("q", "k", "v"))}
+  if all(n in tree for n in ("q", "k", "v")) and all(isinstance(tree[n], dict) for n in ("q", "k", "v")):
+    parts = [tree[n]["dense"] for n in ("q", "k", "v")]
+    if len({p["kernel"].shape for p in parts}) != 1:
+      raise ValueError(f"fuse_qkv: q / k / v kernels differ in shape "
+                       f"({[tuple(p['kernel'].shape) for p in parts]}): grouped-query attention")
+    out["qkv"] = {"dense": {name: jnp.stack([p[name] for p in parts], axis=-3) for name in parts[0]}}
+  return out
 
 
 REMAT_POLICIES = {
