@@ -192,12 +192,12 @@ def test_cfg_dropout_uses_the_null_vector(debug):
   assert not np.allclose(dropped, run(f_cog, jnp.array([False, False])))
 
 
-@pytest.mark.parametrize("scan", [True, False])
-def test_fused_qkv_dit_equals_separate_projections(scan):
+def test_fused_qkv_dit_equals_separate_projections():
   """model.head.fused_qkv: one [E, 3, N, H] projection per layer; layers.fuse_qkv maps the
-  separate q / k / v params onto it (scanned and unrolled stacks) and the output is the same."""
+  separate q / k / v params onto it (here the scanned training layout, the one Policy converts
+  before unstacking) and the output is the same."""
   from damvla_jax.model import dit, layers
-  kw = dict(width=32, depth=2, heads=4, num_vis_tokens=2, scan=scan)
+  kw = dict(width=32, depth=2, heads=4, num_vis_tokens=2, scan=True)
   sep, fused = dit.DiT(**kw), dit.DiT(**kw, fused_qkv=True)
   rng = np.random.default_rng(0)
   x = jnp.asarray(rng.standard_normal((3, 16, 7)), jnp.float32)
