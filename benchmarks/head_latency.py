@@ -204,10 +204,11 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
   fwd_ms = _median_ms(lambda: fwd_c(params, x), iters)
   ddim_ms = _median_ms(lambda: ddim_c(params, lat, key), iters)
   steps = int(m.diffusion.ddim_steps)
+  ddim_hlo = ddim_c.as_text()
   if dump_hlo:
     with open(dump_hlo, "w") as f:
-      f.write(ddim_c.as_text())
-  kinds = launch_counts(ddim_c.as_text())
+      f.write(ddim_hlo)
+  kinds = launch_counts(ddim_hlo)
   launches = kinds["total"]
   profile = None
   if profile_dir:

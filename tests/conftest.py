@@ -1,6 +1,6 @@
 """Test setup: 8 fake CPU devices, the XLA-on-CPU fixes from ENV-NOTES, and one JAX
-compilation cache for the session (a fresh temporary directory, shared with the training
-subprocesses through train_harness), so a program that several tests build (the debug
+compilation cache for the session (a fresh temporary directory, in the environment, so the
+training subprocesses inherit it), so a program that several tests build (the debug
 config's inference or train step) compiles once: 22% less time on the inference tests.
 
 Must run before JAX initialises its backend.

@@ -1,7 +1,8 @@
 """Helpers for the training tests: run `python -m damvla_jax.train` as a real subprocess.
 
-Each subprocess sets its own XLA_FLAGS (fake CPU device count) and shares one persistent JAX
-compilation cache for this pytest session, so identical programs compile once.
+Each subprocess sets its own XLA_FLAGS (fake CPU device count) and inherits the pytest
+session's JAX compilation cache (conftest.py sets it in the environment), so identical
+programs compile once, in-process or not.
 """
 
 from __future__ import annotations
@@ -12,10 +13,8 @@ import pathlib
 import socket
 import subprocess
 import sys
-import tempfile
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-CACHE = os.environ.setdefault("DAMVLA_TEST_JAX_CACHE", tempfile.mkdtemp(prefix="damvla-jax-cache-"))
 # The debug config on the synthetic data, one metrics row per step.
 DEBUG = ["--config=debug", "--config.data.name=synthetic", "--config.log_every=1"]
 
@@ -25,9 +24,7 @@ def env(devices: int = 8) -> dict:
   e.update(
       XLA_FLAGS=f"--xla_force_host_platform_device_count={devices} "
                 "--xla_cpu_enable_concurrency_optimized_scheduler=false",
-      JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=CACHE,
-      JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-      PYTHONUNBUFFERED="1", TQDM_MININTERVAL="5")
+      JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1", TQDM_MININTERVAL="5")
   return e
 
 

@@ -232,14 +232,14 @@ def fuse_qkv(tree):
   -> [..., E, 3, N, H]; bias [..., N, H] x3 -> [..., 3, N, H]. Anything else is unchanged."""
   if not isinstance(tree, dict):
     return tree
-  out = {k: fuse_qkv(v) for k, v in tree.items() if k not in ("q", "k", "v") or
-         not all(n in tree for n in ("q", "k", "v"))}
-  if all(n in tree for n in ("q", "k", "v")) and all(isinstance(tree[n], dict) for n in ("q", "k", "v")):
-    parts = [tree[n]["dense"] for n in ("q", "k", "v")]
-    if len({p["kernel"].shape for p in parts}) != 1:
-      raise ValueError(f"fuse_qkv: q / k / v kernels differ in shape "
-                       f"({[tuple(p['kernel'].shape) for p in parts]}): grouped-query attention")
-    out["qkv"] = {"dense": {name: jnp.stack([p[name] for p in parts], axis=-3) for name in parts[0]}}
+  if not all(isinstance(tree.get(n), dict) for n in ("q", "k", "v")):
+    return {k: fuse_qkv(v) for k, v in tree.items()}
+  parts = [tree[n]["dense"] for n in ("q", "k", "v")]
+  if len({p["kernel"].shape for p in parts}) != 1:
+    raise ValueError(f"fuse_qkv: q / k / v kernels differ in shape "
+                     f"({[tuple(p['kernel'].shape) for p in parts]}): grouped-query attention")
+  out = {k: fuse_qkv(v) for k, v in tree.items() if k not in ("q", "k", "v")}
+  out["qkv"] = {"dense": {name: jnp.stack([p[name] for p in parts], axis=-3) for name in parts[0]}}
   return out
 
 
