@@ -36,7 +36,7 @@ import jax.numpy as jnp  # noqa: E402
 
 from damvla_jax import config as config_lib  # noqa: E402
 from damvla_jax import policy as policy_lib  # noqa: E402
-from damvla_jax.model import damvla  # noqa: E402
+from damvla_jax.model import damvla, layers  # noqa: E402
 
 import profile_trace  # noqa: E402  (benchmarks/)
 
@@ -185,6 +185,8 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
               for p, kk in zip(leaves, ks)]
     return jax.tree.unflatten(treedef, leaves)
   params = jax.jit(random_params)(jax.random.key(seed))
+  if m.head.fused_qkv and not base.model.head.fused_qkv:  # kernel=pallas: as Policy does
+    params = {k: layers.fuse_qkv(v) for k, v in params.items()}
   if unroll and base.model.scan_layers:
     params = policy_lib.unstack_layers(params)
   n_params = sum(int(p.size) for p in jax.tree.leaves(params))
@@ -210,6 +212,14 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
       f.write(ddim_hlo)
   kinds = launch_counts(ddim_hlo)
   launches = kinds["total"]
+  kernel_diff = None
+  if m.head.get("kernel", "xla") != "xla":  # the same params through XLA's blocks: max |diff|
+    ref_config = config_lib.load_config(name, overrides + ["--config.model.head.kernel=xla"])
+    ref_config = policy_lib.inference_config(ref_config, unroll)
+    ref_config.model.head.fused_qkv = bool(m.head.fused_qkv)
+    ref_model = damvla.build_model(ref_config)
+    ref = jax.jit(lambda p, lat, key: damvla.sample_head(ref_model, p, head, lat, key, ref_config))
+    kernel_diff = float(jnp.abs(ref(params, lat, key) - out).max())
   profile = None
   if profile_dir:
     with profile_trace.capture(profile_dir):
@@ -221,7 +231,7 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
               forward_ms=fwd_ms, ddim_ms=ddim_ms, ddim_steps=steps, per_step_ms=ddim_ms / steps,
               forward_launches=count_launches(fwd_c.as_text()), launches=launches,
               us_per_launch=1e3 * ddim_ms / max(launches, 1), iters=iters, launch_kinds=kinds,
-              overrides=list(overrides), profile=profile,
+              overrides=list(overrides), profile=profile, kernel_max_abs_diff=kernel_diff,
               actions=np.asarray(out, np.float32))
 
 

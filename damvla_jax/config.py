@@ -61,7 +61,9 @@ def dit(size: str = "B") -> dict:
   width, depth, heads = {"S": (384, 6, 4), "B": (768, 12, 12), "L": (1024, 24, 16)}[size]
   # fused_qkv: one q/k/v projection per layer (one GEMM launch instead of three; the layout
   # layers.fuse_qkv converts separate-projection params to).
-  return dict(width=width, depth=depth, heads=heads, mlp_ratio=4, fused_qkv=False)
+  # kernel: "pallas" runs each block as four Pallas (Triton) kernels at inference
+  # (model/fused_dit.py; no backward pass, so training needs "xla").
+  return dict(width=width, depth=depth, heads=heads, mlp_ratio=4, fused_qkv=False, kernel="xla")
 
 
 def base_config() -> ConfigDict:

@@ -312,12 +312,17 @@ def inference_config(config, unroll: bool):
   """The config inference runs: with `unroll`, every layer stack and the DDIM loop are
   unrolled (model.scan_layers=False, diffusion.ddim_unroll=True). On a GPU a scanned stack is
   a while loop (a host round trip per iteration and no fusion across layers): at batch 1 the
-  ~150 loop iterations of towers + LLM + 10 DDIM steps x DiT layers dominate the latency."""
-  if not unroll:
+  ~150 loop iterations of towers + LLM + 10 DDIM steps x DiT layers dominate the latency.
+  model.head.kernel=pallas implies head.fused_qkv."""
+  pallas = config.model.head.get("kernel", "xla") == "pallas"
+  if not unroll and not (pallas and not config.model.head.fused_qkv):
     return config
   c = as_config(config.to_dict())
-  c.model.scan_layers = False
-  c.model.diffusion.ddim_unroll = True
+  if unroll:
+    c.model.scan_layers = False
+    c.model.diffusion.ddim_unroll = True
+  if pallas:  # the kernels read one [D, 3D] q/k/v matrix: Policy fuses the heads' params
+    c.model.head.fused_qkv = True
   return c
 
 

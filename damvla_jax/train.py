@@ -70,6 +70,9 @@ def main(argv: Sequence[str] | None = None) -> None:
 def train(config, workdir: str, *, overwrite: bool = False) -> dict:
   """Runs (or resumes) training; returns the last step's metrics."""
   workdir = os.path.abspath(os.path.expanduser(workdir))
+  if config.model.head.get("kernel", "xla") != "xla":
+    raise ValueError(f"model.head.kernel={config.model.head.kernel!r} is an inference kernel "
+                     "(no backward pass); train with model.head.kernel=xla")
   is_main = jax.process_index() == 0
   prepare_workdir(workdir, config, overwrite=overwrite, is_main=is_main)
   if jax.process_count() > 1:
