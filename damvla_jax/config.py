@@ -99,6 +99,9 @@ def base_config() -> ConfigDict:
   m.scan_layers = True
   m.remat = "nothing_saveable"  # none | nothing_saveable | dots | qkv_proj_out
   m.attention = "xla"  # xla | cudnn
+  # Batch-1 inference runs only the routed head: "select" picks its weights and runs one
+  # straight-line DDIM program; "cond" a lax.cond over the two heads' programs (damvla.predict).
+  m.routed_head = "cond"
   m.diffusion = ConfigDict(dict(
       train_steps=100, schedule="squaredcos_cap_v2", repeated_steps=4, cfg_dropout=0.1,
       cfg_scale=1.5, ddim_steps=10, clip_denoised=False,

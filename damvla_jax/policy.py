@@ -282,11 +282,12 @@ class InferenceFn:
     if not jnp.issubdtype(keys.dtype, jax.dtypes.prng_key):
       keys = jax.random.wrap_key_data(keys)
     x = resize_images(images, self.image_size)
-    run = lambda img, tok, m, k: damvla.predict(self.model, params, img, tok, m, k, self.config)
+    run = lambda img, tok, m, k, **kw: damvla.predict(self.model, params, img, tok, m, k, self.config, **kw)
     if x.shape[0] == 1:
       out = run(x, tokens, token_mask, keys[0])
-    else:
-      out = jax.vmap(lambda *a: jax.tree.map(lambda v: v[0], run(*(v[None] for v in a[:3]), a[3])))(
+    else:  # vmapped: a cond over examples runs both heads (select would batch the weights)
+      out = jax.vmap(lambda *a: jax.tree.map(lambda v: v[0], run(*(v[None] for v in a[:3]), a[3],
+                                                                  routed_head="cond")))(
           x, tokens, token_mask, keys)
     return dict(actions=postprocess_actions(out["actions"], q01, q99, identity),
                 normalized_actions=out["actions"], router_weight=out["router_weight"], head=out["head"])

@@ -48,16 +48,9 @@ def test_kernels_equal_the_xla_block_stack(batch, seq, scan, width):
   assert out.shape == ref.shape
   assert float(jnp.abs(ref).max()) > 1.0
   np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=2e-5, rtol=1e-5)
-
-
-def test_separate_and_fused_qkv_params_give_the_same_layer():
-  width, heads = 32, 2
-  x = jax.random.normal(jax.random.key(0), (2, 18, width))
-  params = _params(_stack(width, heads, 1, scan=False), x)
-  a = fused_dit.stack(params, x, depth=1, heads=heads)
-  b = fused_dit.stack(layers.fuse_qkv(params), x, depth=1, heads=heads)
-  assert np.isfinite(np.asarray(a)).all()
-  np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  if not scan:  # fused q / k / v params (what Policy serves) are read as the same matrices
+    fused = fused_dit.stack(layers.fuse_qkv(params), x, depth=depth, heads=heads)
+    np.testing.assert_array_equal(np.asarray(fused), np.asarray(out))
 
 
 def test_bf16_kernels_stay_close_to_the_bf16_xla_block():

@@ -34,8 +34,10 @@ def timestep_embedding(t: jax.Array, dim: int = 256, max_period: float = 10000.0
 class DiT(nn.Module):
   """Predicts the noise of a noisy action chunk.
 
-  __call__(x_t [B, H, A], t int[B], f_cog [B, Dc], vis [B, V, Dv] | None, drop bool[B])
-    -> eps [B, H, A] float32.  `drop` replaces f_cog by the null vector (CFG).
+  __call__(x_t [B, H, A], t int[B], f_cog [B, Dc], vis [B, V, Dv] | None, drop bool[B],
+           key_mask bool[B, 1 + V + H] | None) -> eps [B, H, A] float32.
+  `drop` replaces f_cog by the null vector (CFG); `key_mask` hides tokens from attention
+  (padding: damvla.routed_head_inputs runs the arm head at the gripper head's length).
   """
   width: int
   depth: int
@@ -52,7 +54,7 @@ class DiT(nn.Module):
   kernel: str = "xla"  # xla | pallas (the blocks as four Pallas kernels each: fused_dit.py)
 
   @nn.compact
-  def __call__(self, x_t, t, f_cog, vis=None, drop=None):
+  def __call__(self, x_t, t, f_cog, vis=None, drop=None, key_mask=None):
     b = x_t.shape[0]
     dense = lambda f, name, **kw: Dense(f, kernel_axes=("act_in", "act_out"), dtype=self.dtype,
                                         name=name, **kw)
@@ -77,11 +79,13 @@ class DiT(nn.Module):
                  norm="layernorm_noaffine", norm_eps=1e-6, mlp="gelu_tanh", use_bias=True,
                  attention=self.attention, fused_qkv=self.fused_qkv, dtype=self.dtype)
     if self.kernel == "pallas" and not self.is_initializing():
+      if key_mask is not None:
+        raise ValueError("model.head.kernel=pallas takes no key mask; use model.routed_head=cond")
       fused_dit.check_supported(self.width, self.heads, self.mlp_ratio * self.width)
       x = fused_dit.stack(self.variables["params"]["blocks"], x, depth=self.depth,
                           heads=self.heads, eps=1e-6)
     elif self.kernel in ("xla", "pallas"):  # pallas inits the same params through Stack
-      x, _ = Stack(self.depth, block, scan=self.scan, remat="none", name="blocks")(x)
+      x, _ = Stack(self.depth, block, scan=self.scan, remat="none", name="blocks")(x, key_mask=key_mask)
     else:
       raise ValueError(f"model.head.kernel={self.kernel!r}; expected 'xla' or 'pallas'")
     x = Norm("layernorm_noaffine", eps=1e-6, dtype=self.dtype, name="final_norm")(x)

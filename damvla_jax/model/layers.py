@@ -109,13 +109,17 @@ def cudnn_unsupported(q, k) -> str | None:
   return None
 
 
-def attention_op(q, k, v, *, causal: bool, implementation: str | None):
-  """[B, T, N, H] x [B, S, K, H] -> [B, T, N, H]; GQA when K < N.
+def attention_op(q, k, v, *, causal: bool, implementation: str | None, key_mask=None):
+  """[B, T, N, H] x [B, S, K, H] -> [B, T, N, H]; GQA when K < N. key_mask: bool [B, S], the
+  keys every query may attend to (None: all); a masked call runs XLA's attention.
 
   implementation "cudnn" runs cuDNN flash attention where it supports the call (bf16/fp16 on
   a GPU) and falls back to XLA's einsum-softmax-einsum per call otherwise (logged once per
   shape), so float32 and CPU runs are the XLA path, bit for bit.
   """
+  if key_mask is not None:
+    return jax.nn.dot_product_attention(q, k, v, mask=key_mask[:, None, None, :], is_causal=causal,
+                                        implementation="xla")
   if implementation == "cudnn":
     reason = cudnn_unsupported(q, k)
     if reason is None:
@@ -146,7 +150,7 @@ class Attention(nn.Module):
   dtype: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x, positions=None):
+  def __call__(self, x, positions=None, key_mask=None):
     d = x.shape[-1]
     dense = functools.partial(Dense, use_bias=self.use_bias, dtype=self.dtype)
     if self.fused_qkv:
@@ -164,7 +168,8 @@ class Attention(nn.Module):
     if self.use_rope:
       q, k = rope(q, positions, self.rope_theta), rope(k, positions, self.rope_theta)
     q = sharding.constrain(q, ("batch", "length", "act_heads", None))
-    out = attention_op(q, k, v, causal=self.causal, implementation=self.implementation)
+    out = attention_op(q, k, v, causal=self.causal, implementation=self.implementation,
+                       key_mask=key_mask)
     out = dense(d, axis=(-2, -1), kernel_axes=("heads", "head_dim", "embed"), name="o")(out)
     return checkpoint_name(out, "attn_out")
 
@@ -208,14 +213,15 @@ class Block(nn.Module):
   dtype: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x, positions=None):
+  def __call__(self, x, positions=None, key_mask=None):
     d = x.shape[-1]
     x = sharding.constrain(x, ("batch", "length", "act_embed"))
     norm = functools.partial(Norm, kind=self.norm, eps=self.norm_eps, dtype=self.dtype)
     h = Attention(num_heads=self.num_heads, num_kv_heads=self.num_kv_heads or self.num_heads,
                   head_dim=d // self.num_heads, use_bias=self.use_bias, use_rope=self.use_rope,
                   rope_theta=self.rope_theta, causal=self.causal, implementation=self.attention,
-                  fused_qkv=self.fused_qkv, dtype=self.dtype, name="attn")(norm(name="norm1")(x), positions)
+                  fused_qkv=self.fused_qkv, dtype=self.dtype, name="attn")(norm(name="norm1")(x), positions,
+                                                                           key_mask)
     if self.layerscale:
       h = h * self.param("ls1", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
     x = x + h
@@ -256,8 +262,8 @@ class _ScanBody(nn.Module):
   block: dict
 
   @nn.compact
-  def __call__(self, x, positions, collect_at):
-    x = Block(**self.block, name="block")(x, positions)
+  def __call__(self, x, positions, collect_at, key_mask=None):
+    x = Block(**self.block, name="block")(x, positions, key_mask)
     gathered = None
     if collect_at is not None:
       gathered = jnp.take_along_axis(x, collect_at[:, None, None], axis=1)[:, 0]
@@ -268,7 +274,8 @@ class Stack(nn.Module):
   """`depth` Blocks, scanned (params stacked on a leading `layers` axis) or unrolled.
 
   Returns (x, per_layer) where per_layer[l] = output of layer l gathered at `collect_at`
-  ([depth, B, D]) when `collect_at` ([B] positions) is given, else None.
+  ([depth, B, D]) when `collect_at` ([B] positions) is given, else None. key_mask: bool [B, S],
+  the keys attention may read (attention_op).
   """
   depth: int
   block: dict
@@ -276,7 +283,7 @@ class Stack(nn.Module):
   remat: str = "none"
 
   @nn.compact
-  def __call__(self, x, positions=None, collect_at=None):
+  def __call__(self, x, positions=None, collect_at=None, key_mask=None):
     body = _ScanBody
     if self.remat != "none":
       if self.remat not in REMAT_POLICIES:
@@ -284,7 +291,7 @@ class Stack(nn.Module):
       body = nn.remat(body, policy=REMAT_POLICIES[self.remat], prevent_cse=not self.scan)
     if self.scan:
       def step(module, carry, _):
-        y, g = module(carry, positions, collect_at)
+        y, g = module(carry, positions, collect_at, key_mask)
         return y, g
       scanned = nn.scan(step, variable_axes={"params": 0}, split_rngs={"params": True},
                         length=self.depth, metadata_params={nn.PARTITION_NAME: "layers"})
@@ -292,6 +299,6 @@ class Stack(nn.Module):
       return x, per_layer
     outs = []
     for i in range(self.depth):
-      x, g = body(self.block, name=f"layers_{i}")(x, positions, collect_at)
+      x, g = body(self.block, name=f"layers_{i}")(x, positions, collect_at, key_mask)
       outs.append(g)
     return x, (jnp.stack(outs) if collect_at is not None else None)
