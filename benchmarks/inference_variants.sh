@@ -16,7 +16,7 @@ I="timeout 150 python3 benchmarks/inference_latency.py --configs=bridge --batch-
 # the head loop: fp32 vs bf16 weights (with kernel profiles and HLO), then the Pallas blocks
 $H --param-dtypes=float32,bfloat16 --profile="$OUT/prof" --dump-hlo="$OUT/hlo" --out="$OUT/head_base.json" 2>&1 | grep -v "^{"
 $H --param-dtypes=bfloat16 --profile="$OUT/prof_pallas" --out="$OUT/head_pallas.json" $K 2>&1 | grep -v "^{"
-$H --param-dtypes=bfloat16 --head=gripper_head --out="$OUT/head_pallas_gripper.json" $K 2>&1 | grep -v "^{"
+$H --param-dtypes=bfloat16 --head=gripper --out="$OUT/head_pallas_gripper.json" $K 2>&1 | grep -v "^{"
 find "$OUT" -name "*.xplane.pb" -delete  # keep the Perfetto JSON, drop the large protos
 # the whole policy (bf16 weights; the heads bf16 too since session 5): XLA blocks, Pallas blocks
 $I --out="$OUT/inf_xla.json" 2>&1 | tail -4
