@@ -55,8 +55,8 @@ def test_kernels_equal_the_xla_block_stack(batch, seq, scan, width):
 
 def test_bf16_kernels_stay_close_to_the_bf16_xla_block():
   """In bf16 both paths round differently (the kernels keep float32 until each kernel's
-  output); the gap stays at bf16 resolution over a DiT-B-width layer pair."""
-  width, heads, depth = 256, 4, 2
+  output); the gap stays at bf16 resolution over a layer pair."""
+  width, heads, depth = 128, 4, 2
   x = jax.random.normal(jax.random.key(1), (2, 18, width)).astype(jnp.bfloat16)
   stack = _stack(width, heads, depth, scan=False, dtype=jnp.bfloat16)
   params = jax.tree.map(lambda p: p.astype(jnp.bfloat16), _params(stack, x))

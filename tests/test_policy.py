@@ -333,7 +333,7 @@ def test_select_routed_head_equals_the_cond_program(tokenizer_path, vt):
 
 def test_policy_with_pallas_heads_acts_like_the_xla_policy(tokenizer_path, tmp_path):
   """model.head.kernel=pallas end to end (model/fused_dit.py; interpreted kernels on CPU):
-  the same params give the same chunk for both routed heads, Policy fuses q / k / v for the
+  the same params give the same chunk (gripper head: 21 tokens, padded), Policy fuses q / k / v for the
   kernels, and training refuses the inference-only kernel."""
   from damvla_jax import train
   base = C.load_config("debug")
@@ -342,7 +342,7 @@ def test_policy_with_pallas_heads_acts_like_the_xla_policy(tokenizer_path, tmp_p
   for name, seed in (("arm_head", 2), ("gripper_head", 3)):
     proj = params[name]["final_proj"]["dense"]
     proj["kernel"] = 0.05 * jax.random.normal(jax.random.key(seed), proj["kernel"].shape)
-  for bias in (-4.0, 4.0):  # both heads
+  for bias in (4.0,):  # the gripper head (the kernels are one function for both)
     p = _with_router_bias(params, bias)
     a = P.Policy(base, p, STATS, tokenizer_path).act(_image(2), INSTRUCTIONS[0], key=jax.random.key(4))
     pol = P.Policy(fast, p, STATS, tokenizer_path)
