@@ -8,6 +8,7 @@ random weights and random conditioning (f_cog, f_cls / f_reg), and reports per p
 
   forward_ms   one DiT call on the CFG pair (batch 2B): the floor of one DDIM step
   ddim_ms      damvla.sample_head: 10 DDIM steps with CFG, the code inference runs
+  ddim_fresh_key_ms  the same with a new key buffer every call (what a policy does)
   per_step_ms  ddim_ms / DDIM steps
   launches     kernels XLA launches per call, counted in the optimised HLO: one per
                top-level fusion / custom call (GEMM, attention) / other non-trivial op, while
@@ -205,6 +206,10 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
     jax.block_until_ready(ddim_c(params, lat, key))
   fwd_ms = _median_ms(lambda: fwd_c(params, x), iters)
   ddim_ms = _median_ms(lambda: ddim_c(params, lat, key), iters)
+  # The same loop with a new key buffer per call, as a policy gets: if XLA's command buffers
+  # (CUDA graphs) are re-recorded whenever an input buffer moves, this is the slower number.
+  fresh = iter([jax.device_put(jax.random.key(seed + 2 + i)) for i in range(iters)])
+  ddim_fresh_ms = _median_ms(lambda: ddim_c(params, lat, next(fresh)), iters)
   steps = int(m.diffusion.ddim_steps)
   ddim_hlo = ddim_c.as_text()
   if dump_hlo:
@@ -228,7 +233,7 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
     profile = profile_trace.summarize(profile_dir, calls=profile_calls)
   return dict(config=name, head=head, unroll=unroll, param_dtype=param_dtype, batch=batch,
               compute_dtype=str(m.dtype), head_params=n_params, compile_s=compile_s,
-              forward_ms=fwd_ms, ddim_ms=ddim_ms, ddim_steps=steps, per_step_ms=ddim_ms / steps,
+              forward_ms=fwd_ms, ddim_ms=ddim_ms, ddim_fresh_key_ms=ddim_fresh_ms, ddim_steps=steps, per_step_ms=ddim_ms / steps,
               forward_launches=count_launches(fwd_c.as_text()), launches=launches,
               us_per_launch=1e3 * ddim_ms / max(launches, 1), iters=iters, launch_kinds=kinds,
               overrides=list(overrides), profile=profile, kernel_max_abs_diff=kernel_diff,
@@ -237,11 +242,12 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
 
 def table(rows: list[dict]) -> str:
   head = (f"{'config':<8} {'unroll':>6} {'params':>8} {'batch':>5} {'compile s':>9} {'fwd ms':>7} "
-          f"{'ddim ms':>8} {'ms/step':>8} {'launches':>8} {'us/launch':>9}")
+          f"{'ddim ms':>8} {'fresh key':>9} {'ms/step':>8} {'launches':>8} {'us/launch':>9}")
   lines = [head, "-" * len(head)]
   for r in rows:
     lines.append(f"{r['config']:<8} {str(r['unroll']):>6} {r['param_dtype']:>8} {r['batch']:>5} "
                  f"{r['compile_s']:>9.1f} {r['forward_ms']:>7.3f} {r['ddim_ms']:>8.3f} "
+                 f"{r['ddim_fresh_key_ms']:>9.3f} "
                  f"{r['per_step_ms']:>8.3f} {r['launches']:>8d} {r['us_per_launch']:>9.2f}")
   return "\n".join(lines)
 

@@ -4,7 +4,8 @@ Per config and batch size: compile time, median and p99 milliseconds per call of
 inference program (resize -> vision -> LLM -> router -> routed head's 10 DDIM steps with CFG ->
 un-normalise), timed on device (inputs already on device, `block_until_ready`), plus at batch 1
 the end-to-end time of `Policy.act_tokens` (host image in, numpy actions out). Throughput =
-batch * 1000 / median ms (chunks per second).
+batch * 1000 / median ms (chunks per second). "same in" times the call again with one key
+buffer every time instead of a new one per call (see docs/benchmarks.md, session 6).
 
 Params are initialised directly on the device (jit with out_shardings) and cast to bf16 in the
 same program (heads and router stay fp32), so the 7B config never materialises on the host.
@@ -86,6 +87,13 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
       t0 = time.perf_counter()
       jax.block_until_ready(run(k))
       times.append(time.perf_counter() - t0)
+    # The same call with one key buffer every time (head_latency's way): if this is much
+    # faster, XLA re-records its command buffers (CUDA graphs) when an input buffer moves.
+    same = []
+    for _ in range(iters):
+      t0 = time.perf_counter()
+      jax.block_until_ready(run(keys[0]))
+      same.append(time.perf_counter() - t0)
     enc = None
     if b == 1:  # the VLM + router alone (no action head): what the DDIM loop adds on top
       jax.block_until_ready(pol.router_weight(images, tokens, mask))
@@ -98,6 +106,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
     row = dict(config=name, batch=b, unroll=pol.unroll, encode_ms=enc, params=n_params, param_gb=n_bytes / 1e9,
                param_dtype=param_dtype or "float32", image=f"{h}x{w}", init_s=init_s, compile_s=compile_s,
                median_ms=percentile_ms(times, 50), p99_ms=percentile_ms(times, 99),
+               same_inputs_median_ms=percentile_ms(same, 50),
                min_ms=percentile_ms(times, 0), iters=iters)
     row["chunks_per_s"] = b * 1000.0 / row["median_ms"]
     if b == 1:  # end to end through the numpy API: host image -> device -> numpy actions
@@ -118,13 +127,14 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
 
 def table(rows: list[dict]) -> str:
   head = (f"{'config':<8} {'unroll':>6} {'batch':>5} {'params':>8} {'dtype':>8} {'compile s':>9} "
-          f"{'median ms':>9} {'p99 ms':>8} {'e2e ms':>7} {'VLM ms':>7} {'chunks/s':>9}")
+          f"{'median ms':>9} {'p99 ms':>8} {'same in':>7} {'e2e ms':>7} {'VLM ms':>7} {'chunks/s':>9}")
   lines = [head, "-" * len(head)]
   for r in rows:
     e2e = f"{r['e2e_median_ms']:.2f}" if "e2e_median_ms" in r else "-"
     enc = f"{r['encode_ms']:.2f}" if r.get("encode_ms") is not None else "-"
     lines.append(f"{r['config']:<8} {str(r['unroll']):>6} {r['batch']:>5} {r['params'] / 1e9:>7.2f}B "
                  f"{r['param_dtype']:>8} {r['compile_s']:>9.1f} {r['median_ms']:>9.2f} {r['p99_ms']:>8.2f} "
+                 f"{r.get('same_inputs_median_ms', float('nan')):>7.2f} "
                  f"{e2e:>7} {enc:>7} {r['chunks_per_s']:>9.1f}")
   return "\n".join(lines)
 
