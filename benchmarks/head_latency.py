@@ -233,7 +233,8 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
     profile = profile_trace.summarize(profile_dir, calls=profile_calls)
   return dict(config=name, head=head, unroll=unroll, param_dtype=param_dtype, batch=batch,
               compute_dtype=str(m.dtype), head_params=n_params, compile_s=compile_s,
-              forward_ms=fwd_ms, ddim_ms=ddim_ms, ddim_fresh_key_ms=ddim_fresh_ms, ddim_steps=steps, per_step_ms=ddim_ms / steps,
+              forward_ms=fwd_ms, ddim_ms=ddim_ms, ddim_fresh_key_ms=ddim_fresh_ms, ddim_steps=steps,
+              per_step_ms=ddim_ms / steps,
               forward_launches=count_launches(fwd_c.as_text()), launches=launches,
               us_per_launch=1e3 * ddim_ms / max(launches, 1), iters=iters, launch_kinds=kinds,
               overrides=list(overrides), profile=profile, kernel_max_abs_diff=kernel_diff,

@@ -120,13 +120,14 @@ def routed_head_inputs(params, latents: dict, is_gripper, ablation):
     f_cls, f_reg = latents["f_cls"], latents["f_reg"]
     b, n_reg = f_reg.shape[:2]
     pad = n_reg - f_cls.shape[1]
-    pos = arm["pos_embed"]  # [1, 1 + 1 + H, W]
+    lead = 1 + f_cls.shape[1]  # c and f_cls: the arm tokens before the pads
+    pos = arm["pos_embed"]  # [1, lead + H, W]
     arm = dict(arm, pos_embed=jnp.concatenate(
-        [pos[:, :2], jnp.zeros((1, pad, pos.shape[2]), pos.dtype), pos[:, 2:]], axis=1))
+        [pos[:, :lead], jnp.zeros((1, pad, pos.shape[2]), pos.dtype), pos[:, lead:]], axis=1))
     arm_vis = jnp.concatenate([f_cls, jnp.zeros((b, pad, f_cls.shape[2]), f_cls.dtype)], axis=1)
     vis = jnp.where(is_gripper, f_reg, arm_vis)
     length = grip["pos_embed"].shape[1]
-    arm_mask = (jnp.arange(length) < 2) | (jnp.arange(length) >= 2 + pad)
+    arm_mask = (jnp.arange(length) < lead) | (jnp.arange(length) >= lead + pad)
     key_mask = jnp.broadcast_to(jnp.where(is_gripper, True, arm_mask), (b, length))
   picked = jax.tree.map(lambda a, g: jnp.where(is_gripper, g, a.astype(g.dtype)), arm, grip)
   return jax.lax.optimization_barrier(picked), vis, key_mask

@@ -60,10 +60,6 @@ def check_supported(width: int, heads: int, mlp_dim: int) -> None:
       raise ValueError(f"model.head.kernel=pallas needs {name} ({n}) to be a multiple of 16")
 
 
-def _rows(x_ref):
-  return x_ref.shape[0]
-
-
 def _layernorm_parts(x_ref, kc: int, eps: float):
   """Per-row mean and 1/std of a [rows, D] ref, in float32, reading it in kc-column chunks."""
   d = x_ref.shape[1]
@@ -75,12 +71,21 @@ def _layernorm_parts(x_ref, kc: int, eps: float):
   return mean, jax.lax.rsqrt(var + eps)
 
 
+def _chunked_dot(x_ref, w_ref, kc: int, prologue=None):
+  """sum over K chunks of prologue(x[:, chunk]) @ w[chunk, :], accumulated in float32 (K read
+  kc columns at a time: Triton's loads must be powers of two)."""
+  acc = jnp.zeros((x_ref.shape[0], w_ref.shape[1]), _F32)
+  for k in range(x_ref.shape[1] // kc):
+    xk = x_ref[:, k * kc:(k + 1) * kc]
+    if prologue is not None:
+      xk = prologue(xk)
+    acc += jnp.dot(xk, w_ref[k * kc:(k + 1) * kc, :], preferred_element_type=_F32)
+  return acc
+
+
 def _ln_dense_kernel(x_ref, w_ref, b_ref, o_ref, *, kc: int, eps: float, gelu: bool):
   mean, inv = _layernorm_parts(x_ref, kc, eps)
-  acc = jnp.zeros((_rows(x_ref), o_ref.shape[1]), _F32)
-  for k in range(x_ref.shape[1] // kc):
-    xn = ((x_ref[:, k * kc:(k + 1) * kc].astype(_F32) - mean) * inv).astype(w_ref.dtype)
-    acc += jnp.dot(xn, w_ref[k * kc:(k + 1) * kc, :], preferred_element_type=_F32)
+  acc = _chunked_dot(x_ref, w_ref, kc, lambda xk: ((xk.astype(_F32) - mean) * inv).astype(w_ref.dtype))
   y = acc + b_ref[...].astype(_F32)[None, :]
   if gelu:
     y = jax.nn.gelu(y, approximate=True)
@@ -89,7 +94,7 @@ def _ln_dense_kernel(x_ref, w_ref, b_ref, o_ref, *, kc: int, eps: float, gelu: b
 
 def _attention_out_kernel(qkv_ref, x_ref, wo_ref, bo_ref, o_ref, *, heads: int, seq_len: int,
                           seq_pad: int):
-  rows = _rows(qkv_ref)
+  rows = qkv_ref.shape[0]
   d = wo_ref.shape[0]
   hd = d // heads
   r = jax.lax.broadcasted_iota(jnp.int32, (rows, rows), 0)
@@ -112,10 +117,7 @@ def _attention_out_kernel(qkv_ref, x_ref, wo_ref, bo_ref, o_ref, *, heads: int, 
 
 
 def _dense_residual_kernel(u_ref, w_ref, b_ref, x_ref, o_ref, *, kc: int):
-  acc = jnp.zeros((_rows(u_ref), o_ref.shape[1]), _F32)
-  for k in range(u_ref.shape[1] // kc):
-    acc += jnp.dot(u_ref[:, k * kc:(k + 1) * kc], w_ref[k * kc:(k + 1) * kc, :],
-                   preferred_element_type=_F32)
+  acc = _chunked_dot(u_ref, w_ref, kc)
   y = x_ref[...].astype(_F32) + acc + b_ref[...].astype(_F32)[None, :]
   o_ref[...] = y.astype(o_ref.dtype)
 
