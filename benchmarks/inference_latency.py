@@ -35,6 +35,9 @@ import jax.numpy as jnp  # noqa: E402
 from damvla_jax import config as config_lib  # noqa: E402
 from damvla_jax import policy as policy_lib  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import profile_trace  # noqa: E402  (benchmarks/)
+
 
 def random_prompt(config, batch: int, seed: int = 0, length: int = 24) -> tuple[np.ndarray, np.ndarray]:
   """int32[B, L] tokens (BOS + `length - 1` random ids, right padded) and bool[B, L] mask."""
@@ -55,7 +58,7 @@ def percentile_ms(times_s: list[float], q: float) -> float:
 
 def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters: int, warmup: int,
                  param_dtype: str | None, image_hw: tuple[int, int] | None,
-                 unroll: bool | None = None) -> list[dict]:
+                 unroll: bool | None = None, profile_dir: str = "") -> list[dict]:
   config = config_lib.load_config(name, overrides)
   t0 = time.perf_counter()
   params = policy_lib.init_params(config, jax.random.key(0), param_dtype=param_dtype)
@@ -94,6 +97,13 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
       t0 = time.perf_counter()
       jax.block_until_ready(run(keys[0]))
       same.append(time.perf_counter() - t0)
+    profile = None
+    if profile_dir and b == 1:  # where the whole program's device time goes, 5 fresh-key calls
+      d = os.path.join(profile_dir, f"{name}_b{b}_unroll{pol.unroll}")
+      with profile_trace.capture(d):
+        for k in keys[1:6]:
+          jax.block_until_ready(run(k))
+      profile = profile_trace.summarize(d, calls=5)
     enc = None
     if b == 1:  # the VLM + router alone (no action head): what the DDIM loop adds on top
       jax.block_until_ready(pol.router_weight(images, tokens, mask))
@@ -108,6 +118,8 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
                median_ms=percentile_ms(times, 50), p99_ms=percentile_ms(times, 99),
                same_inputs_median_ms=percentile_ms(same, 50),
                min_ms=percentile_ms(times, 0), iters=iters)
+    if profile is not None:
+      row["profile"] = profile
     row["chunks_per_s"] = b * 1000.0 / row["median_ms"]
     if b == 1:  # end to end through the numpy API: host image -> device -> numpy actions
       e2e = []
@@ -151,6 +163,9 @@ def main(argv=None) -> list[dict]:
   p.add_argument("--param-dtype", default="bfloat16", help="bfloat16 | float32")
   p.add_argument("--image", default="", help="input HxW (default: the model's size, no resize)")
   p.add_argument("--out", default="", help="also write the rows as JSON here")
+  p.add_argument("--profile", default="", help="at batch 1, trace 5 calls under this directory "
+                 "and add profile_trace's summary (kernels, busy / idle share, top kernels and "
+                 "host events) to the row")
   p.add_argument("--unroll", default="auto", choices=("auto", "on", "off", "both"),
                  help="inference program: unrolled stacks + DDIM (on), scanned (off), the "
                       "Policy default for the device (auto), or each in turn (both)")
@@ -165,7 +180,7 @@ def main(argv=None) -> list[dict]:
   for name in [c.strip() for c in a.configs.split(",") if c.strip()]:
     for u in unrolls:
       rows += bench_config(name, overrides, [int(b) for b in a.batch_sizes.split(",")], a.iters,
-                           max(a.warmup, 1), param_dtype, image_hw, u)
+                           max(a.warmup, 1), param_dtype, image_hw, u, a.profile)
   print()
   print(table(rows))
   if a.out:

@@ -17,6 +17,10 @@ CPU the XLA thunks of the runtime's worker threads. It returns, per call:
   top          the kernels with the most total time: name, count per call, mean us, share
   top_kinds    the same, grouped by name without its numeric suffix (an unrolled program
                names each copy of a fusion `loop_add_fusion.12`, `loop_add_fusion.13`, ...)
+  host_top     the host-side events (every non-device thread) with the most total time, per
+               call: how the runtime spends the launch side (thunks, command buffers)
+  host_graph   per call, the host events whose names speak of CUDA graphs / command buffers
+               (record, update, instantiate, launch): are graphs re-recorded on every call?
 
   python benchmarks/profile_trace.py DIR [--calls N]     # prints the summary as JSON
 """
@@ -70,6 +74,18 @@ def kernel_events(events: list[dict]) -> tuple[str, list[tuple[float, float, str
   return platform, sorted((float(e["ts"]), float(e["dur"]), e["name"]) for e in keep)
 
 
+_GRAPH = re.compile(r"[Gg]raph|CommandBuffer|[Rr]ecord|[Ii]nstantiate")
+
+
+def host_events(events: list[dict]) -> list[tuple[float, str]]:
+  """[(dur_us, name)] of the complete events outside the device's processes."""
+  procs = {e["pid"]: e.get("args", {}).get("name", "") for e in events
+           if e.get("ph") == "M" and e.get("name") == "process_name"}
+  dev = {p for p, n in procs.items() if n.startswith("/device:")}
+  return [(float(e["dur"]), e["name"]) for e in events
+          if e.get("ph") == "X" and "dur" in e and e["pid"] not in dev]
+
+
 def _union_us(spans: list[tuple[float, float]]) -> float:
   busy, end = 0.0, float("-inf")
   for s, d in sorted(spans):
@@ -120,10 +136,19 @@ def summarize(log_dir: str, calls: int = 1, top: int = 25) -> dict:
     by_name[name].append(d)
     by_kind[kernel_kind(name)].append(d)
   total = sum(d for _, d, _ in kernels)
+  by_host: dict[str, list[float]] = defaultdict(list)
+  for d, name in host_events(events):
+    if name.startswith("$"):  # the Python tracer's frames, not the runtime
+      continue
+    by_host[kernel_kind(name)].append(d)
+  host_total = sum(sum(v) for v in by_host.values()) or 1.0
+  graph = {k: dict(per_call=len(v) / n, mean_us=sum(v) / len(v))
+           for k, v in by_host.items() if _GRAPH.search(k)}
   return dict(
       platform=platform, trace=path, calls=n, kernels=len(kernels) / n, busy_us=busy / n,
       kernel_us=total / n, span_us=span, idle_frac=1.0 - (busy / n) / span if span > 0 else 0.0,
-      top=_ranked(by_name, n, total, top), top_kinds=_ranked(by_kind, n, total, top))
+      top=_ranked(by_name, n, total, top), top_kinds=_ranked(by_kind, n, total, top),
+      host_top=_ranked(by_host, n, host_total, 15), host_graph=graph)
 
 
 def main(argv=None):

@@ -37,5 +37,11 @@ def test_summary_of_a_real_trace(tmp_path):
   assert 0 < s["busy_us"] <= s["kernel_us"] + 1e-6 and s["busy_us"] <= s["span_us"] + 1e-6
   assert 0 <= s["idle_frac"] < 1
   assert abs(sum(t["share"] for t in s["top_kinds"]) - 1) < 1e-6  # every kernel in some kind
+  # the runtime's side: one executable launch per call, no Python tracer frames among them
+  host = {t["name"]: t for t in s["host_top"]}
+  assert host and not any(n.startswith("$") for n in host)
+  execs = [t for n, t in host.items() if "ExecuteHelper" in n]
+  assert execs and all(t["per_call"] == 1 for t in execs)
+  assert isinstance(s["host_graph"], dict)
   with pytest.raises(FileNotFoundError, match="no perfetto_trace"):
     T.summarize(str(tmp_path / "empty"))
