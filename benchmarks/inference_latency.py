@@ -97,6 +97,9 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
       t0 = time.perf_counter()
       jax.block_until_ready(run(keys[0]))
       same.append(time.perf_counter() - t0)
+    # What the program computed for two keys (after all timing): rows run under other XLA flags
+    # (command-buffer update modes) must agree with the default's, and the two must differ.
+    checksums = [float(np.asarray(jax.tree.leaves(run(k))[0], np.float64).sum()) for k in keys[1:3]]
     profile = None
     if profile_dir and b == 1:  # where the whole program's device time goes, 5 fresh-key calls
       d = os.path.join(profile_dir, f"{name}_b{b}_unroll{pol.unroll}")
@@ -118,6 +121,8 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
                median_ms=percentile_ms(times, 50), p99_ms=percentile_ms(times, 99),
                same_inputs_median_ms=percentile_ms(same, 50),
                min_ms=percentile_ms(times, 0), iters=iters)
+    row["out_checksums"] = checksums
+    row["xla_flags"] = os.environ.get("XLA_FLAGS", "")
     if profile is not None:
       row["profile"] = profile
     row["chunks_per_s"] = b * 1000.0 / row["median_ms"]
