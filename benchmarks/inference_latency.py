@@ -58,7 +58,8 @@ def percentile_ms(times_s: list[float], q: float) -> float:
 
 def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters: int, warmup: int,
                  param_dtype: str | None, image_hw: tuple[int, int] | None,
-                 unroll: bool | None = None, profile_dir: str = "") -> list[dict]:
+                 unroll: bool | None = None, profile_dir: str = "",
+                 compiler_options: dict | None = None) -> list[dict]:
   config = config_lib.load_config(name, overrides)
   t0 = time.perf_counter()
   params = policy_lib.init_params(config, jax.random.key(0), param_dtype=param_dtype)
@@ -66,7 +67,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
   init_s = time.perf_counter() - t0
   n_params = sum(int(x.size) for x in jax.tree.leaves(params))
   n_bytes = sum(int(x.size) * x.dtype.itemsize for x in jax.tree.leaves(params))
-  pol = policy_lib.Policy(config, params, None, None, unroll=unroll)
+  pol = policy_lib.Policy(config, params, None, None, unroll=unroll, compiler_options=compiler_options)
   del params
   s = int(config.model.image_size)
   h, w = image_hw or (s, s)
@@ -123,6 +124,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
                min_ms=percentile_ms(times, 0), iters=iters)
     row["out_checksums"] = checksums
     row["xla_flags"] = os.environ.get("XLA_FLAGS", "")
+    row["compiler_options"] = dict(compiler_options or {})
     if profile is not None:
       row["profile"] = profile
     row["chunks_per_s"] = b * 1000.0 / row["median_ms"]
@@ -171,10 +173,14 @@ def main(argv=None) -> list[dict]:
   p.add_argument("--profile", default="", help="at batch 1, trace 5 calls under this directory "
                  "and add profile_trace's summary (kernels, busy / idle share, top kernels and "
                  "host events) to the row")
+  p.add_argument("--compiler-option", action="append", default=[], metavar="NAME=VALUE",
+                 help="an XLA option of the inference programs alone (Policy(compiler_options=)), "
+                      "e.g. xla_gpu_command_buffer_update_mode=NEVER_UPDATE; repeatable")
   p.add_argument("--unroll", default="auto", choices=("auto", "on", "off", "both"),
                  help="inference program: unrolled stacks + DDIM (on), scanned (off), the "
                       "Policy default for the device (auto), or each in turn (both)")
   a = p.parse_args(rest)
+  opts = dict(o.split("=", 1) for o in a.compiler_option)
   param_dtype = None if a.param_dtype in ("float32", "fp32", "none", "") else a.param_dtype
   image_hw = tuple(int(v) for v in a.image.lower().split("x")) if a.image else None
   dev = jax.devices()[0]
@@ -185,7 +191,7 @@ def main(argv=None) -> list[dict]:
   for name in [c.strip() for c in a.configs.split(",") if c.strip()]:
     for u in unrolls:
       rows += bench_config(name, overrides, [int(b) for b in a.batch_sizes.split(",")], a.iters,
-                           max(a.warmup, 1), param_dtype, image_hw, u, a.profile)
+                           max(a.warmup, 1), param_dtype, image_hw, u, a.profile, opts)
   print()
   print(table(rows))
   if a.out:

@@ -6,7 +6,7 @@
 #     device's idle share (launch gaps), and the host events that record / update / launch
 #     command buffers (CUDA graphs);
 #  2. the same with XLA's command buffers recorded once against remapped, fixed virtual
-#     addresses (xla_gpu_command_buffer_update_mode: the mode this jaxlib knows is picked);
+#     addresses (Policy(compiler_options=): xla_gpu_command_buffer_update_mode, the mode this jaxlib knows);
 #     out_checksums must match row 1's;
 #  3. the same with command buffers off: what launching every kernel alone costs;
 #  4. the head loop alone, one key buffer vs a new one per call (head_latency).
@@ -25,7 +25,7 @@ PY
 echo "command buffer update mode picked: '${MODE}'"
 I="python3 benchmarks/inference_latency.py --configs=bridge --batch-sizes=1 --iters=30 --unroll=on"
 timeout 200 $I --out="$OUT/inf_cond_profile.json" --profile=/tmp/prof 2>&1 | tail -3
-[ -n "$MODE" ] && timeout 150 env XLA_FLAGS=--xla_gpu_command_buffer_update_mode=$MODE $I \
+[ -n "$MODE" ] && timeout 150 $I --compiler-option=xla_gpu_command_buffer_update_mode=$MODE \
   --out="$OUT/inf_cond_update_${MODE}.json" 2>&1 | tail -3
 timeout 150 env XLA_FLAGS=--xla_gpu_enable_command_buffer= $I --iters=20 \
   --out="$OUT/inf_cond_nocmdbuf.json" 2>&1 | tail -3

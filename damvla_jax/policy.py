@@ -254,14 +254,18 @@ class InferenceFn:
   validation, a reloaded checkpoint) reuse the compiled program; `trace_count` counts traces.
   """
 
-  def __init__(self, config, unroll: bool = False):
+  def __init__(self, config, unroll: bool = False, compiler_options: Mapping[str, Any] | None = None):
     self.config = inference_config(config, unroll)
     self.unroll = bool(unroll)
+    # XLA options of these programs alone (e.g. {"xla_gpu_command_buffer_update_mode": ...}):
+    # per executable, unlike XLA_FLAGS, which must be set before the backend starts.
+    self.compiler_options = dict(compiler_options or {})
     self.model = damvla.build_model(self.config)
     self.image_size = int(config.model.image_size)
     self.trace_count = 0
-    self.jitted = jax.jit(self.__call__)
-    self.router_jitted = jax.jit(self.router_weight)
+    opts = self.compiler_options or None
+    self.jitted = jax.jit(self.__call__, compiler_options=opts)
+    self.router_jitted = jax.jit(self.router_weight, compiler_options=opts)
 
   def router_weight(self, params, images, tokens, token_mask):
     """The VLM + router alone (no action head): sigmoid(router logit) float32[B]."""
@@ -297,15 +301,18 @@ _FNS: dict[str, InferenceFn] = {}
 _FNS_LOCK = threading.Lock()
 
 
-def inference_fn(config, unroll: bool = False) -> InferenceFn:
+def inference_fn(config, unroll: bool = False,
+                 compiler_options: Mapping[str, Any] | None = None) -> InferenceFn:
   """The InferenceFn of this config, cached by what inference reads (the model and the
-  ablations that change it), so training variants that differ only in losses share it."""
+  ablations that change it, and the XLA compiler options), so training variants that differ
+  only in losses share it."""
   ab = config.ablation
   key = json.dumps({"model": config.model.to_dict(), "vt": ab.vt, "dam": ab.dam, "dl": ab.dl,
-                    "unroll": bool(unroll)}, sort_keys=True, default=str)
+                    "unroll": bool(unroll), "xla": dict(compiler_options or {})},
+                   sort_keys=True, default=str)
   with _FNS_LOCK:
     if key not in _FNS:
-      _FNS[key] = InferenceFn(config, unroll)
+      _FNS[key] = InferenceFn(config, unroll, compiler_options)
     return _FNS[key]
 
 
@@ -363,12 +370,16 @@ class Policy:
       7 Bridge, 2 Fractal); ensemble_alpha: its alpha (0.1).
     seed: base of the diffusion noise (call i draws its B keys from numpy's rng((seed, i))).
     device: where the params live and the program runs (default: the first local device).
+    compiler_options: XLA debug options for the inference programs only, e.g.
+      {"xla_gpu_command_buffer_update_mode": ...} (docs/inference.md); a bad name or value
+      fails at the first call, naming the option.
   """
 
   def __init__(self, config, params, stats: Mapping | None = None, tokenizer=None, *,
                unnorm_key: str | None = None, param_dtype: str | None = None,
                ensemble_horizon: int | str | None = None, ensemble_alpha: float = 0.1, seed: int = 0,
-               device: jax.Device | None = None, unroll: bool | None = None):
+               device: jax.Device | None = None, unroll: bool | None = None,
+               compiler_options: Mapping[str, Any] | None = None):
     self.config = as_config(config)
     m = self.config.model
     self.image_size, self.horizon, self.action_dim = int(m.image_size), int(m.horizon), int(m.action_dim)
@@ -377,7 +388,7 @@ class Policy:
     # Unrolled layer stacks + DDIM loop: the fast inference program on accelerators; on CPU
     # the scanned one compiles faster and runs the same.
     self.unroll = (self.device.platform != "cpu") if unroll is None else bool(unroll)
-    self._fn = inference_fn(self.config, self.unroll)
+    self._fn = inference_fn(self.config, self.unroll, compiler_options)
     self.model = self._fn.model
     # One canonical placement, so every Policy of a config hits the same compiled program.
     params = jax.device_put(cast_params(nn.meta.unbox(params), param_dtype,

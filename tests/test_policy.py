@@ -372,3 +372,21 @@ def test_study_sample_predictions_average_fresh_noise(setup):
   assert np.abs(draws[1] - draws[0]).max() > 1e-3  # each pass draws new noise
   one, same = study.sample_predictions(a, frames, samples=1, batch=n)
   np.testing.assert_array_equal(one, same)
+
+
+def test_compiler_options_reach_the_inference_program(setup, tokenizer_path):
+  """Policy(compiler_options=) compiles its own programs with those XLA options: a bad value
+  fails at the first call naming the option, a valid one (here a GPU-only option, which the
+  CPU compiler parses and ignores) acts exactly like the default policy, from its own cache.
+  (A long-lived int option, not the command-buffer mode whose enum names XLA renames.)"""
+  cfg, params, pol = setup
+  mode = "xla_gpu_autotune_level"
+  bad = P.Policy(cfg, params, STATS, tokenizer_path, compiler_options={mode: "high"})
+  with pytest.raises(Exception, match=mode):
+    bad.act(_image(3), INSTRUCTIONS[0], key=jax.random.key(5))
+  mine = P.Policy(cfg, params, STATS, tokenizer_path, compiler_options={mode: 0})
+  assert mine._fn is not pol._fn and mine._fn.compiler_options == {mode: 0}
+  a = mine.act(_image(3), INSTRUCTIONS[0], key=jax.random.key(5))
+  b = pol.act(_image(3), INSTRUCTIONS[0], key=jax.random.key(5))
+  np.testing.assert_array_equal(a["actions"], b["actions"])
+  assert a["head"] == b["head"]
