@@ -108,6 +108,12 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
         for k in keys[1:6]:
           jax.block_until_ready(run(k))
       profile = profile_trace.summarize(d, calls=5)
+      # the VLM + router program alone: its kernels are the policy's minus the head's
+      jax.block_until_ready(pol.router_weight(images, tokens, mask))
+      with profile_trace.capture(d + "_vlm"):
+        for _ in range(5):
+          jax.block_until_ready(pol.router_weight(images, tokens, mask))
+      profile_vlm = profile_trace.summarize(d + "_vlm", calls=5)
     enc = None
     if b == 1:  # the VLM + router alone (no action head): what the DDIM loop adds on top
       jax.block_until_ready(pol.router_weight(images, tokens, mask))
@@ -126,7 +132,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
     row["xla_flags"] = os.environ.get("XLA_FLAGS", "")
     row["compiler_options"] = dict(compiler_options or {})
     if profile is not None:
-      row["profile"] = profile
+      row["profile"], row["profile_vlm"] = profile, profile_vlm
     row["chunks_per_s"] = b * 1000.0 / row["median_ms"]
     if b == 1:  # end to end through the numpy API: host image -> device -> numpy actions
       e2e = []

@@ -97,6 +97,9 @@ def base_config() -> ConfigDict:
   m.router_layernorm = False
   m.dtype = "bfloat16"  # compute dtype; params and optimizer state stay float32
   m.scan_layers = True
+  # With scan_layers: unroll each scan fully. Same params (stacked), a straight-line program;
+  # the unrolled inference program without one argument per layer (docs/inference.md).
+  m.scan_unroll = False
   m.remat = "nothing_saveable"  # none | nothing_saveable | dots | qkv_proj_out
   m.attention = "xla"  # xla | cudnn
   # Batch-1 inference runs only the routed head: "select" picks its weights and runs one

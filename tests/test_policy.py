@@ -390,3 +390,26 @@ def test_compiler_options_reach_the_inference_program(setup, tokenizer_path):
   b = pol.act(_image(3), INSTRUCTIONS[0], key=jax.random.key(5))
   np.testing.assert_array_equal(a["actions"], b["actions"])
   assert a["head"] == b["head"]
+
+
+def test_scan_unroll_is_the_scanned_model_as_a_straight_line_program(setup):
+  """model.scan_unroll keeps the stacked params (as many program arguments as the scanned
+  model, not one per layer) but unrolls every scan; with the DDIM loop unrolled too, the
+  program has no loop left that the scanned one has, and gives its chunks and routes."""
+  cfg, params, pol = setup
+  c = P.as_config(cfg.to_dict())
+  c.model.scan_unroll = True
+  c.model.diffusion.ddim_unroll = True
+  flat = P.Policy(c, params, STATS, pol.tokenizer, unroll=False)
+  assert jax.tree.structure(flat.params) == jax.tree.structure(pol.params)  # stacked
+  images = np.stack([_image(40 + i) for i in range(2)])
+  keys = jax.random.split(jax.random.key(12), 2)
+  tokens, mask = pol.tokenize(list(INSTRUCTIONS[:2]))
+  args = lambda p: (p.params, images, tokens, mask, jax.random.key_data(keys), p.q01, p.q99, p.identity)
+  whiles = lambda p: p._infer.lower(*args(p)).compile().as_text().count(" while(")
+  assert whiles(flat) < whiles(pol)
+  want = pol.act_batch(images, list(INSTRUCTIONS[:2]), keys=keys)
+  got = flat.act_batch(images, list(INSTRUCTIONS[:2]), keys=keys)
+  np.testing.assert_allclose(got["normalized_actions"], want["normalized_actions"], atol=2e-5)
+  np.testing.assert_allclose(got["router_weight"], want["router_weight"], atol=1e-6)
+  assert list(got["head"]) == list(want["head"])

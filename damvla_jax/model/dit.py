@@ -48,6 +48,7 @@ class DiT(nn.Module):
   num_vis_tokens: int = 0
   dtype: Any = jnp.float32
   scan: bool = True
+  scan_unroll: bool = False
   remat: str = "none"
   attention: str = "xla"
   fused_qkv: bool = False
@@ -85,7 +86,8 @@ class DiT(nn.Module):
       x = fused_dit.stack(self.variables["params"]["blocks"], x, depth=self.depth,
                           heads=self.heads, eps=1e-6)
     elif self.kernel in ("xla", "pallas"):  # pallas inits the same params through Stack
-      x, _ = Stack(self.depth, block, scan=self.scan, remat="none", name="blocks")(x, key_mask=key_mask)
+      x, _ = Stack(self.depth, block, scan=self.scan, remat="none", scan_unroll=self.scan_unroll,
+                   name="blocks")(x, key_mask=key_mask)
     else:
       raise ValueError(f"model.head.kernel={self.kernel!r}; expected 'xla' or 'pallas'")
     x = Norm("layernorm_noaffine", eps=1e-6, dtype=self.dtype, name="final_norm")(x)
@@ -98,4 +100,4 @@ def make_head(model_cfg, num_vis_tokens: int, name: str) -> DiT:
   return DiT(width=h.width, depth=h.depth, heads=h.heads, mlp_ratio=h.mlp_ratio,
              action_dim=m.action_dim, horizon=m.horizon, num_vis_tokens=num_vis_tokens,
              dtype=_dtype(m.dtype), scan=m.scan_layers, attention=m.attention,
-             fused_qkv=bool(h.fused_qkv), kernel=h.get("kernel", "xla"), name=name)
+             scan_unroll=bool(m.get("scan_unroll", False)), fused_qkv=bool(h.fused_qkv), kernel=h.get("kernel", "xla"), name=name)

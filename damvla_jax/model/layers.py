@@ -281,6 +281,9 @@ class Stack(nn.Module):
   block: dict
   scan: bool = True
   remat: str = "none"
+  # With scan: unroll the scan fully (a straight-line program over the stacked params: one
+  # argument per weight kind instead of one per layer; model.scan_unroll, docs/inference.md).
+  scan_unroll: bool = False
 
   @nn.compact
   def __call__(self, x, positions=None, collect_at=None, key_mask=None):
@@ -294,7 +297,8 @@ class Stack(nn.Module):
         y, g = module(carry, positions, collect_at, key_mask)
         return y, g
       scanned = nn.scan(step, variable_axes={"params": 0}, split_rngs={"params": True},
-                        length=self.depth, metadata_params={nn.PARTITION_NAME: "layers"})
+                        length=self.depth, unroll=self.depth if self.scan_unroll else 1,
+                        metadata_params={nn.PARTITION_NAME: "layers"})
       x, per_layer = scanned(body(self.block, name="layers"), x, None)
       return x, per_layer
     outs = []

@@ -53,6 +53,7 @@ class Llama(nn.Module):
   lm_head: bool = False
   dtype: Any = jnp.float32
   scan: bool = True
+  scan_unroll: bool = False
   remat: str = "none"
   attention: str = "xla"
 
@@ -63,7 +64,7 @@ class Llama(nn.Module):
                  norm="rmsnorm", norm_eps=self.norm_eps, mlp="swiglu", use_bias=False,
                  use_rope=True, rope_theta=self.rope_theta, causal=True,
                  attention=self.attention, dtype=self.dtype)
-    self.layers = Stack(self.depth, block, scan=self.scan, remat=self.remat)
+    self.layers = Stack(self.depth, block, scan=self.scan, remat=self.remat, scan_unroll=self.scan_unroll)
     self.final_norm = Norm("rmsnorm", eps=self.norm_eps, dtype=self.dtype)
     if self.lm_head:
       self.head = Dense(self.vocab_size, kernel_axes=("embed", "vocab"), use_bias=False, dtype=self.dtype)
@@ -102,4 +103,4 @@ def make_llm(model_cfg, lm_head: bool = False) -> Llama:
                kv_heads=l.kv_heads, mlp_dim=l.mlp_dim, rope_theta=l.rope_theta,
                norm_eps=l.norm_eps, reasoning_layer=l.reasoning_layer, lm_head=lm_head,
                dtype=_dtype(m.dtype), scan=m.scan_layers, remat=m.remat, attention=m.attention,
-               name="llm")
+               scan_unroll=bool(m.get("scan_unroll", False)), name="llm")

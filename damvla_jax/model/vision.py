@@ -47,6 +47,7 @@ class ViT(nn.Module):
   norm_eps: float
   dtype: Any = jnp.float32
   scan: bool = True
+  scan_unroll: bool = False
   remat: str = "none"
   attention: str = "xla"
 
@@ -73,7 +74,8 @@ class ViT(nn.Module):
     block = dict(num_heads=self.heads, mlp_dim=self.mlp_dim, norm="layernorm", norm_eps=self.norm_eps,
                  mlp=self.act, use_bias=True, layerscale=self.layerscale, attention=self.attention,
                  dtype=self.dtype)
-    tokens, _ = Stack(self.num_blocks, block, scan=self.scan, remat=self.remat, name="blocks")(tokens)
+    tokens, _ = Stack(self.num_blocks, block, scan=self.scan, remat=self.remat,
+                      scan_unroll=self.scan_unroll, name="blocks")(tokens)
     return dict(
         patches=tokens[:, num_prefix:],
         cls=tokens[:, 0] if self.cls_token else None,
@@ -96,7 +98,8 @@ def make_tower(tower_cfg, model_cfg, name: str) -> ViT:
              image_size=model_cfg.image_size, cls_token=t.cls_token, num_registers=t.num_registers,
              layerscale=t.layerscale, act=t.act, norm_eps=t.norm_eps,
              dtype=_dtype(model_cfg.dtype), scan=model_cfg.scan_layers, remat=model_cfg.remat,
-             attention=model_cfg.attention, name=name)
+             scan_unroll=bool(model_cfg.get("scan_unroll", False)), attention=model_cfg.attention,
+             name=name)
 
 
 def normalize(image_u8: jax.Array, mean, std) -> jax.Array:
