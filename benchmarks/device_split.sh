@@ -17,7 +17,7 @@ OUT=${OUT:-/tmp/device_split}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null
 I="python3 benchmarks/inference_latency.py --configs=bridge --batch-sizes=1 --iters=20"
-timeout 165 $I --unroll=on --out="$OUT/inf_profile.json" --profile=/tmp/prof 2>&1 | tail -3
+timeout 190 $I --unroll=on --out="$OUT/inf_profile.json" --profile=/tmp/prof 2>&1 | tail -3
 timeout 120 $I --unroll=on --config.model.attention=cudnn --out="$OUT/inf_cudnn.json" 2>&1 | tail -3
 timeout 120 env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false $I --unroll=on \
   --out="$OUT/inf_no_triton_gemm.json" 2>&1 | tail -3
