@@ -227,10 +227,7 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
     kernel_diff = float(jnp.abs(ref(params, lat, key) - out).max())
   profile = None
   if profile_dir:
-    with profile_trace.capture(profile_dir):
-      for _ in range(profile_calls):
-        jax.block_until_ready(ddim_c(params, lat, key))
-    profile = profile_trace.summarize(profile_dir, calls=profile_calls)
+    profile = profile_trace.trace_calls(profile_dir, lambda i: ddim_c(params, lat, key), profile_calls)
   return dict(config=name, head=head, unroll=unroll, param_dtype=param_dtype, batch=batch,
               compute_dtype=str(m.dtype), head_params=n_params, compile_s=compile_s,
               forward_ms=fwd_ms, ddim_ms=ddim_ms, ddim_fresh_key_ms=ddim_fresh_ms, ddim_steps=steps,

@@ -101,28 +101,22 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
     # What the program computed for two keys (after all timing): rows run under other XLA flags
     # (command-buffer update modes) must agree with the default's, and the two must differ.
     checksums = [float(np.asarray(jax.tree.leaves(run(k))[0], np.float64).sum()) for k in keys[1:3]]
-    profile = None
-    if profile_dir and b == 1:  # where the whole program's device time goes, 5 fresh-key calls
-      d = os.path.join(profile_dir, f"{name}_b{b}_unroll{pol.unroll}")
-      with profile_trace.capture(d):
-        for k in keys[1:6]:
-          jax.block_until_ready(run(k))
-      profile = profile_trace.summarize(d, calls=5)
-      # the VLM + router program alone: its kernels are the policy's minus the head's
-      jax.block_until_ready(pol.router_weight(images, tokens, mask))
-      with profile_trace.capture(d + "_vlm"):
-        for _ in range(5):
-          jax.block_until_ready(pol.router_weight(images, tokens, mask))
-      profile_vlm = profile_trace.summarize(d + "_vlm", calls=5)
-    enc = None
+    profiling = bool(profile_dir) and b == 1
+    d = os.path.join(profile_dir, f"{name}_b{b}_unroll{pol.unroll}")
+    # where the whole program's device time goes: 5 (already compiled) fresh-key calls
+    profile = profile_trace.trace_calls(d, lambda i: run(keys[1 + i])) if profiling else None
+    enc = profile_vlm = None
     if b == 1:  # the VLM + router alone (no action head): what the DDIM loop adds on top
-      jax.block_until_ready(pol.router_weight(images, tokens, mask))
+      vlm = lambda: jax.block_until_ready(pol.router_weight(images, tokens, mask))
+      vlm()
       et = []
       for _ in range(max(iters // 2, 3)):
         t0 = time.perf_counter()
-        jax.block_until_ready(pol.router_weight(images, tokens, mask))
+        vlm()
         et.append(time.perf_counter() - t0)
       enc = percentile_ms(et, 50)
+      # its kernels are the policy's minus the head's
+      profile_vlm = profile_trace.trace_calls(d + "_vlm", lambda i: vlm()) if profiling else None
     row = dict(config=name, batch=b, unroll=pol.unroll, encode_ms=enc, params=n_params, param_gb=n_bytes / 1e9,
                param_dtype=param_dtype or "float32", image=f"{h}x{w}", init_s=init_s, compile_s=compile_s,
                median_ms=percentile_ms(times, 50), p99_ms=percentile_ms(times, 99),

@@ -3,6 +3,7 @@
     with profile_trace.capture(dir):           # jax.profiler.trace(..., create_perfetto_trace=True)
       for _ in range(n): jax.block_until_ready(fn())
     s = profile_trace.summarize(dir, calls=n)
+    s = profile_trace.trace_calls(dir, lambda i: fn(), n)   # the same, in one call
 
 `summarize` reads the Perfetto JSON the profiler writes and keeps the kernels: on a GPU the
 events of the `/device:GPU:*` processes' stream threads (one event per kernel or memcpy), on a
@@ -53,6 +54,16 @@ def capture(log_dir: str):
   import jax
   with jax.profiler.trace(log_dir, create_perfetto_trace=True):
     yield
+
+
+def trace_calls(log_dir: str, call, calls: int = 5) -> dict:
+  """The summary of `calls` traced calls of call(i), each waited for (compile first: a compile
+  inside the trace would be timed too)."""
+  import jax
+  with capture(log_dir):
+    for i in range(calls):
+      jax.block_until_ready(call(i))
+  return summarize(log_dir, calls=calls)
 
 
 def kernel_events(events: list[dict]) -> tuple[str, list[tuple[float, float, str]]]:

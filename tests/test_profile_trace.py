@@ -43,5 +43,7 @@ def test_summary_of_a_real_trace(tmp_path):
   execs = [t for n, t in host.items() if "ExecuteHelper" in n]
   assert execs and all(t["per_call"] == 1 for t in execs)
   assert isinstance(s["host_graph"], dict)
+  again = T.trace_calls(str(tmp_path / "again"), lambda i: f(x, w), calls=4)  # the one-call form
+  assert again["calls"] == 4 and again["kernels"] == s["kernels"]
   with pytest.raises(FileNotFoundError, match="no perfetto_trace"):
     T.summarize(str(tmp_path / "empty"))
