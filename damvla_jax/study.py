@@ -88,6 +88,19 @@ def same_setup(prev: dict, base_name: str, overrides: Sequence[str]) -> bool:
   return prev.get("config") == base_name and list(prev.get("overrides", [])) == list(overrides)
 
 
+PROVENANCE = ("device", "jax", "date")  # stored per run: a resumed study mixes calls and cards
+
+
+def reusable_runs(prev: dict, base_name: str, overrides: Sequence[str]) -> dict[tuple[str, int], dict]:
+  """A results file's finished runs, keyed by (variant, seed), if they used this config (else
+  none). Runs from files that stored the device, jax version and date only once, for the whole
+  file, inherit those values, so a study resumed on another card keeps each run's own."""
+  if not prev or not same_setup(prev, base_name, overrides):
+    return {}
+  return {(r["variant"], r["seed"]): {**{k: prev.get(k) for k in PROVENANCE}, **r}
+          for r in prev.get("runs", []) if "eval" in r}
+
+
 def ensure_val_split(config, episodes_per_task: int) -> None:
   """Adds a "val" split of scripted episodes (another seed) to the embedded dataset."""
   from damvla_jax.data import rlds_writer
@@ -260,7 +273,8 @@ def summarize(runs: Sequence[dict]) -> dict[str, Any]:
     stat = lambda a: {"mean": float(a.mean()), "half_range": float((a.max() - a.min()) / 2),
                       "std": float(a.std(ddof=1)) if len(a) > 1 else 0.0, "values": a.tolist()}
     out[v] = {"seeds": [r["seed"] for r in rs], "average": stat(avg),
-              "tasks": {t: stat(a) for t, a in tasks.items()}}
+              "tasks": {t: stat(a) for t, a in tasks.items()},
+              "devices": sorted({r["device"] for r in rs if r.get("device")})}
     acc = [r["router"]["accuracy"] for r in rs if r.get("router")]
     if acc:
       out[v]["router_accuracy"] = stat(np.asarray(acc))
@@ -324,10 +338,8 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
   results["setup"] = study_setup(base_name, overrides)
   prev = json.loads(out_path.read_text()) if out_path.exists() else {}
   log = lambda msg: print(f"[study {time.time() - t_start:6.1f}s] {msg}", file=sys.stderr, flush=True)
-  done = {}
-  if prev and same_setup(prev, base_name, overrides):
-    done = {(r["variant"], r["seed"]): r for r in prev.get("runs", []) if "eval" in r}
-  elif prev:
+  done = reusable_runs(prev, base_name, overrides)
+  if prev and not same_setup(prev, base_name, overrides):
     log(f"{out_path}: its runs used another config or overrides; they are not reused "
         f"(theirs: {prev.get('config')} {prev.get('overrides')})")
   # The demonstrations (train split, as train.py would record them) and the held-out split.
@@ -377,7 +389,8 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
     ev = eval_lib.evaluate(policy, "all", episodes, EVAL_SEED, config.model.image_size,
                            config.eval_max_steps, batch_size=eval_batch, timings=eval_times)
     t_eval = time.time() - t1
-    run = {"variant": v, "seed": seed, "train": last, "eval": ev,
+    run = {"variant": v, "seed": seed, **{k: results[k] for k in PROVENANCE},
+           "train": last, "eval": ev,
            "seconds": {"train": t_train, "eval": t_eval, "eval_breakdown": eval_times}}
     if seed == seeds[0] and no_ensemble_eval:  # diagnostic: execute chunk[0], re-plan every step
       run["eval_no_ensemble"] = eval_lib.evaluate(

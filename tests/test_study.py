@@ -54,7 +54,7 @@ def _run(variant, seed, avg, tasks, acc=None, r2=None):
 
 
 def test_summary_mean_spread_and_table():
-  runs = [_run("full", 0, 0.7, {"a": 0.6, "b": 0.8}, 0.9), _run("full", 1, 0.5, {"a": 0.4, "b": 0.6}, 0.8, r2=(0.2, 0.5, 0.3, 0.6)),
+  runs = [dict(_run("full", 0, 0.7, {"a": 0.6, "b": 0.8}, 0.9), device="gpu:H100"), _run("full", 1, 0.5, {"a": 0.4, "b": 0.6}, 0.8, r2=(0.2, 0.5, 0.3, 0.6)),
           _run("dam_off", 0, 0.3, {"a": 0.2, "b": 0.4}), {"variant": "tw_off", "seed": 0}]
   s = study.summarize(runs)
   assert set(s) == {"full", "dam_off"}  # a run without an evaluation is not summarised
@@ -64,6 +64,7 @@ def test_summary_mean_spread_and_table():
   assert s["full"]["tasks"]["b"]["values"] == [0.8, 0.6]
   assert s["full"]["router_accuracy"]["mean"] == pytest.approx(0.85)
   assert "router_accuracy" not in s["dam_off"] and s["dam_off"]["average"]["half_range"] == 0.0
+  assert s["full"]["devices"] == ["gpu:H100"] and s["dam_off"]["devices"] == []
   table = study.markdown_table(s).splitlines()
   assert table[0].startswith("| variant | seeds | a | b | average |")
   assert s["full"]["heldout_arm_r2"]["values"] == [0.2] and s["full"]["train_arm_r2"]["mean"] == 0.5
@@ -158,3 +159,21 @@ def test_results_are_reused_only_for_the_same_setup():
   old = {"config": "sim_study", "overrides": ["--config.num_steps=7"]}
   assert study.same_setup(old, "sim_study", ["--config.num_steps=7"])
   assert not study.same_setup(old, "sim_study", ["--config.num_steps=7", f"--config.model.dino.patch_size={patch}"])
+
+
+def test_reused_runs_keep_the_card_and_date_they_ran_on():
+  """A resumed study can mix cards: each reused run carries its own device, jax and date, and
+  runs from files that stored those once, for the whole file, inherit the file's values."""
+  prev = {"config": "sim_study", "overrides": [], "setup": study.study_setup("sim_study", []),
+          "device": "gpu:NVIDIA H100 80GB HBM3", "jax": "0.11.2", "date": "2026-12-13",
+          "runs": [{"variant": "full", "seed": 0, "eval": {}},  # written before per-run fields
+                   {"variant": "tw_off", "seed": 0, "eval": {}, "device": "gpu:NVIDIA H200",
+                    "jax": "0.11.2", "date": "2026-12-14"},
+                   {"variant": "acw_off", "seed": 0}]}  # never evaluated: trained again
+  done = study.reusable_runs(prev, "sim_study", [])
+  assert set(done) == {("full", 0), ("tw_off", 0)}
+  assert done[("full", 0)]["device"] == "gpu:NVIDIA H100 80GB HBM3"
+  assert done[("full", 0)]["date"] == "2026-12-13"
+  assert done[("tw_off", 0)]["device"] == "gpu:NVIDIA H200" and done[("tw_off", 0)]["date"] == "2026-12-14"
+  assert study.reusable_runs(prev, "sim_study", ["--config.num_steps=7"]) == {}  # another setup
+  assert study.reusable_runs({}, "sim_study", []) == {}
