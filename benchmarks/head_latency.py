@@ -1,8 +1,9 @@
 """Where the action head's time goes at inference (issue 7): one DiT head's DDIM loop alone.
 
-On an H100 the 7B policy takes 21.4 ms per chunk at batch 1 and the VLM + router 7.5 ms of it
-(docs/benchmarks.md), so the routed head's 10 DDIM steps with CFG cost ~14 ms although its
-weights (90M, fp32) take ~0.1 ms per step to read. This benchmark isolates that loop, with
+On an H100 the 7B policy takes ~23 ms per chunk at batch 1, of which the routed head's 10 DDIM
+steps with CFG are ~4 ms (docs/benchmarks.md, session 8: the ~14 ms once put on the head were
+mostly LLM layers). The loop is launch bound (~1,900 kernels of ~2 us), although its weights
+(90M, fp32) take ~0.1 ms per step to read. This benchmark isolates that loop, with
 random weights and random conditioning (f_cog, f_cls / f_reg), and reports per program
 (scanned or unrolled, as `policy.inference_config` builds them) and head param dtype:
 

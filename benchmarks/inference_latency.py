@@ -14,6 +14,11 @@ Imports neither damvla_jax.data nor grain / tfds; the prompt is random token ids
   python benchmarks/inference_latency.py --configs=debug --iters=20                 # CPU check
   python benchmarks/inference_latency.py --configs=debug,vla_1b,bridge --batch-sizes=1,32
   python benchmarks/inference_latency.py --configs=bridge --config.model.attention=cudnn
+  python benchmarks/inference_latency.py --configs=bridge --vlm-only --profile=/tmp/prof
+
+Progress (init, compiles, timings) goes to stderr with the seconds since start, and --out is
+rewritten after every row, so a run cut off by a time limit still says where its time went and
+keeps the rows it finished.
 """
 
 from __future__ import annotations
@@ -34,9 +39,16 @@ import jax.numpy as jnp  # noqa: E402
 
 from damvla_jax import config as config_lib  # noqa: E402
 from damvla_jax import policy as policy_lib  # noqa: E402
+from damvla_jax.model import damvla  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import profile_trace  # noqa: E402  (benchmarks/)
+
+_T0 = time.perf_counter()
+
+
+def log(msg: str) -> None:
+  print(f"[inference_latency {time.perf_counter() - _T0:7.1f}s] {msg}", file=sys.stderr, flush=True)
 
 
 def random_prompt(config, batch: int, seed: int = 0, length: int = 24) -> tuple[np.ndarray, np.ndarray]:
@@ -59,12 +71,17 @@ def percentile_ms(times_s: list[float], q: float) -> float:
 def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters: int, warmup: int,
                  param_dtype: str | None, image_hw: tuple[int, int] | None,
                  unroll: bool | None = None, profile_dir: str = "",
-                 compiler_options: dict | None = None) -> list[dict]:
+                 compiler_options: dict | None = None, vlm_only: bool = False,
+                 on_row=None) -> list[dict]:
+  """Rows per batch size. `vlm_only`: the router and whole-VLM programs alone (the policy
+  program is not compiled), timed and, with `profile_dir`, profiled. `on_row(row)` after each
+  row."""
   config = config_lib.load_config(name, overrides)
   t0 = time.perf_counter()
   params = policy_lib.init_params(config, jax.random.key(0), param_dtype=param_dtype)
   jax.block_until_ready(params)
   init_s = time.perf_counter() - t0
+  log(f"{name}: params initialised on device in {init_s:.1f}s")
   n_params = sum(int(x.size) for x in jax.tree.leaves(params))
   n_bytes = sum(int(x.size) * x.dtype.itemsize for x in jax.tree.leaves(params))
   pol = policy_lib.Policy(config, params, None, None, unroll=unroll, compiler_options=compiler_options)
@@ -81,52 +98,73 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
     keys = [jax.device_put(jax.random.key_data(jax.random.split(jax.random.key(i), b)), dev)
             for i in range(warmup + iters)]  # raw key data: the same program act_tokens uses
     run = lambda k: pol._infer(pol.params, images, tokens, mask, k, pol.q01, pol.q99, pol.identity)
-    t0 = time.perf_counter()
-    jax.block_until_ready(run(keys[0]))
-    compile_s = time.perf_counter() - t0
-    for k in keys[1:warmup]:
-      jax.block_until_ready(run(k))
-    times = []
-    for k in keys[warmup:]:
-      t0 = time.perf_counter()
-      jax.block_until_ready(run(k))
-      times.append(time.perf_counter() - t0)
-    # The same call with one key buffer every time (head_latency's way): if this is much
-    # faster, XLA re-records its command buffers (CUDA graphs) when an input buffer moves.
-    same = []
-    for _ in range(iters):
-      t0 = time.perf_counter()
-      jax.block_until_ready(run(keys[0]))
-      same.append(time.perf_counter() - t0)
-    # What the program computed for two keys (after all timing): rows run under other XLA flags
-    # (command-buffer update modes) must agree with the default's, and the two must differ.
-    checksums = [float(np.asarray(jax.tree.leaves(run(k))[0], np.float64).sum()) for k in keys[1:3]]
     profiling = bool(profile_dir) and b == 1
     d = os.path.join(profile_dir, f"{name}_b{b}_unroll{pol.unroll}")
-    # where the whole program's device time goes: 5 (already compiled) fresh-key calls
-    profile = profile_trace.trace_calls(d, lambda i: run(keys[1 + i])) if profiling else None
-    enc = profile_vlm = None
-    if b == 1:  # the VLM + router alone (no action head): what the DDIM loop adds on top
-      vlm = lambda: jax.block_until_ready(pol.router_weight(images, tokens, mask))
-      vlm()
-      et = []
-      for _ in range(max(iters // 2, 3)):
+    row = dict(config=name, batch=b, unroll=pol.unroll, vlm_only=vlm_only, params=n_params,
+               param_gb=n_bytes / 1e9, param_dtype=param_dtype or "float32", image=f"{h}x{w}",
+               init_s=init_s, iters=iters)
+    if not vlm_only:
+      t0 = time.perf_counter()
+      jax.block_until_ready(run(keys[0]))
+      row["compile_s"] = time.perf_counter() - t0
+      log(f"{name} b{b}: policy program compiled and run once in {row['compile_s']:.1f}s")
+      for k in keys[1:warmup]:
+        jax.block_until_ready(run(k))
+      times = []
+      for k in keys[warmup:]:
         t0 = time.perf_counter()
-        vlm()
-        et.append(time.perf_counter() - t0)
-      enc = percentile_ms(et, 50)
-      # its kernels are the policy's minus the head's
-      profile_vlm = profile_trace.trace_calls(d + "_vlm", lambda i: vlm()) if profiling else None
-    row = dict(config=name, batch=b, unroll=pol.unroll, encode_ms=enc, params=n_params, param_gb=n_bytes / 1e9,
-               param_dtype=param_dtype or "float32", image=f"{h}x{w}", init_s=init_s, compile_s=compile_s,
-               median_ms=percentile_ms(times, 50), p99_ms=percentile_ms(times, 99),
-               same_inputs_median_ms=percentile_ms(same, 50),
-               min_ms=percentile_ms(times, 0), iters=iters)
-    row["out_checksums"] = checksums
+        jax.block_until_ready(run(k))
+        times.append(time.perf_counter() - t0)
+      # The same call with one key buffer every time (head_latency's way): if this is much
+      # faster, XLA re-records its command buffers (CUDA graphs) when an input buffer moves.
+      same = []
+      for _ in range(iters):
+        t0 = time.perf_counter()
+        jax.block_until_ready(run(keys[0]))
+        same.append(time.perf_counter() - t0)
+      row.update(median_ms=percentile_ms(times, 50), p99_ms=percentile_ms(times, 99),
+                 same_inputs_median_ms=percentile_ms(same, 50), min_ms=percentile_ms(times, 0))
+      log(f"{name} b{b}: policy median {row['median_ms']:.2f} ms")
+      # What the program computed for two keys (after all timing): rows run under other XLA
+      # flags (command-buffer update modes) must agree with the default's, and the two differ.
+      row["out_checksums"] = [float(np.asarray(jax.tree.leaves(run(k))[0], np.float64).sum())
+                              for k in keys[1:3]]
+      # where the whole program's device time goes: 5 (already compiled) fresh-key calls
+      if profiling:
+        row["profile"] = profile_trace.trace_calls(d, lambda i: run(keys[1 + i]))
+        log(f"{name} b{b}: policy profiled")
+    if b == 1 or vlm_only:
+      # Two programs without the action head: the router's (vision + the LLM layers up to
+      # f_rea, the second with dual latents: XLA drops the rest) and the whole VLM (every LLM
+      # layer: f_cog, f_rea, f_cls, f_reg). The policy minus the VLM is the head's DDIM loop.
+      vlm_jit = jax.jit(lambda p, im, tok, m: pol.model.apply(
+          {"params": p}, policy_lib.resize_images(im, pol.image_size), tok, m,
+          method=damvla.DAMVLA.encode), compiler_options=compiler_options or None)
+      programs = {"router": lambda: pol.router_weight(images, tokens, mask),
+                  "vlm": lambda: vlm_jit(pol.params, images, tokens, mask)}
+      for what, fn in programs.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        row[f"{what}_compile_s"] = time.perf_counter() - t0
+        et = []
+        for _ in range(max(iters // 2, 3)):
+          t0 = time.perf_counter()
+          jax.block_until_ready(fn())
+          et.append(time.perf_counter() - t0)
+        row[f"{what}_ms"] = percentile_ms(et, 50)
+        log(f"{name} b{b}: {what} program compiled in {row[what + '_compile_s']:.1f}s, "
+            f"median {row[what + '_ms']:.2f} ms")
+        if profiling:
+          row[f"profile_{what}"] = profile_trace.trace_calls(f"{d}_{what}", lambda i: fn())
+          log(f"{name} b{b}: {what} program profiled")
     row["xla_flags"] = os.environ.get("XLA_FLAGS", "")
     row["compiler_options"] = dict(compiler_options or {})
-    if profile is not None:
-      row["profile"], row["profile_vlm"] = profile, profile_vlm
+    if vlm_only:
+      rows.append(row)
+      print(json.dumps(row), flush=True)
+      if on_row:
+        on_row(row)
+      continue
     row["chunks_per_s"] = b * 1000.0 / row["median_ms"]
     if b == 1:  # end to end through the numpy API: host image -> device -> numpy actions
       e2e = []
@@ -137,6 +175,8 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
       row["e2e_median_ms"] = percentile_ms(e2e, 50)
     rows.append(row)
     print(json.dumps(row), flush=True)
+    if on_row:
+      on_row(row)
     del images, tokens, mask, keys
   del pol
   gc.collect()
@@ -146,15 +186,18 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
 
 def table(rows: list[dict]) -> str:
   head = (f"{'config':<8} {'unroll':>6} {'batch':>5} {'params':>8} {'dtype':>8} {'compile s':>9} "
-          f"{'median ms':>9} {'p99 ms':>8} {'same in':>7} {'e2e ms':>7} {'VLM ms':>7} {'chunks/s':>9}")
+          f"{'median ms':>9} {'p99 ms':>8} {'same in':>7} {'e2e ms':>7} {'router ms':>9} "
+          f"{'VLM ms':>7} {'chunks/s':>9}")
   lines = [head, "-" * len(head)]
+  nan = float("nan")
+  ms = lambda r, k, w: f"{r[k]:>{w}.2f}" if r.get(k) is not None else f"{'-':>{w}}"
   for r in rows:
-    e2e = f"{r['e2e_median_ms']:.2f}" if "e2e_median_ms" in r else "-"
-    enc = f"{r['encode_ms']:.2f}" if r.get("encode_ms") is not None else "-"
+    compile_s = r.get("compile_s", r.get("vlm_compile_s", nan))  # a VLM-only row: the VLM's
     lines.append(f"{r['config']:<8} {str(r['unroll']):>6} {r['batch']:>5} {r['params'] / 1e9:>7.2f}B "
-                 f"{r['param_dtype']:>8} {r['compile_s']:>9.1f} {r['median_ms']:>9.2f} {r['p99_ms']:>8.2f} "
-                 f"{r.get('same_inputs_median_ms', float('nan')):>7.2f} "
-                 f"{e2e:>7} {enc:>7} {r['chunks_per_s']:>9.1f}")
+                 f"{r['param_dtype']:>8} {compile_s:>9.1f} {r.get('median_ms', nan):>9.2f} "
+                 f"{r.get('p99_ms', nan):>8.2f} {r.get('same_inputs_median_ms', nan):>7.2f} "
+                 f"{ms(r, 'e2e_median_ms', 7)} {ms(r, 'router_ms', 9)} {ms(r, 'vlm_ms', 7)} "
+                 f"{r.get('chunks_per_s', nan):>9.1f}")
   return "\n".join(lines)
 
 
@@ -179,6 +222,9 @@ def main(argv=None) -> list[dict]:
   p.add_argument("--unroll", default="auto", choices=("auto", "on", "off", "both"),
                  help="inference program: unrolled stacks + DDIM (on), scanned (off), the "
                       "Policy default for the device (auto), or each in turn (both)")
+  p.add_argument("--vlm-only", action="store_true",
+                 help="time (and with --profile, profile) the router and whole-VLM programs "
+                      "alone; the policy program is not compiled")
   a = p.parse_args(rest)
   opts = dict(o.split("=", 1) for o in a.compiler_option)
   param_dtype = None if a.param_dtype in ("float32", "fp32", "none", "") else a.param_dtype
@@ -186,17 +232,25 @@ def main(argv=None) -> list[dict]:
   dev = jax.devices()[0]
   print(f"# jax {jax.__version__} on {dev.platform}: {getattr(dev, 'device_kind', dev)}; "
         f"{time.strftime('%Y-%m-%d %H:%M:%S')}", flush=True)
-  rows = []
+  rows: list[dict] = []
+
+  def add(row: dict) -> None:  # rewrite --out after every row: a cut-off run keeps its rows
+    rows.append(row)
+    if a.out:
+      tmp = a.out + ".tmp"
+      with open(tmp, "w") as f:
+        json.dump(dict(device=str(getattr(dev, "device_kind", dev)), jax=jax.__version__,
+                       date=time.strftime("%Y-%m-%d"), rows=rows), f, indent=2)
+      os.replace(tmp, a.out)
+
   unrolls = {"auto": [None], "on": [True], "off": [False], "both": [False, True]}[a.unroll]
   for name in [c.strip() for c in a.configs.split(",") if c.strip()]:
     for u in unrolls:
-      rows += bench_config(name, overrides, [int(b) for b in a.batch_sizes.split(",")], a.iters,
-                           max(a.warmup, 1), param_dtype, image_hw, u, a.profile, opts)
+      bench_config(name, overrides, [int(b) for b in a.batch_sizes.split(",")], a.iters,
+                   max(a.warmup, 1), param_dtype, image_hw, u, a.profile, opts,
+                   vlm_only=a.vlm_only, on_row=add)
   print()
   print(table(rows))
-  if a.out:
-    with open(a.out, "w") as f:
-      json.dump(dict(device=str(getattr(dev, "device_kind", dev)), jax=jax.__version__, rows=rows), f, indent=2)
   return rows
 
 

@@ -268,7 +268,8 @@ class InferenceFn:
     self.router_jitted = jax.jit(self.router_weight, compiler_options=opts)
 
   def router_weight(self, params, images, tokens, token_mask):
-    """The VLM + router alone (no action head): sigmoid(router logit) float32[B]."""
+    """sigmoid(router logit) float32[B], no action head (and, with dual latents, no LLM layer
+    past the one f_rea is read from)."""
     lat = self.model.apply({"params": params}, resize_images(images, self.image_size), tokens,
                            token_mask, method=damvla.DAMVLA.encode)
     return jax.nn.sigmoid(lat["router_logit"].astype(jnp.float32)).reshape(images.shape[0])
@@ -452,8 +453,10 @@ class Policy:
     return self._fn.trace_count
 
   def router_weight(self, images, tokens, token_mask) -> jax.Array:
-    """sigmoid(router logit) float32[B] of images uint8[B, H, W, 3] and token ids (one VLM
-    forward, no action head), jitted once per config and batch size."""
+    """sigmoid(router logit) float32[B] of images uint8[B, H, W, 3] and token ids (no action
+    head), jitted once per config and batch size. The program runs the vision towers and the
+    LLM only up to the layer the router reads (f_rea, llm.reasoning_layer): XLA drops the rest,
+    so it costs far less than a whole VLM forward."""
     return self._fn.router_jitted(self.params, images, tokens, token_mask)
 
   def infer(self, params, images, tokens, token_mask, keys, q01, q99, identity):

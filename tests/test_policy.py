@@ -413,3 +413,32 @@ def test_scan_unroll_is_the_scanned_model_as_a_straight_line_program(setup):
   np.testing.assert_allclose(got["normalized_actions"], want["normalized_actions"], atol=2e-5)
   np.testing.assert_allclose(got["router_weight"], want["router_weight"], atol=1e-6)
   assert list(got["head"]) == list(want["head"])
+
+
+def test_router_program_computes_only_the_llm_layers_up_to_f_rea(setup):
+  """Policy.router_weight's program (XLA drops what its output does not need) runs the LLM only
+  up to llm.reasoning_layer, where the router reads f_rea: it is not the whole VLM. Timing it as
+  "the VLM alone" missed 30 of the 7B LLM's 32 layers (docs/benchmarks.md, session 8)."""
+  from damvla_jax.model import damvla
+  import re
+  cfg, params, pol = setup
+  images = np.stack([_image(60)])
+  tokens, mask = pol.tokenize([INSTRUCTIONS[0]])
+  dots = lambda compiled: len(re.findall(r"= \S+ dot\(", compiled.as_text()))
+  missing = {}
+  for layer in (1, 2):
+    c = P.as_config(cfg.to_dict())
+    c.model.llm.reasoning_layer = layer
+    p = P.Policy(c, params, STATS, pol.tokenizer, unroll=True)  # one dot per op and layer
+    vlm = jax.jit(lambda q, im, t, m: p.model.apply(
+        {"params": q}, P.resize_images(im, p.image_size), t, m, method=damvla.DAMVLA.encode))
+    whole = dots(vlm.lower(p.params, images, tokens, mask).compile())
+    router = dots(p._fn.router_jitted.lower(p.params, images, tokens, mask).compile())
+    missing[layer] = whole - router
+    lat = vlm(p.params, images, tokens, mask)  # the same router weight either way
+    np.testing.assert_allclose(p.router_weight(images, tokens, mask),
+                               jax.nn.sigmoid(lat["router_logit"].astype(jnp.float32)), atol=1e-6)
+  depth = cfg.model.llm.depth  # 3: layers 2-3 are dropped after layer 1, layer 3 after layer 2
+  per_layer = missing[2] // (depth - 2)
+  assert per_layer >= 7  # at least q, k, v, o, gate, up, down
+  assert missing == {1: (depth - 1) * per_layer, 2: (depth - 2) * per_layer}
