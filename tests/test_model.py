@@ -214,3 +214,31 @@ def test_fused_qkv_dit_equals_separate_projections():
   assert float(jnp.abs(a).max()) > 1e-2
   np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
   assert layers.fuse_qkv(converted) == converted  # already fused: unchanged
+
+
+@pytest.mark.parametrize("t,s,n,k,causal", [(21, 21, 4, 4, False),   # the gripper head's 21
+                                            (261 // 29, 261 // 29, 4, 2, False),  # odd, GQA
+                                            (7, 6, 2, 2, False),     # odd queries, even keys
+                                            (6, 7, 2, 2, False),     # even queries, odd keys
+                                            (9, 9, 4, 2, True)])     # causal self-attention
+def test_even_length_attention_pads_odd_lengths_without_changing_the_result(t, s, n, k, causal,
+                                                                           monkeypatch):
+  """The padding that lets cuDNN take odd lengths (layers.even_length_attention), run through
+  XLA here: the same outputs and the same gradients as the unpadded attention."""
+  from damvla_jax.model import layers
+  rng = np.random.default_rng(t * 100 + s)
+  q, kk, v = (jnp.asarray(rng.normal(size=sh), jnp.float32)
+              for sh in ((2, t, n, 8), (2, s, k, 8), (2, s, k, 8)))
+  ref = lambda q, kk, v: jax.nn.dot_product_attention(q, kk, v, is_causal=causal, implementation="xla")
+  pad = lambda q, kk, v: layers.even_length_attention(q, kk, v, causal=causal, implementation="xla")
+  seen = []  # what reaches the attention kernel: even lengths only
+  real = jax.nn.dot_product_attention
+  spy = lambda q, k, v, **kw: seen.append((q.shape[1], k.shape[1])) or real(q, k, v, **kw)
+  monkeypatch.setattr(jax.nn, "dot_product_attention", spy)
+  np.testing.assert_allclose(pad(q, kk, v), ref(q, kk, v), atol=1e-6)
+  assert seen[0] == ((t + t % 2,) * 2 if causal else (t + t % 2, s + s % 2))
+  w = jnp.asarray(rng.normal(size=(2, t, n, 8)), jnp.float32)  # a loss that weighs every output
+  loss = lambda f: (lambda *a: jnp.sum(f(*a) * w))
+  for got, want in zip(jax.grad(loss(pad), argnums=(0, 1, 2))(q, kk, v),
+                       jax.grad(loss(ref), argnums=(0, 1, 2))(q, kk, v)):
+    np.testing.assert_allclose(got, want, atol=1e-5)

@@ -94,7 +94,7 @@ def rope(x: jax.Array, positions: jax.Array, theta: float) -> jax.Array:
 _CUDNN_FALLBACKS: set = set()
 
 
-def cudnn_unsupported(q, k) -> str | None:
+def cudnn_unsupported(q, k, causal: bool = False) -> str | None:
   """Why cuDNN flash attention cannot take these operands (None: it can, as far as we know)."""
   if jax.default_backend() != "gpu":
     return f"backend is {jax.default_backend()}"
@@ -102,11 +102,36 @@ def cudnn_unsupported(q, k) -> str | None:
     return f"dtype {q.dtype} (cuDNN needs bf16/fp16)"
   if q.shape[-1] % 8 or q.shape[-1] > 128:
     return f"head_dim {q.shape[-1]} (cuDNN needs a multiple of 8, <= 128)"
-  if q.shape[1] % 2 or k.shape[1] % 2:
-    # jax 0.11's training rule checks `bias is not None` on its placeholder bias, so it
-    # rejects odd lengths under grad (raised while differentiating, too late to catch here).
-    return f"odd sequence length q {q.shape[1]} / kv {k.shape[1]} (cuDNN training needs even)"
+  if causal and q.shape[1] != k.shape[1] and (q.shape[1] % 2 or k.shape[1] % 2):
+    return (f"odd-length causal cross-attention q {q.shape[1]} / kv {k.shape[1]} (only causal "
+            "self-attention is padded)")
   return None
+
+
+def even_length_attention(q, k, v, *, causal: bool, implementation: str):
+  """dot_product_attention with odd sequence lengths padded to even ones, the same result.
+
+  cuDNN's training rule rejects odd lengths (jax 0.11 checks `bias is not None` on its
+  placeholder bias under grad, raised while differentiating, too late to fall back). So one
+  zero token is appended to q / k / v where a length is odd, and the output is sliced back.
+  - Without a causal mask, the pad key is masked by `key_value_seq_lengths` (cuDNN's padding
+    mask).
+  - Causal self-attention needs no mask: the pad comes after every real query.
+  A pad query row's output is dropped, so it adds nothing to the gradients. DINOv2's 261
+  tokens (1 + 4 registers + 256 patches) and the gripper head's 21 take cuDNN this way.
+  """
+  b, t, s = q.shape[0], q.shape[1], k.shape[1]
+  pad = lambda x, n: jnp.pad(x, ((0, 0), (0, n), (0, 0), (0, 0))) if n else x
+  if causal:
+    n = t % 2
+    out = jax.nn.dot_product_attention(pad(q, n), pad(k, n), pad(v, n), is_causal=True,
+                                       implementation=implementation)
+    return out[:, :t]
+  nq, nk = t % 2, s % 2
+  kv_len = jnp.full((b,), s, jnp.int32) if nk else None
+  out = jax.nn.dot_product_attention(pad(q, nq), pad(k, nk), pad(v, nk), is_causal=False,
+                                     key_value_seq_lengths=kv_len, implementation=implementation)
+  return out[:, :t]
 
 
 def attention_op(q, k, v, *, causal: bool, implementation: str | None, key_mask=None):
@@ -114,17 +139,18 @@ def attention_op(q, k, v, *, causal: bool, implementation: str | None, key_mask=
   keys every query may attend to (None: all); a masked call runs XLA's attention.
 
   implementation "cudnn" runs cuDNN flash attention where it supports the call (bf16/fp16 on
-  a GPU) and falls back to XLA's einsum-softmax-einsum per call otherwise (logged once per
-  shape), so float32 and CPU runs are the XLA path, bit for bit.
+  a GPU; odd lengths padded by `even_length_attention`) and falls back to XLA's
+  einsum-softmax-einsum per call otherwise (logged once per shape), so float32 and CPU runs
+  are the XLA path, bit for bit.
   """
   if key_mask is not None:
     return jax.nn.dot_product_attention(q, k, v, mask=key_mask[:, None, None, :], is_causal=causal,
                                         implementation="xla")
   if implementation == "cudnn":
-    reason = cudnn_unsupported(q, k)
+    reason = cudnn_unsupported(q, k, causal)
     if reason is None:
       try:
-        return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation="cudnn")
+        return even_length_attention(q, k, v, causal=causal, implementation="cudnn")
       except (NotImplementedError, ValueError, RuntimeError) as e:  # raised while tracing
         reason = f"{type(e).__name__}: {e}"
     key = (q.shape, k.shape, str(q.dtype), causal)
