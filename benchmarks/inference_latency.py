@@ -72,7 +72,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
                  param_dtype: str | None, image_hw: tuple[int, int] | None,
                  unroll: bool | None = None, profile_dir: str = "",
                  compiler_options: dict | None = None, vlm_only: bool = False,
-                 on_row=None) -> list[dict]:
+                 on_row=None, text_buckets: tuple[int, ...] = ()) -> list[dict]:
   """Rows per batch size. `vlm_only`: the router and whole-VLM programs alone (the policy
   program is not compiled), timed and, with `profile_dir`, profiled. `on_row(row)` after each
   row."""
@@ -84,7 +84,8 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
   log(f"{name}: params initialised on device in {init_s:.1f}s")
   n_params = sum(int(x.size) for x in jax.tree.leaves(params))
   n_bytes = sum(int(x.size) * x.dtype.itemsize for x in jax.tree.leaves(params))
-  pol = policy_lib.Policy(config, params, None, None, unroll=unroll, compiler_options=compiler_options)
+  pol = policy_lib.Policy(config, params, None, None, unroll=unroll, compiler_options=compiler_options,
+                          text_buckets=text_buckets)
   del params
   s = int(config.model.image_size)
   h, w = image_hw or (s, s)
@@ -93,7 +94,8 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
   for b in batch_sizes:
     rng = np.random.default_rng(b)
     images_host = rng.integers(0, 256, (b, h, w, 3), dtype=np.uint8)
-    tokens_host, mask_host = random_prompt(config, b)
+    prompt = random_prompt(config, b)  # the full text field, as act_tokens takes it
+    tokens_host, mask_host = pol.trim_tokens(*prompt)  # and as act_tokens runs it
     images, tokens, mask = (jax.device_put(x, dev) for x in (images_host, tokens_host, mask_host))
     keys = [jax.device_put(jax.random.key_data(jax.random.split(jax.random.key(i), b)), dev)
             for i in range(warmup + iters)]  # raw key data: the same program act_tokens uses
@@ -102,7 +104,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
     d = os.path.join(profile_dir, f"{name}_b{b}_unroll{pol.unroll}")
     row = dict(config=name, batch=b, unroll=pol.unroll, vlm_only=vlm_only, params=n_params,
                param_gb=n_bytes / 1e9, param_dtype=param_dtype or "float32", image=f"{h}x{w}",
-               init_s=init_s, iters=iters)
+               text_len=int(tokens_host.shape[1]), init_s=init_s, iters=iters)
     if not vlm_only:
       t0 = time.perf_counter()
       jax.block_until_ready(run(keys[0]))
@@ -170,7 +172,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
       e2e = []
       for i in range(max(iters // 2, 3)):
         t0 = time.perf_counter()
-        pol.act_tokens(images_host, tokens_host, mask_host)
+        pol.act_tokens(images_host, *prompt)
         e2e.append(time.perf_counter() - t0)
       row["e2e_median_ms"] = percentile_ms(e2e, 50)
     rows.append(row)
@@ -222,6 +224,8 @@ def main(argv=None) -> list[dict]:
   p.add_argument("--unroll", default="auto", choices=("auto", "on", "off", "both"),
                  help="inference program: unrolled stacks + DDIM (on), scanned (off), the "
                       "Policy default for the device (auto), or each in turn (both)")
+  p.add_argument("--text-buckets", default="", help="e.g. 16,32: Policy(text_buckets=), the "
+                 "text field cut to the smallest bucket that holds the prompt (24 tokens)")
   p.add_argument("--vlm-only", action="store_true",
                  help="time (and with --profile, profile) the router and whole-VLM programs "
                       "alone; the policy program is not compiled")
@@ -248,7 +252,8 @@ def main(argv=None) -> list[dict]:
     for u in unrolls:
       bench_config(name, overrides, [int(b) for b in a.batch_sizes.split(",")], a.iters,
                    max(a.warmup, 1), param_dtype, image_hw, u, a.profile, opts,
-                   vlm_only=a.vlm_only, on_row=add)
+                   vlm_only=a.vlm_only, on_row=add,
+                   text_buckets=tuple(int(k) for k in a.text_buckets.split(",") if k.strip()))
   print()
   print(table(rows))
   return rows

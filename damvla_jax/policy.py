@@ -170,6 +170,17 @@ def cast_params(params, dtype: str | None, keep_fp32: Sequence[str] = FP32_SUBTR
 # ----------------------------------------------------------------------------------------
 # Config, statistics, tokenizer resolution.
 # ----------------------------------------------------------------------------------------
+def check_text_buckets(buckets: Sequence[int] | None, max_text_len: int) -> tuple[int, ...]:
+  """Sorted text-field sizes for Policy(text_buckets=): each in 1..max_text_len."""
+  if not buckets:
+    return ()
+  out = tuple(sorted({int(k) for k in buckets}))
+  if out[0] < 1 or out[-1] > max_text_len:
+    raise ValueError(f"text_buckets: expected sizes in 1..{max_text_len} (data.max_text_len), "
+                     f"got {list(buckets)}")
+  return out
+
+
 def as_config(config):
   """A ConfigDict from a ConfigDict or the dict in a checkpoint's assets/config.json."""
   import ml_collections
@@ -374,17 +385,22 @@ class Policy:
     compiler_options: XLA debug options for the inference programs only, e.g.
       {"xla_gpu_command_buffer_update_mode": ...} (docs/inference.md); a bad name or value
       fails at the first call, naming the option.
+    text_buckets: e.g. (16, 32): cut the text field to the smallest of these sizes that holds
+      the batch's longest prompt (`trim_tokens`), so the LLM skips padded positions. The same
+      chunks; one compiled program per bucket used instead of one in all (default: off).
   """
 
   def __init__(self, config, params, stats: Mapping | None = None, tokenizer=None, *,
                unnorm_key: str | None = None, param_dtype: str | None = None,
                ensemble_horizon: int | str | None = None, ensemble_alpha: float = 0.1, seed: int = 0,
                device: jax.Device | None = None, unroll: bool | None = None,
-               compiler_options: Mapping[str, Any] | None = None):
+               compiler_options: Mapping[str, Any] | None = None,
+               text_buckets: Sequence[int] | None = None):
     self.config = as_config(config)
     m = self.config.model
     self.image_size, self.horizon, self.action_dim = int(m.image_size), int(m.horizon), int(m.action_dim)
     self.max_text_len = int(self.config.data.max_text_len)
+    self.text_buckets = check_text_buckets(text_buckets, self.max_text_len)
     self.device = device or jax.local_devices()[0]
     # Unrolled layer stacks + DDIM loop: the fast inference program on accelerators; on CPU
     # the scanned one compiles faster and runs the same.
@@ -503,9 +519,24 @@ class Policy:
     keys = self.next_keys(b) if keys is None else keys
     if jnp.issubdtype(keys.dtype, jax.dtypes.prng_key):
       keys = jax.random.key_data(keys)  # one program for host-drawn and given keys
+    tokens, token_mask = self.trim_tokens(tokens, token_mask)
     out = self._infer(self.params, images, tokens.astype(np.int32), token_mask.astype(bool),
                       keys, self.q01, self.q99, self.identity)
     return jax.tree.map(np.asarray, jax.device_get(out))
+
+  def trim_tokens(self, tokens: np.ndarray, token_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """With `text_buckets`, the text field cut to the smallest bucket that holds the batch's
+    longest prompt (else unchanged). The padding sits after the latents and attention is
+    causal, so the result is the same; the LLM just skips the padded positions (24 of 306 at
+    batch 1 with a 24-token prompt and the 48-token field). One program per bucket used."""
+    if not self.text_buckets:
+      return tokens, token_mask
+    n = int(np.asarray(token_mask).sum(axis=1).max())
+    size = next(k for k in self.text_buckets + (self.max_text_len,) if k >= n)
+    if np.asarray(token_mask)[:, size:].any():
+      raise ValueError("token_mask: expected right padding (True then False per row), got a "
+                       f"True after column {size}")
+    return tokens[:, :size], token_mask[:, :size]
 
   def head_name(self, index: int) -> str:
     return HEAD_NAMES[int(index)] if self.config.ablation.dam else damvla.SINGLE_HEAD

@@ -442,3 +442,35 @@ def test_router_program_computes_only_the_llm_layers_up_to_f_rea(setup):
   per_layer = missing[2] // (depth - 2)
   assert per_layer >= 7  # at least q, k, v, o, gate, up, down
   assert missing == {1: (depth - 1) * per_layer, 2: (depth - 2) * per_layer}
+
+
+def test_text_buckets_skip_the_padding_and_act_the_same(setup):
+  """Policy(text_buckets=) cuts the text field to the smallest bucket holding the longest
+  prompt. The padding sits after the latents under causal attention, so chunks and routes are
+  those of the full field; each bucket used compiles once."""
+  cfg, params, pol = setup
+  cut = P.Policy(cfg, params, STATS, pol.tokenizer, text_buckets=(24, 20))  # of 32
+  assert cut.text_buckets == (20, 24)
+  images = np.stack([_image(70 + i) for i in range(2)])
+  keys = jax.random.split(jax.random.key(21), 2)
+  short, longer = INSTRUCTIONS[1], INSTRUCTIONS[2]  # 19 and 23 tokens with this tokenizer
+  for pair, size in (([short, short], 20), ([short, longer], 24)):
+    tokens, mask = pol.tokenize(pair)
+    assert int(mask.sum(axis=1).max()) <= size < cut.max_text_len
+    got_tokens, got_mask = cut.trim_tokens(tokens, mask)
+    assert got_tokens.shape == got_mask.shape == (2, size)
+    want = pol.act_batch(images, pair, keys=keys)
+    got = cut.act_batch(images, pair, keys=keys)
+    np.testing.assert_allclose(got["normalized_actions"], want["normalized_actions"], atol=1e-5)
+    np.testing.assert_allclose(got["router_weight"], want["router_weight"], atol=1e-6)
+    assert got["head"] == want["head"]
+  traces = cut.trace_count
+  cut.act_batch(images, [short, short], keys=keys)  # a bucket already compiled
+  assert cut.trace_count == traces
+  with pytest.raises(ValueError, match="text_buckets"):
+    P.Policy(cfg, params, STATS, pol.tokenizer, text_buckets=(0, 8))
+  with pytest.raises(ValueError, match="text_buckets"):
+    P.Policy(cfg, params, STATS, pol.tokenizer, text_buckets=(cut.max_text_len + 1,))
+  tokens, mask = pol.tokenize([short])
+  with pytest.raises(ValueError, match="right padding"):
+    cut.trim_tokens(tokens, np.roll(mask, 10, axis=1))  # 19 True at columns 10..28
