@@ -588,6 +588,7 @@ class Policy:
                 action_dim=self.action_dim, unnorm_key=self.unnorm_key,
                 heads=list(damvla.head_names(self.config.ablation)),
                 has_tokenizer=self.tokenizer is not None, max_text_len=self.max_text_len,
+                text_buckets=list(self.text_buckets),
                 checkpoint_step=getattr(self, "checkpoint_step", None))
 
 

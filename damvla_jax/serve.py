@@ -257,7 +257,8 @@ def start_in_thread(policy, **kwargs) -> tuple[PolicyServer, Any]:
 # ----------------------------------------------------------------------------------------
 def make_policy(args, overrides: Sequence[str]):
   from damvla_jax import policy as policy_lib
-  kw = dict(unnorm_key=args.unnorm_key, param_dtype=args.param_dtype)
+  kw = dict(unnorm_key=args.unnorm_key, param_dtype=args.param_dtype,
+            text_buckets=tuple(int(k) for k in args.text_buckets.split(",") if k.strip()))
   if args.checkpoint:
     return policy_lib.Policy.from_checkpoint(args.checkpoint, step=args.step, tokenizer=args.tokenizer, **kw)
   import jax
@@ -275,9 +276,14 @@ def make_policy(args, overrides: Sequence[str]):
 
 
 def warmup(policy, buckets: Sequence[int], image_shape: tuple[int, int, int]) -> None:
-  """Compiles every batch bucket before the first request."""
+  """Compiles every program a request can need before the first one arrives: each batch
+  bucket, times each text-field size with Policy(text_buckets=)."""
+  width = policy.max_text_len
   for b in buckets:
-    policy.act_batch(np.zeros((b,) + tuple(image_shape), np.uint8), ["warm up"] * b)
+    images = np.zeros((b,) + tuple(image_shape), np.uint8)
+    for size in policy.text_buckets + (width,):
+      mask = np.broadcast_to(np.arange(width) < size, (b, width))
+      policy.act_tokens(images, np.ones((b, width), np.int32), mask)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -299,6 +305,8 @@ def main(argv: Sequence[str] | None = None) -> None:
   p.add_argument("--batch-wait-ms", type=float, default=2.0)
   p.add_argument("--max-request-mb", type=float, default=16.0)
   p.add_argument("--warmup", default="", help="HxW to compile every batch bucket for at start, e.g. 224x224")
+  p.add_argument("--text-buckets", default="", help="text-field sizes, e.g. 16,32: the LLM skips "
+                 "the padding of shorter prompts (Policy(text_buckets=); one program per size)")
   args = p.parse_args(rest)
   args.config = name
   if bool(args.checkpoint) == bool(args.random_init):
