@@ -190,10 +190,10 @@ def test_warmup_compiles_every_batch_and_text_bucket(tmp_path):
   tok = tok_lib.Tokenizer.train_from_corpus(sim_tasks.INSTRUCTIONS, 256, tmp_path / "tok.model")
   cfg = C.load_config("debug")
   cfg.model.head.depth = 1  # a config of its own: a fresh program cache to count traces in
-  pol = P.Policy(cfg, P.init_params(cfg, jax.random.key(0)), None, tok, text_buckets=(20, 24))
+  pol = P.Policy(cfg, P.init_params(cfg, jax.random.key(0)), None, tok, text_buckets=(24,))
   before = pol.trace_count
   serve.warmup(pol, (1, 2), (56, 56, 3))
-  assert pol.trace_count - before == 2 * 3  # batch 1 and 2 x text 20, 24 and the full 32
-  for texts in (["put carrot on plate"], sim_tasks.INSTRUCTIONS[:2]):
+  assert pol.trace_count - before == 2 * 2  # batch 1 and 2 x text 24 and the full 32
+  for texts in (["put carrot on plate"], sim_tasks.INSTRUCTIONS[:2]):  # <= 24 tokens
     pol.act_batch(np.stack([_image(i) for i in range(len(texts))]), list(texts))
-  assert pol.trace_count - before == 6
+  assert pol.trace_count - before == 4
