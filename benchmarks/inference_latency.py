@@ -64,6 +64,16 @@ def random_prompt(config, batch: int, seed: int = 0, length: int = 24) -> tuple[
   return tokens, mask
 
 
+def call_times(call, n: int) -> list[float]:
+  """Seconds of each of n calls call(i), each waited for."""
+  times = []
+  for i in range(n):
+    t0 = time.perf_counter()
+    jax.block_until_ready(call(i))
+    times.append(time.perf_counter() - t0)
+  return times
+
+
 def percentile_ms(times_s: list[float], q: float) -> float:
   return float(np.percentile(np.asarray(times_s) * 1e3, q))
 
@@ -106,26 +116,16 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
                param_gb=n_bytes / 1e9, param_dtype=param_dtype or "float32", image=f"{h}x{w}",
                text_len=int(tokens_host.shape[1]), init_s=init_s, iters=iters)
     if not vlm_only:
-      t0 = time.perf_counter()
-      jax.block_until_ready(run(keys[0]))
-      row["compile_s"] = time.perf_counter() - t0
+      row["compile_s"] = call_times(lambda i: run(keys[0]), 1)[0]
       log(f"{name} b{b}: policy program compiled and run once in {row['compile_s']:.1f}s")
-      for k in keys[1:warmup]:
-        jax.block_until_ready(run(k))
-      times = []
-      for k in keys[warmup:]:
-        t0 = time.perf_counter()
-        jax.block_until_ready(run(k))
-        times.append(time.perf_counter() - t0)
+      call_times(lambda i: run(keys[1 + i]), warmup - 1)
+      times = call_times(lambda i: run(keys[warmup + i]), iters)
       # The same call with one key buffer every time (head_latency's way): if this is much
       # faster, XLA re-records its command buffers (CUDA graphs) when an input buffer moves.
-      same = []
-      for _ in range(iters):
-        t0 = time.perf_counter()
-        jax.block_until_ready(run(keys[0]))
-        same.append(time.perf_counter() - t0)
+      same = call_times(lambda i: run(keys[0]), iters)
       row.update(median_ms=percentile_ms(times, 50), p99_ms=percentile_ms(times, 99),
                  same_inputs_median_ms=percentile_ms(same, 50), min_ms=percentile_ms(times, 0))
+      row["chunks_per_s"] = b * 1000.0 / row["median_ms"]
       log(f"{name} b{b}: policy median {row['median_ms']:.2f} ms")
       # What the program computed for two keys (after all timing): rows run under other XLA
       # flags (command-buffer update modes) must agree with the default's, and the two differ.
@@ -145,15 +145,8 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
       programs = {"router": lambda: pol.router_weight(images, tokens, mask),
                   "vlm": lambda: vlm_jit(pol.params, images, tokens, mask)}
       for what, fn in programs.items():
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        row[f"{what}_compile_s"] = time.perf_counter() - t0
-        et = []
-        for _ in range(max(iters // 2, 3)):
-          t0 = time.perf_counter()
-          jax.block_until_ready(fn())
-          et.append(time.perf_counter() - t0)
-        row[f"{what}_ms"] = percentile_ms(et, 50)
+        row[f"{what}_compile_s"] = call_times(lambda i: fn(), 1)[0]
+        row[f"{what}_ms"] = percentile_ms(call_times(lambda i: fn(), max(iters // 2, 3)), 50)
         log(f"{name} b{b}: {what} program compiled in {row[what + '_compile_s']:.1f}s, "
             f"median {row[what + '_ms']:.2f} ms")
         if profiling:
@@ -161,19 +154,8 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
           log(f"{name} b{b}: {what} program profiled")
     row["xla_flags"] = os.environ.get("XLA_FLAGS", "")
     row["compiler_options"] = dict(compiler_options or {})
-    if vlm_only:
-      rows.append(row)
-      print(json.dumps(row), flush=True)
-      if on_row:
-        on_row(row)
-      continue
-    row["chunks_per_s"] = b * 1000.0 / row["median_ms"]
-    if b == 1:  # end to end through the numpy API: host image -> device -> numpy actions
-      e2e = []
-      for i in range(max(iters // 2, 3)):
-        t0 = time.perf_counter()
-        pol.act_tokens(images_host, *prompt)
-        e2e.append(time.perf_counter() - t0)
+    if b == 1 and not vlm_only:  # end to end through the numpy API: host image -> numpy actions
+      e2e = call_times(lambda i: pol.act_tokens(images_host, *prompt), max(iters // 2, 3))
       row["e2e_median_ms"] = percentile_ms(e2e, 50)
     rows.append(row)
     print(json.dumps(row), flush=True)

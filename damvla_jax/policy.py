@@ -401,6 +401,8 @@ class Policy:
     self.image_size, self.horizon, self.action_dim = int(m.image_size), int(m.horizon), int(m.action_dim)
     self.max_text_len = int(self.config.data.max_text_len)
     self.text_buckets = check_text_buckets(text_buckets, self.max_text_len)
+    # every text-field width a call can run at (one program each): the buckets and the field
+    self.text_sizes = tuple(sorted(set(self.text_buckets) | {self.max_text_len}))
     self.device = device or jax.local_devices()[0]
     # Unrolled layer stacks + DDIM loop: the fast inference program on accelerators; on CPU
     # the scanned one compiles faster and runs the same.
@@ -531,9 +533,9 @@ class Policy:
     batch 1 with a 24-token prompt and the 48-token field). One program per bucket used."""
     if not self.text_buckets:
       return tokens, token_mask
-    n = int(np.asarray(token_mask).sum(axis=1).max())
-    size = next(k for k in self.text_buckets + (self.max_text_len,) if k >= n)
-    if np.asarray(token_mask)[:, size:].any():
+    mask = np.asarray(token_mask)
+    size = next(k for k in self.text_sizes if k >= int(mask.sum(axis=1).max()))
+    if mask[:, size:].any():
       raise ValueError("token_mask: expected right padding (True then False per row), got a "
                        f"True after column {size}")
     return tokens[:, :size], token_mask[:, :size]

@@ -281,7 +281,7 @@ def warmup(policy, buckets: Sequence[int], image_shape: tuple[int, int, int]) ->
   width = policy.max_text_len
   for b in buckets:
     images = np.zeros((b,) + tuple(image_shape), np.uint8)
-    for size in policy.text_buckets + (width,):
+    for size in policy.text_sizes:
       mask = np.broadcast_to(np.arange(width) < size, (b, width))
       policy.act_tokens(images, np.ones((b, width), np.int32), mask)
 

@@ -122,14 +122,9 @@ def even_length_attention(q, k, v, *, causal: bool, implementation: str):
   """
   b, t, s = q.shape[0], q.shape[1], k.shape[1]
   pad = lambda x, n: jnp.pad(x, ((0, 0), (0, n), (0, 0), (0, 0))) if n else x
-  if causal:
-    n = t % 2
-    out = jax.nn.dot_product_attention(pad(q, n), pad(k, n), pad(v, n), is_causal=True,
-                                       implementation=implementation)
-    return out[:, :t]
   nq, nk = t % 2, s % 2
-  kv_len = jnp.full((b,), s, jnp.int32) if nk else None
-  out = jax.nn.dot_product_attention(pad(q, nq), pad(k, nk), pad(v, nk), is_causal=False,
+  kv_len = jnp.full((b,), s, jnp.int32) if nk and not causal else None
+  out = jax.nn.dot_product_attention(pad(q, nq), pad(k, nk), pad(v, nk), is_causal=causal,
                                      key_value_seq_lengths=kv_len, implementation=implementation)
   return out[:, :t]
 
