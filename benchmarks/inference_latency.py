@@ -27,6 +27,7 @@ import argparse
 import gc
 import json
 import os
+import shlex
 import sys
 import time
 
@@ -78,24 +79,34 @@ def percentile_ms(times_s: list[float], q: float) -> float:
   return float(np.percentile(np.asarray(times_s) * 1e3, q))
 
 
-def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters: int, warmup: int,
-                 param_dtype: str | None, image_hw: tuple[int, int] | None,
-                 unroll: bool | None = None, profile_dir: str = "",
-                 compiler_options: dict | None = None, vlm_only: bool = False,
-                 on_row=None, text_buckets: tuple[int, ...] = ()) -> list[dict]:
-  """Rows per batch size. `vlm_only`: the router and whole-VLM programs alone (the policy
-  program is not compiled), timed and, with `profile_dir`, profiled. `on_row(row)` after each
-  row."""
-  config = config_lib.load_config(name, overrides)
+def init(config, param_dtype: str | None):
+  """Random params on the device, and the seconds it took."""
   t0 = time.perf_counter()
   params = policy_lib.init_params(config, jax.random.key(0), param_dtype=param_dtype)
   jax.block_until_ready(params)
   init_s = time.perf_counter() - t0
-  log(f"{name}: params initialised on device in {init_s:.1f}s")
+  log(f"{config.name}: params initialised on device in {init_s:.1f}s")
+  return params, init_s
+
+
+def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters: int, warmup: int,
+                 param_dtype: str | None, image_hw: tuple[int, int] | None,
+                 unroll: bool | None = None, profile_dir: str = "",
+                 compiler_options: dict | None = None, vlm_only: bool = False,
+                 on_row=None, text_buckets: tuple[int, ...] = (), stack_args: bool = False,
+                 params=None, label: str = "", policy_only: bool = False) -> list[dict]:
+  """Rows per batch size. `vlm_only`: the router and whole-VLM programs alone (the policy
+  program is not compiled), timed and, with `profile_dir`, profiled. `on_row(row)` after each
+  row. `params`: already initialised ones (a --variant run shares one init)."""
+  config = config_lib.load_config(name, overrides)
+  tag = f"{name}/{label}" if label else name
+  init_s = 0.0
+  if params is None:
+    params, init_s = init(config, param_dtype)
   n_params = sum(int(x.size) for x in jax.tree.leaves(params))
   n_bytes = sum(int(x.size) * x.dtype.itemsize for x in jax.tree.leaves(params))
   pol = policy_lib.Policy(config, params, None, None, unroll=unroll, compiler_options=compiler_options,
-                          text_buckets=text_buckets)
+                          text_buckets=text_buckets, stack_args=stack_args)
   del params
   s = int(config.model.image_size)
   h, w = image_hw or (s, s)
@@ -111,13 +122,15 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
             for i in range(warmup + iters)]  # raw key data: the same program act_tokens uses
     run = lambda k: pol._infer(pol.params, images, tokens, mask, k, pol.q01, pol.q99, pol.identity)
     profiling = bool(profile_dir) and b == 1
-    d = os.path.join(profile_dir, f"{name}_b{b}_unroll{pol.unroll}")
-    row = dict(config=name, batch=b, unroll=pol.unroll, vlm_only=vlm_only, params=n_params,
+    d = os.path.join(profile_dir, f"{name}_{label or 'base'}_b{b}_unroll{pol.unroll}")
+    row = dict(config=name, label=label, overrides=list(overrides), batch=b, unroll=pol.unroll,
+               stack_args=pol.stack_args, n_args=len(jax.tree.leaves(pol.params)),
+               text_buckets=list(pol.text_buckets), vlm_only=vlm_only, params=n_params,
                param_gb=n_bytes / 1e9, param_dtype=param_dtype or "float32", image=f"{h}x{w}",
                text_len=int(tokens_host.shape[1]), init_s=init_s, iters=iters)
     if not vlm_only:
       row["compile_s"] = call_times(lambda i: run(keys[0]), 1)[0]
-      log(f"{name} b{b}: policy program compiled and run once in {row['compile_s']:.1f}s")
+      log(f"{tag} b{b}: policy program compiled and run once in {row['compile_s']:.1f}s")
       call_times(lambda i: run(keys[1 + i]), warmup - 1)
       times = call_times(lambda i: run(keys[warmup + i]), iters)
       # The same call with one key buffer every time (head_latency's way): if this is much
@@ -126,7 +139,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
       row.update(median_ms=percentile_ms(times, 50), p99_ms=percentile_ms(times, 99),
                  same_inputs_median_ms=percentile_ms(same, 50), min_ms=percentile_ms(times, 0))
       row["chunks_per_s"] = b * 1000.0 / row["median_ms"]
-      log(f"{name} b{b}: policy median {row['median_ms']:.2f} ms")
+      log(f"{tag} b{b}: policy median {row['median_ms']:.2f} ms")
       # What the program computed for two keys (after all timing): rows run under other XLA
       # flags (command-buffer update modes) must agree with the default's, and the two differ.
       row["out_checksums"] = [float(np.asarray(jax.tree.leaves(run(k))[0], np.float64).sum())
@@ -134,24 +147,24 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
       # where the whole program's device time goes: 5 (already compiled) fresh-key calls
       if profiling:
         row["profile"] = profile_trace.trace_calls(d, lambda i: run(keys[1 + i]))
-        log(f"{name} b{b}: policy profiled")
-    if b == 1 or vlm_only:
+        log(f"{tag} b{b}: policy profiled")
+    if (b == 1 or vlm_only) and not policy_only:
       # Two programs without the action head: the router's (vision + the LLM layers up to
       # f_rea, the second with dual latents: XLA drops the rest) and the whole VLM (every LLM
       # layer: f_cog, f_rea, f_cls, f_reg). The policy minus the VLM is the head's DDIM loop.
       vlm_jit = jax.jit(lambda p, im, tok, m: pol.model.apply(
-          {"params": p}, policy_lib.resize_images(im, pol.image_size), tok, m,
+          {"params": pol._fn.model_params(p)}, policy_lib.resize_images(im, pol.image_size), tok, m,
           method=damvla.DAMVLA.encode), compiler_options=compiler_options or None)
       programs = {"router": lambda: pol.router_weight(images, tokens, mask),
                   "vlm": lambda: vlm_jit(pol.params, images, tokens, mask)}
       for what, fn in programs.items():
         row[f"{what}_compile_s"] = call_times(lambda i: fn(), 1)[0]
         row[f"{what}_ms"] = percentile_ms(call_times(lambda i: fn(), max(iters // 2, 3)), 50)
-        log(f"{name} b{b}: {what} program compiled in {row[what + '_compile_s']:.1f}s, "
+        log(f"{tag} b{b}: {what} program compiled in {row[what + '_compile_s']:.1f}s, "
             f"median {row[what + '_ms']:.2f} ms")
         if profiling:
           row[f"profile_{what}"] = profile_trace.trace_calls(f"{d}_{what}", lambda i: fn())
-          log(f"{name} b{b}: {what} program profiled")
+          log(f"{tag} b{b}: {what} program profiled")
     row["xla_flags"] = os.environ.get("XLA_FLAGS", "")
     row["compiler_options"] = dict(compiler_options or {})
     if b == 1 and not vlm_only:  # end to end through the numpy API: host image -> numpy actions
@@ -169,7 +182,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
 
 
 def table(rows: list[dict]) -> str:
-  head = (f"{'config':<8} {'unroll':>6} {'batch':>5} {'params':>8} {'dtype':>8} {'compile s':>9} "
+  head = (f"{'config':<16} {'unroll':>6} {'batch':>5} {'params':>8} {'dtype':>8} {'compile s':>9} "
           f"{'median ms':>9} {'p99 ms':>8} {'same in':>7} {'e2e ms':>7} {'router ms':>9} "
           f"{'VLM ms':>7} {'chunks/s':>9}")
   lines = [head, "-" * len(head)]
@@ -177,7 +190,8 @@ def table(rows: list[dict]) -> str:
   ms = lambda r, k, w: f"{r[k]:>{w}.2f}" if r.get(k) is not None else f"{'-':>{w}}"
   for r in rows:
     compile_s = r.get("compile_s", r.get("vlm_compile_s", nan))  # a VLM-only row: the VLM's
-    lines.append(f"{r['config']:<8} {str(r['unroll']):>6} {r['batch']:>5} {r['params'] / 1e9:>7.2f}B "
+    name = r["config"] + (f"/{r['label']}" if r.get("label") else "")
+    lines.append(f"{name:<16} {str(r['unroll']):>6} {r['batch']:>5} {r['params'] / 1e9:>7.2f}B "
                  f"{r['param_dtype']:>8} {compile_s:>9.1f} {r.get('median_ms', nan):>9.2f} "
                  f"{r.get('p99_ms', nan):>8.2f} {r.get('same_inputs_median_ms', nan):>7.2f} "
                  f"{ms(r, 'e2e_median_ms', 7)} {ms(r, 'router_ms', 9)} {ms(r, 'vlm_ms', 7)} "
@@ -185,10 +199,7 @@ def table(rows: list[dict]) -> str:
   return "\n".join(lines)
 
 
-def main(argv=None) -> list[dict]:
-  argv = sys.argv[1:] if argv is None else list(argv)
-  overrides = [a for a in argv if a.startswith("--config.")]
-  rest = [a for a in argv if not a.startswith("--config.")]
+def parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--configs", default="debug,vla_1b,bridge")
   p.add_argument("--batch-sizes", default="1,32")
@@ -208,11 +219,50 @@ def main(argv=None) -> list[dict]:
                       "Policy default for the device (auto), or each in turn (both)")
   p.add_argument("--text-buckets", default="", help="e.g. 16,32: Policy(text_buckets=), the "
                  "text field cut to the smallest bucket that holds the prompt (24 tokens)")
+  p.add_argument("--stack-args", action="store_true", help="Policy(stack_args=True): the "
+                 "unrolled program takes the stacked layer params and slices them inside")
   p.add_argument("--vlm-only", action="store_true",
                  help="time (and with --profile, profile) the router and whole-VLM programs "
                       "alone; the policy program is not compiled")
+  p.add_argument("--policy-only", action="store_true", help="at batch 1, skip the router and "
+                 "whole-VLM programs (their compiles and timings)")
+  p.add_argument("--variant", action="append", default=[], metavar="LABEL=ARGS",
+                 help="repeatable: after the main row, one row per variant with the same params "
+                      "(one init for all): ARGS are this script's options and --config.* "
+                      "overrides added to the command line's, e.g. 'cudnn=--config.model."
+                      "attention=cudnn' or 'stacked=--stack-args'. A variant may not change "
+                      "the params' shapes")
+  return p
+
+
+def compiler_options(specs: list[str]) -> dict:
+  """NAME=VALUE strings -> XLA options; true / false and integers as such (XLA rejects the
+  string 'false' for a bool option), anything else as the string."""
+  out = {}
+  for spec in specs:
+    name, _, v = spec.partition("=")
+    low = v.strip().lower()
+    out[name] = True if low == "true" else False if low == "false" else int(v) if v.strip().lstrip("-").isdigit() else v
+  return out
+
+
+def split_args(argv: list[str]) -> tuple[list[str], list[str]]:
+  """(--config.* overrides, the rest)."""
+  return [a for a in argv if a.startswith("--config.")], [a for a in argv if not a.startswith("--config.")]
+
+
+def main(argv=None) -> list[dict]:
+  argv = sys.argv[1:] if argv is None else list(argv)
+  overrides, rest = split_args(argv)
+  p = parser()
   a = p.parse_args(rest)
-  opts = dict(o.split("=", 1) for o in a.compiler_option)
+  variants = [("", overrides, a)]
+  for spec in a.variant:
+    label, sep, args = spec.partition("=")
+    if not sep or not label:
+      p.error(f"--variant {spec!r}: expected LABEL=ARGS")
+    v_over, v_rest = split_args(shlex.split(args))
+    variants.append((label, overrides + v_over, p.parse_args(rest + v_rest)))
   param_dtype = None if a.param_dtype in ("float32", "fp32", "none", "") else a.param_dtype
   image_hw = tuple(int(v) for v in a.image.lower().split("x")) if a.image else None
   dev = jax.devices()[0]
@@ -229,15 +279,36 @@ def main(argv=None) -> list[dict]:
                        date=time.strftime("%Y-%m-%d"), rows=rows), f, indent=2)
       os.replace(tmp, a.out)
 
-  unrolls = {"auto": [None], "on": [True], "off": [False], "both": [False, True]}[a.unroll]
+  unrolls = {"auto": [None], "on": [True], "off": [False], "both": [False, True]}
   for name in [c.strip() for c in a.configs.split(",") if c.strip()]:
-    for u in unrolls:
-      bench_config(name, overrides, [int(b) for b in a.batch_sizes.split(",")], a.iters,
-                   max(a.warmup, 1), param_dtype, image_hw, u, a.profile, opts,
-                   vlm_only=a.vlm_only, on_row=add,
-                   text_buckets=tuple(int(k) for k in a.text_buckets.split(",") if k.strip()))
+    params = None
+    if len(variants) > 1:  # one init serves every variant
+      base = config_lib.load_config(name, overrides)
+      params, _ = init(base, param_dtype)
+      shapes = jax.tree.map(lambda x: x.shape, policy_lib.abstract_params(base))
+    for label, v_over, va in variants:
+      if params is not None and label:
+        cfg = config_lib.load_config(name, v_over)
+        if jax.tree.map(lambda x: x.shape, policy_lib.abstract_params(cfg)) != shapes:
+          raise SystemExit(f"--variant {label}: {' '.join(v_over)} changes the params' shapes; "
+                           "run it as its own command")
+      for u in unrolls[va.unroll]:
+        try:
+          bench_config(name, v_over, [int(b) for b in va.batch_sizes.split(",")], va.iters,
+                       max(va.warmup, 1), param_dtype, image_hw, u, va.profile,
+                       compiler_options(va.compiler_option), vlm_only=va.vlm_only,
+                       on_row=add, stack_args=va.stack_args, params=params, label=label,
+                       policy_only=va.policy_only,
+                       text_buckets=tuple(int(k) for k in va.text_buckets.split(",") if k.strip()))
+        except Exception as e:  # noqa: BLE001  (a failed variant must not lose the others)
+          if not label:
+            raise
+          log(f"{name}/{label}: failed: {type(e).__name__}: {e}")
+          add(dict(config=name, label=label, overrides=v_over, error=f"{type(e).__name__}: {e}"[:2000]))
+    del params
+    gc.collect()
   print()
-  print(table(rows))
+  print(table([r for r in rows if "error" not in r]))
   return rows
 
 

@@ -20,6 +20,10 @@ CPU the XLA thunks of the runtime's worker threads. It returns, per call:
                names each copy of a fusion `loop_add_fusion.12`, `loop_add_fusion.13`, ...)
   host_top     the host-side events (every non-device thread) with the most total time, per
                call: how the runtime spends the launch side (thunks, command buffers)
+  categories   kernel time per call by kind, from the kernel's name: gemm (cuBLAS nvjet / xmma
+               kernels and XLA's Triton gemm fusions), attention (cuDNN / flash kernels), data
+               movement (copies, transposes, slices, pads, concatenations, memcpy / memset),
+               collective (NCCL) and other (elementwise and reduction fusions)
   host_graph   per call, the host events whose names speak of CUDA graphs / command buffers
                (record, update, instantiate, launch): are graphs re-recorded on every call?
 
@@ -119,6 +123,19 @@ def split_calls(kernels: list[tuple[float, float, str]], calls: int) -> list[lis
   return [kernels[a:b] for a, b in zip(cuts, cuts[1:])]
 
 
+# First match wins: a Triton gemm fusion that XLA named after a transpose is still a gemm.
+CATEGORIES = (
+    ("attention", re.compile(r"sdpa|flash|fmha|cudnn|attention", re.I)),
+    ("gemm", re.compile(r"gemm|nvjet|xmma|cutlass|cublas|matmul|triton_dot|^dot|_dot", re.I)),
+    ("collective", re.compile(r"nccl|all.?reduce|all.?gather|reduce.?scatter", re.I)),
+    ("data movement", re.compile(r"copy|memcpy|memset|transpose|slice|concatenate|pad|dynamic.update", re.I)),
+)
+
+
+def category(name: str) -> str:
+  return next((c for c, rx in CATEGORIES if rx.search(name)), "other")
+
+
 def kernel_kind(name: str) -> str:
   return re.sub(r"([._]\d+)+$", "", name)
 
@@ -147,6 +164,11 @@ def summarize(log_dir: str, calls: int = 1, top: int = 25) -> dict:
     by_name[name].append(d)
     by_kind[kernel_kind(name)].append(d)
   total = sum(d for _, d, _ in kernels)
+  by_cat: dict[str, float] = defaultdict(float)
+  for _, d, name in kernels:
+    by_cat[category(name)] += d
+  categories = {c: dict(us_per_call=v / n, share=v / total)
+                for c, v in sorted(by_cat.items(), key=lambda kv: -kv[1])}
   by_host: dict[str, list[float]] = defaultdict(list)
   for d, name in host_events(events):
     if name.startswith("$"):  # the Python tracer's frames, not the runtime
@@ -158,7 +180,8 @@ def summarize(log_dir: str, calls: int = 1, top: int = 25) -> dict:
   return dict(
       platform=platform, trace=path, calls=n, kernels=len(kernels) / n, busy_us=busy / n,
       kernel_us=total / n, span_us=span, idle_frac=1.0 - (busy / n) / span if span > 0 else 0.0,
-      top=_ranked(by_name, n, total, top), top_kinds=_ranked(by_kind, n, total, top),
+      categories=categories, top=_ranked(by_name, n, total, top),
+      top_kinds=_ranked(by_kind, n, total, top),
       host_top=_ranked(by_host, n, host_total, 15), host_graph=graph)
 
 

@@ -87,6 +87,9 @@ def parse(argv):
   p.add_argument("--force", action="store_true", help="run even if memory_analysis says it won't fit")
   p.add_argument("--json", default=None, help="also write the result here")
   p.add_argument("--label", default="", help="a name for this variant in the output")
+  p.add_argument("--profile", default="", help="after timing, trace 3 steps under this directory "
+                 "and add profile_trace's summary (kernel time by category: gemm, attention, "
+                 "data movement, other; top kernels) to the result")
   args = p.parse_args(rest)
   if name is None:
     p.error(f"--config=NAME is required; available: {', '.join(config_lib.available_configs())}")
@@ -196,6 +199,19 @@ def run(name: str, overrides: list[str], args) -> dict:
   pipelined = (time.perf_counter() - t0) / args.steps
   last_loss = float(metrics["loss"])
   peak_bytes, _ = device_memory()
+  if args.profile:
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import profile_trace  # benchmarks/
+
+    def one_step(i):
+      nonlocal state
+      state, _ = step_c(state, batches[i % 2])
+      return state
+
+    result["profile"] = prof = profile_trace.trace_calls(args.profile, one_step, calls=3)
+    print("profile per step: busy {:.1f} ms of {:.1f} ms span; ".format(
+        prof["busy_us"] / 1e3, prof["span_us"] / 1e3) + ", ".join(
+        f"{c} {v['us_per_call'] / 1e3:.1f} ms" for c, v in prof["categories"].items()), flush=True)
 
   med = statistics.median(times)
   result.update(

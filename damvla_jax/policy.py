@@ -265,9 +265,13 @@ class InferenceFn:
   validation, a reloaded checkpoint) reuse the compiled program; `trace_count` counts traces.
   """
 
-  def __init__(self, config, unroll: bool = False, compiler_options: Mapping[str, Any] | None = None):
+  def __init__(self, config, unroll: bool = False, compiler_options: Mapping[str, Any] | None = None,
+               stack_args: bool = False):
     self.config = inference_config(config, unroll)
     self.unroll = bool(unroll)
+    # The unrolled program fed the scanned layout's stacked params (one argument per weight
+    # kind of a stack, not per layer): the layers are sliced inside the program (Policy(stack_args=)).
+    self.stack_args = bool(stack_args)
     # XLA options of these programs alone (e.g. {"xla_gpu_command_buffer_update_mode": ...}):
     # per executable, unlike XLA_FLAGS, which must be set before the backend starts.
     self.compiler_options = dict(compiler_options or {})
@@ -278,10 +282,15 @@ class InferenceFn:
     self.jitted = jax.jit(self.__call__, compiler_options=opts)
     self.router_jitted = jax.jit(self.router_weight, compiler_options=opts)
 
+  def model_params(self, params):
+    """The params as the model reads them (inside the program: with stack_args, each layer
+    sliced out of its stack)."""
+    return unstack_layers(params) if self.stack_args else params
+
   def router_weight(self, params, images, tokens, token_mask):
     """sigmoid(router logit) float32[B], no action head (and, with dual latents, no LLM layer
     past the one f_rea is read from)."""
-    lat = self.model.apply({"params": params}, resize_images(images, self.image_size), tokens,
+    lat = self.model.apply({"params": self.model_params(params)}, resize_images(images, self.image_size), tokens,
                            token_mask, method=damvla.DAMVLA.encode)
     return jax.nn.sigmoid(lat["router_logit"].astype(jnp.float32)).reshape(images.shape[0])
 
@@ -295,6 +304,7 @@ class InferenceFn:
     its noise from its own key (batched == single) and takes its own routed head's output.
     """
     self.trace_count += 1  # Python side effect: runs once per trace, never per call
+    params = self.model_params(params)
     if not jnp.issubdtype(keys.dtype, jax.dtypes.prng_key):
       keys = jax.random.wrap_key_data(keys)
     x = resize_images(images, self.image_size)
@@ -313,18 +323,19 @@ _FNS: dict[str, InferenceFn] = {}
 _FNS_LOCK = threading.Lock()
 
 
-def inference_fn(config, unroll: bool = False,
-                 compiler_options: Mapping[str, Any] | None = None) -> InferenceFn:
+def inference_fn(config, unroll: bool = False, compiler_options: Mapping[str, Any] | None = None,
+                 stack_args: bool = False) -> InferenceFn:
   """The InferenceFn of this config, cached by what inference reads (the model and the
   ablations that change it, and the XLA compiler options), so training variants that differ
   only in losses share it."""
   ab = config.ablation
   key = json.dumps({"model": config.model.to_dict(), "vt": ab.vt, "dam": ab.dam, "dl": ab.dl,
-                    "unroll": bool(unroll), "xla": dict(compiler_options or {})},
+                    "unroll": bool(unroll), "stack_args": bool(stack_args),
+                    "xla": dict(compiler_options or {})},
                    sort_keys=True, default=str)
   with _FNS_LOCK:
     if key not in _FNS:
-      _FNS[key] = InferenceFn(config, unroll, compiler_options)
+      _FNS[key] = InferenceFn(config, unroll, compiler_options, stack_args)
     return _FNS[key]
 
 
@@ -385,6 +396,11 @@ class Policy:
     compiler_options: XLA debug options for the inference programs only, e.g.
       {"xla_gpu_command_buffer_update_mode": ...} (docs/inference.md); a bad name or value
       fails at the first call, naming the option.
+    stack_args: with the unrolled program and scanned-layout params, pass each layer stack's
+      params as its stacked arrays (one program argument per weight kind: 115 for `bridge`
+      instead of 1,454) and slice the layers inside the program. The host handles each
+      argument on every call (~2 us each); whether XLA then reads the slices in place or copies
+      them is what docs/benchmarks.md measures (default: off).
     text_buckets: e.g. (16, 32): cut the text field to the smallest of these sizes that holds
       the batch's longest prompt (`trim_tokens`), so the LLM skips padded positions. The same
       chunks; one compiled program per bucket used instead of one in all (default: off).
@@ -395,7 +411,7 @@ class Policy:
                ensemble_horizon: int | str | None = None, ensemble_alpha: float = 0.1, seed: int = 0,
                device: jax.Device | None = None, unroll: bool | None = None,
                compiler_options: Mapping[str, Any] | None = None,
-               text_buckets: Sequence[int] | None = None):
+               text_buckets: Sequence[int] | None = None, stack_args: bool = False):
     self.config = as_config(config)
     m = self.config.model
     self.image_size, self.horizon, self.action_dim = int(m.image_size), int(m.horizon), int(m.action_dim)
@@ -407,7 +423,8 @@ class Policy:
     # Unrolled layer stacks + DDIM loop: the fast inference program on accelerators; on CPU
     # the scanned one compiles faster and runs the same.
     self.unroll = (self.device.platform != "cpu") if unroll is None else bool(unroll)
-    self._fn = inference_fn(self.config, self.unroll, compiler_options)
+    self.stack_args = bool(stack_args) and self.unroll and bool(m.scan_layers)
+    self._fn = inference_fn(self.config, self.unroll, compiler_options, self.stack_args)
     self.model = self._fn.model
     # One canonical placement, so every Policy of a config hits the same compiled program.
     params = jax.device_put(cast_params(nn.meta.unbox(params), param_dtype,
@@ -415,7 +432,8 @@ class Policy:
                             jax.sharding.SingleDeviceSharding(self.device))
     if self._fn.config.model.head.fused_qkv:  # separate q / k / v -> one projection per layer
       params = {k: layers.fuse_qkv(v) if k in HEAD_SUBTREES else v for k, v in params.items()}
-    self.params = unstack_layers(params) if self.unroll and m.scan_layers else params
+    self.params = (unstack_layers(params) if self.unroll and m.scan_layers and not self.stack_args
+                   else params)
     self.statistics = None if stats is None else dict(stats)
     self.unnorm_key, q01, q99, identity = resolve_stats(stats, unnorm_key, self.action_dim)
     self.q01, self.q99 = jnp.asarray(q01), jnp.asarray(q99)

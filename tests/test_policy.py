@@ -139,6 +139,20 @@ def test_unrolled_inference_equals_scanned(setup):
     np.testing.assert_allclose(got["normalized_actions"], want["normalized_actions"], atol=2e-5)
     np.testing.assert_allclose(got["router_weight"], want["router_weight"], atol=1e-6)
     assert list(got["head"]) == list(want["head"])
+  # stack_args: the same unrolled program fed the stacked arrays (one argument per weight kind
+  # of a stack, the layers sliced inside it): fewer arguments, the same chunks.
+  stacked = P.Policy(cfg, params, STATS, pol.tokenizer, unroll=True, stack_args=True)
+  assert stacked.stack_args and stacked.unroll
+  assert jax.tree.structure(stacked.params) == jax.tree.structure(pol.params)
+  n_stacked, n_unrolled = len(jax.tree.leaves(stacked.params)), len(jax.tree.leaves(fast.params))
+  assert n_stacked == len(jax.tree.leaves(pol.params)) < n_unrolled, (n_stacked, n_unrolled)
+  want = fast.act_batch(images[:1], list(INSTRUCTIONS[:1]), keys=keys[:1])
+  got = stacked.act_batch(images[:1], list(INSTRUCTIONS[:1]), keys=keys[:1])
+  np.testing.assert_array_equal(got["normalized_actions"], want["normalized_actions"])
+  np.testing.assert_array_equal(got["router_weight"], want["router_weight"])
+  toks, mask = stacked.tokenize(list(INSTRUCTIONS[:1]))
+  np.testing.assert_allclose(stacked.router_weight(images[:1], toks, mask), want["router_weight"],
+                             atol=1e-6)
 
 
 def test_adaptive_ensemble_hand_values():

@@ -21,6 +21,13 @@ def test_split_calls_cuts_at_the_largest_gaps():
   assert [len(g) for g in groups] == [2, 2, 2] and groups[1][0][0] == 120
   assert T._union_us([(0, 5), (3, 5), (20, 1)]) == 9  # overlaps counted once
   assert T.kernel_kind("loop_add_fusion.12") == T.kernel_kind("loop_add_fusion_3") == "loop_add_fusion"
+  # kernel names as GPU traces give them (cuBLAS, Triton gemm fusions, cuDNN, XLA fusions)
+  names = {"nvjet_sm90_tst_256x104_64x4_2x1_v_bz_coopA_NNT": "gemm", "gemm_fusion_dot.12": "gemm",
+           "sm90_xmma_gemm_bf16bf16_bf16f32": "gemm", "input_transpose_fusion.3": "data movement",
+           "cudnn_generated_fort_native_sdpa_sm90_flash_fprop": "attention", "wrapped_slice.4":
+           "data movement", "loop_add_fusion.7": "other", "input_reduce_fusion": "other",
+           "ncclDevKernel_AllReduce_Sum_f32": "collective", "copy_fusion.2": "data movement"}
+  assert {n: T.category(n) for n in names} == names
 
 
 def test_summary_of_a_real_trace(tmp_path):
@@ -37,6 +44,9 @@ def test_summary_of_a_real_trace(tmp_path):
   assert 0 < s["busy_us"] <= s["kernel_us"] + 1e-6 and s["busy_us"] <= s["span_us"] + 1e-6
   assert 0 <= s["idle_frac"] < 1
   assert abs(sum(t["share"] for t in s["top_kinds"]) - 1) < 1e-6  # every kernel in some kind
+  cats = s["categories"]
+  assert abs(sum(c["share"] for c in cats.values()) - 1) < 1e-6
+  assert abs(sum(c["us_per_call"] for c in cats.values()) - s["kernel_us"]) < 1e-3 * s["kernel_us"]
   # the runtime's side: one executable launch per call, no Python tracer frames among them
   host = {t["name"]: t for t in s["host_top"]}
   assert host and not any(n.startswith("$") for n in host)
