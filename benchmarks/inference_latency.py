@@ -146,7 +146,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
                               for k in keys[1:3]]
       # where the whole program's device time goes: 5 (already compiled) fresh-key calls
       if profiling:
-        row["profile"] = profile_trace.trace_calls(d, lambda i: run(keys[1 + i]))
+        row["profile"] = profile_trace.trace_calls(d, lambda i: run(keys[1 + i % (len(keys) - 1)]))
         log(f"{tag} b{b}: policy profiled")
     if (b == 1 or vlm_only) and not policy_only:
       # Two programs without the action head: the router's (vision + the LLM layers up to
