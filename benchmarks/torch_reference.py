@@ -14,7 +14,8 @@ attention, fused AdamW after global-norm clipping at 1.0.
 
 Modes: eager | eager_ckpt (activation checkpointing on the LLM layers, CogACT/Prismatic's
 FSDP setting) | compile (torch.compile of the forward + loss, no checkpointing) | compile_ckpt
-| compile_regional (each transformer block compiled on its own: far shorter compile).
+| compile_regional (each transformer block compiled on its own: far shorter compile) |
+compile_regional_ckpt (the same with the LLM layers checkpointed: what fits an 80 GB card).
 
   python benchmarks/torch_reference.py --config=bridge --config.model.llm.depth=8 --batch 32 \\
       --mode compile --steps 20 --warmup 3
@@ -245,7 +246,8 @@ def parse(argv):
   p.add_argument("--steps", type=int, default=20)
   p.add_argument("--warmup", type=int, default=3)
   p.add_argument("--mode", default="eager",
-                 choices=("eager", "eager_ckpt", "compile", "compile_ckpt", "compile_regional"))
+                 choices=("eager", "eager_ckpt", "compile", "compile_ckpt", "compile_regional",
+                          "compile_regional_ckpt"))
   p.add_argument("--ckpt", default="llm", choices=("llm", "all"),
                  help="what *_ckpt checkpoints: the LLM layers (CogACT) or every tower too")
   p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -287,7 +289,7 @@ def run(name, overrides, args) -> dict:
                           eps=config.optim.eps, weight_decay=config.optim.weight_decay,
                           fused=dev.type == "cuda")
   fwd = model
-  if args.mode == "compile_regional":  # each transformer block compiled once, reused by all layers
+  if args.mode.startswith("compile_regional"):  # each transformer block compiled once, reused by all layers
     for block in repeated_blocks(model):
       block.compile()
   elif args.mode.startswith("compile"):
