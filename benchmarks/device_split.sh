@@ -10,12 +10,14 @@
 #           each on every call), the layers sliced inside the program: are the slices read in
 #           place or copied?
 #  cudnn    cuDNN attention (the LLM's ~60 us of XLA attention per layer);
+#  head_reduce  the heads' attention without GEMMs (model.head.attention=reduce: products and
+#           sums XLA fuses, instead of 2 GEMMs + 4 transposes + softmax per layer, x 120 layers);
 #  concurrent  the CUDA graph built from buffer dependencies (command_buffer_scheduling_mode
 #           CONCURRENT, default LHS): independent kernels, such as the two vision towers'
 #           ~5 us ones, may run side by side;
 #  cublas   large GEMMs kept on cuBLAS (the LLM's down projection is a Triton fusion);
 #  text32   a 32-token text field instead of 48 (290 LLM positions instead of 306);
-#  all      stacked + cudnn + concurrent + cublas + text32;
+#  all      stacked + cudnn + head_reduce + concurrent + cublas + text32;
 #  stacked_dsf  stacked, with XLA's dynamic-slice fusion (GEMMs read a slice at its offset).
 #   OUT=/tmp/out bash benchmarks/device_split.sh
 set -u
@@ -26,9 +28,10 @@ timeout "${LIMIT:-570}" python3 benchmarks/inference_latency.py --configs=bridge
   --iters=20 --unroll=on --profile=/tmp/prof --out="$OUT/inf.json" \
   --variant "stacked=--policy-only --stack-args" \
   --variant "cudnn=--config.model.attention=cudnn" \
+  --variant "head_reduce=--policy-only --config.model.head.attention=reduce" \
   --variant "concurrent=--policy-only --compiler-option=xla_gpu_command_buffer_scheduling_mode=CONCURRENT" \
   --variant "cublas=--policy-only --compiler-option=xla_gpu_enable_triton_gemm=false" \
   --variant "text32=--policy-only --text-buckets=32" \
-  --variant "all=--policy-only --stack-args --config.model.attention=cudnn --compiler-option=xla_gpu_enable_triton_gemm=false --compiler-option=xla_gpu_command_buffer_scheduling_mode=CONCURRENT --text-buckets=32" \
+  --variant "all=--policy-only --stack-args --config.model.attention=cudnn --config.model.head.attention=reduce --compiler-option=xla_gpu_enable_triton_gemm=false --compiler-option=xla_gpu_command_buffer_scheduling_mode=CONCURRENT --text-buckets=32" \
   --variant "stacked_dsf=--policy-only --stack-args --compiler-option=xla_gpu_enable_dynamic_slice_fusion=true" \
   2>&1 | grep -v '^{' | tail -40

@@ -63,7 +63,10 @@ def dit(size: str = "B") -> dict:
   # layers.fuse_qkv converts separate-projection params to).
   # kernel: "pallas" runs each block as four Pallas (Triton) kernels at inference
   # (model/fused_dit.py; no backward pass, so training needs "xla").
-  return dict(width=width, depth=depth, heads=heads, mlp_ratio=4, fused_qkv=False, kernel="xla")
+  # attention: the heads' attention implementation; "" means model.attention's. "reduce" writes
+  # it without GEMMs (layers.reduce_attention), for their ~20-token sequences.
+  return dict(width=width, depth=depth, heads=heads, mlp_ratio=4, fused_qkv=False, kernel="xla",
+              attention="")
 
 
 def base_config() -> ConfigDict:
