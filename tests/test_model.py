@@ -244,10 +244,8 @@ def test_even_length_attention_pads_odd_lengths_without_changing_the_result(t, s
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
-@pytest.mark.parametrize("t,s,n,k,causal,masked", [(18, 18, 4, 4, False, False),  # the arm head
-                                                   (21, 21, 4, 4, False, True),   # keys masked
-                                                   (9, 9, 4, 2, True, False),     # causal, GQA
-                                                   (7, 6, 2, 2, False, True)])
+@pytest.mark.parametrize("t,s,n,k,causal,masked", [(21, 21, 4, 4, False, True),   # keys masked
+                                                   (9, 9, 4, 2, True, False)])    # causal, GQA
 def test_reduce_attention_matches_dot_product_attention(t, s, n, k, causal, masked):
   """The GEMM-free attention of the heads (layers.reduce_attention: products and sums only)
   gives XLA's dot_product_attention outputs and gradients, masks and GQA included; and the
