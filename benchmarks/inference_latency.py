@@ -94,13 +94,13 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
                  unroll: bool | None = None, profile_dir: str = "",
                  compiler_options: dict | None = None, vlm_only: bool = False,
                  on_row=None, text_buckets: tuple[int, ...] = (), stack_args: bool = False,
-                 params=None, label: str = "", policy_only: bool = False) -> list[dict]:
+                 params=None, label: str = "", policy_only: bool = False,
+                 init_s: float = 0.0) -> list[dict]:
   """Rows per batch size. `vlm_only`: the router and whole-VLM programs alone (the policy
   program is not compiled), timed and, with `profile_dir`, profiled. `on_row(row)` after each
   row. `params`: already initialised ones (a --variant run shares one init)."""
   config = config_lib.load_config(name, overrides)
   tag = f"{name}/{label}" if label else name
-  init_s = 0.0
   if params is None:
     params, init_s = init(config, param_dtype)
   n_params = sum(int(x.size) for x in jax.tree.leaves(params))
@@ -281,10 +281,10 @@ def main(argv=None) -> list[dict]:
 
   unrolls = {"auto": [None], "on": [True], "off": [False], "both": [False, True]}
   for name in [c.strip() for c in a.configs.split(",") if c.strip()]:
-    params = None
-    if len(variants) > 1:  # one init serves every variant
+    params, init_s = None, 0.0
+    if len(variants) > 1:  # one init serves every variant (its time is in the first row)
       base = config_lib.load_config(name, overrides)
-      params, _ = init(base, param_dtype)
+      params, init_s = init(base, param_dtype)
       shapes = jax.tree.map(lambda x: x.shape, policy_lib.abstract_params(base))
     for label, v_over, va in variants:
       if params is not None and label:
@@ -298,7 +298,7 @@ def main(argv=None) -> list[dict]:
                        max(va.warmup, 1), param_dtype, image_hw, u, va.profile,
                        compiler_options(va.compiler_option), vlm_only=va.vlm_only,
                        on_row=add, stack_args=va.stack_args, params=params, label=label,
-                       policy_only=va.policy_only,
+                       policy_only=va.policy_only, init_s=0.0 if label else init_s,
                        text_buckets=tuple(int(k) for k in va.text_buckets.split(",") if k.strip()))
         except Exception as e:  # noqa: BLE001  (a failed variant must not lose the others)
           if not label:
