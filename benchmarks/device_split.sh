@@ -19,6 +19,8 @@
 #           each on every call), the layers sliced inside the program: are the slices read in
 #           place or copied? Last, because its GPU compile took over 85 s in session 9 (the
 #           unrolled layout's takes 42-66 s), as model.scan_unroll's did in session 7;
+#  stacked_dynamic  stacked, each layer a dynamic slice at a run-time index: every layer's
+#           fusions are one computation (one autotuning), if per-layer offsets are the slow part;
 #  stacked_dsf  stacked, with XLA's dynamic-slice fusion (GEMMs read a slice at its offset).
 #   OUT=/tmp/out bash benchmarks/device_split.sh
 set -u
@@ -34,5 +36,6 @@ timeout "${LIMIT:-570}" python3 benchmarks/inference_latency.py --configs=bridge
   --variant "text32=--policy-only --text-buckets=32" \
   --variant "all=--policy-only --config.model.attention=cudnn --config.model.head.attention=reduce --compiler-option=xla_gpu_enable_triton_gemm=false --compiler-option=xla_gpu_command_buffer_scheduling_mode=CONCURRENT --text-buckets=32" \
   --variant "stacked=--policy-only --stack-args" \
+  --variant "stacked_dynamic=--policy-only --stack-args=dynamic" \
   --variant "stacked_dsf=--policy-only --stack-args --compiler-option=xla_gpu_enable_dynamic_slice_fusion=true" \
   2>&1 | grep -v '^{' | tail -40

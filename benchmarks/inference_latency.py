@@ -93,7 +93,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
                  param_dtype: str | None, image_hw: tuple[int, int] | None,
                  unroll: bool | None = None, profile_dir: str = "",
                  compiler_options: dict | None = None, vlm_only: bool = False,
-                 on_row=None, text_buckets: tuple[int, ...] = (), stack_args: bool = False,
+                 on_row=None, text_buckets: tuple[int, ...] = (), stack_args: bool | str = False,
                  params=None, label: str = "", policy_only: bool = False,
                  init_s: float = 0.0) -> list[dict]:
   """Rows per batch size. `vlm_only`: the router and whole-VLM programs alone (the policy
@@ -219,7 +219,8 @@ def parser() -> argparse.ArgumentParser:
                       "Policy default for the device (auto), or each in turn (both)")
   p.add_argument("--text-buckets", default="", help="e.g. 16,32: Policy(text_buckets=), the "
                  "text field cut to the smallest bucket that holds the prompt (24 tokens)")
-  p.add_argument("--stack-args", action="store_true", help="Policy(stack_args=True): the "
+  p.add_argument("--stack-args", nargs="?", const="static", default="", help="Policy("
+                 "stack_args=): 'static' (the bare flag) or 'dynamic' layer slices: the "
                  "unrolled program takes the stacked layer params and slices them inside")
   p.add_argument("--vlm-only", action="store_true",
                  help="time (and with --profile, profile) the router and whole-VLM programs "

@@ -266,12 +266,12 @@ class InferenceFn:
   """
 
   def __init__(self, config, unroll: bool = False, compiler_options: Mapping[str, Any] | None = None,
-               stack_args: bool = False):
+               stack_args: bool | str = False):
     self.config = inference_config(config, unroll)
     self.unroll = bool(unroll)
     # The unrolled program fed the scanned layout's stacked params (one argument per weight
     # kind of a stack, not per layer): the layers are sliced inside the program (Policy(stack_args=)).
-    self.stack_args = bool(stack_args)
+    self.stack_args = check_stack_args(stack_args)
     # XLA options of these programs alone (e.g. {"xla_gpu_command_buffer_update_mode": ...}):
     # per executable, unlike XLA_FLAGS, which must be set before the backend starts.
     self.compiler_options = dict(compiler_options or {})
@@ -285,6 +285,9 @@ class InferenceFn:
   def model_params(self, params):
     """The params as the model reads them (inside the program: with stack_args, each layer
     sliced out of its stack)."""
+    if self.stack_args == "dynamic":  # a layer index XLA cannot fold into a constant
+      index = jax.lax.optimization_barrier(jnp.arange(max_depth(params), dtype=jnp.int32))
+      return unstack_layers(params, index)
     return unstack_layers(params) if self.stack_args else params
 
   def router_weight(self, params, images, tokens, token_mask):
@@ -324,13 +327,13 @@ _FNS_LOCK = threading.Lock()
 
 
 def inference_fn(config, unroll: bool = False, compiler_options: Mapping[str, Any] | None = None,
-                 stack_args: bool = False) -> InferenceFn:
+                 stack_args: bool | str = False) -> InferenceFn:
   """The InferenceFn of this config, cached by what inference reads (the model and the
   ablations that change it, and the XLA compiler options), so training variants that differ
   only in losses share it."""
   ab = config.ablation
   key = json.dumps({"model": config.model.to_dict(), "vt": ab.vt, "dam": ab.dam, "dl": ab.dl,
-                    "unroll": bool(unroll), "stack_args": bool(stack_args),
+                    "unroll": bool(unroll), "stack_args": check_stack_args(stack_args),
                     "xla": dict(compiler_options or {})},
                    sort_keys=True, default=str)
   with _FNS_LOCK:
@@ -357,22 +360,48 @@ def inference_config(config, unroll: bool):
   return c
 
 
-def unstack_layers(params):
+def _is_stack(k, v) -> bool:
+  # layers.Stack's scanned body is named "layers"; a Stack module may itself be named
+  # "layers" (the LLM's), in which case its body is one level further down.
+  return k == "layers" and isinstance(v, Mapping) and "layers" not in v
+
+
+def unstack_layers(params, index=None):
   """Scanned-layout params (each stack's `layers` subtree stacked on a leading axis) -> the
-  unrolled layout (`layers_0`, `layers_1`, ...) that model.scan_layers=False builds."""
+  unrolled layout (`layers_0`, `layers_1`, ...) that model.scan_layers=False builds. With
+  `index` (int32[>= depth], traced), layer i is a dynamic slice at index[i] instead of a
+  static one."""
   if not isinstance(params, Mapping):
     return params
   out = {}
   for k, v in params.items():
-    # layers.Stack's scanned body is named "layers"; a Stack module may itself be named
-    # "layers" (the LLM's), in which case its body is one level further down.
-    if k == "layers" and isinstance(v, Mapping) and "layers" not in v:
+    if _is_stack(k, v):
       depth = jax.tree.leaves(v)[0].shape[0]
       for i in range(depth):
-        out[f"layers_{i}"] = jax.tree.map(lambda x, i=i: x[i], v)
+        take = ((lambda x, i=i: x[i]) if index is None else
+                (lambda x, i=i: jax.lax.dynamic_index_in_dim(x, index[i], keepdims=False)))
+        out[f"layers_{i}"] = jax.tree.map(take, v)
     else:
-      out[k] = unstack_layers(v)
+      out[k] = unstack_layers(v, index)
   return out
+
+
+def max_depth(params) -> int:
+  """The deepest layer stack of scanned-layout params (0 if none)."""
+  if not isinstance(params, Mapping):
+    return 0
+  return max([jax.tree.leaves(v)[0].shape[0] if _is_stack(k, v) else max_depth(v)
+              for k, v in params.items()] + [0])
+
+
+def check_stack_args(value) -> bool | str:
+  if value in (False, None, "", "off"):
+    return False
+  if value in (True, "static"):
+    return True
+  if value == "dynamic":
+    return "dynamic"
+  raise ValueError(f"stack_args={value!r}; expected False, True ('static') or 'dynamic'")
 
 
 # ----------------------------------------------------------------------------------------
@@ -400,7 +429,10 @@ class Policy:
       params as its stacked arrays (one program argument per weight kind: 115 for `bridge`
       instead of 1,454) and slice the layers inside the program. The host handles each
       argument on every call (~2 us each); whether XLA then reads the slices in place or copies
-      them is what docs/benchmarks.md measures (default: off).
+      them is what docs/benchmarks.md measures (default: off). "dynamic": the same with each
+      layer read by a dynamic slice at a run-time index, so every layer's fusions are the same
+      computation (one autotuning for all, the guess being that per-layer slice offsets are
+      what made the static form's GPU compile slow).
     text_buckets: e.g. (16, 32): cut the text field to the smallest of these sizes that holds
       the batch's longest prompt (`trim_tokens`), so the LLM skips padded positions. The same
       chunks; one compiled program per bucket used instead of one in all (default: off).
@@ -411,7 +443,7 @@ class Policy:
                ensemble_horizon: int | str | None = None, ensemble_alpha: float = 0.1, seed: int = 0,
                device: jax.Device | None = None, unroll: bool | None = None,
                compiler_options: Mapping[str, Any] | None = None,
-               text_buckets: Sequence[int] | None = None, stack_args: bool = False):
+               text_buckets: Sequence[int] | None = None, stack_args: bool | str = False):
     self.config = as_config(config)
     m = self.config.model
     self.image_size, self.horizon, self.action_dim = int(m.image_size), int(m.horizon), int(m.action_dim)
@@ -423,7 +455,7 @@ class Policy:
     # Unrolled layer stacks + DDIM loop: the fast inference program on accelerators; on CPU
     # the scanned one compiles faster and runs the same.
     self.unroll = (self.device.platform != "cpu") if unroll is None else bool(unroll)
-    self.stack_args = bool(stack_args) and self.unroll and bool(m.scan_layers)
+    self.stack_args = check_stack_args(stack_args) if self.unroll and m.scan_layers else False
     self._fn = inference_fn(self.config, self.unroll, compiler_options, self.stack_args)
     self.model = self._fn.model
     # One canonical placement, so every Policy of a config hits the same compiled program.

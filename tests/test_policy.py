@@ -150,6 +150,16 @@ def test_unrolled_inference_equals_scanned(setup):
   got = stacked.act_batch(images[:1], list(INSTRUCTIONS[:1]), keys=keys[:1])
   np.testing.assert_array_equal(got["normalized_actions"], want["normalized_actions"])
   np.testing.assert_array_equal(got["router_weight"], want["router_weight"])
+  # "dynamic": each layer a dynamic slice at an index XLA cannot fold (one fusion shape for
+  # every layer); the same chunks again.
+  dyn = P.Policy(cfg, params, STATS, pol.tokenizer, unroll=True, stack_args="dynamic")
+  got = dyn.act_batch(images[:1], list(INSTRUCTIONS[:1]), keys=keys[:1])
+  np.testing.assert_array_equal(got["normalized_actions"], want["normalized_actions"])
+  jaxpr = str(jax.make_jaxpr(dyn._fn.model_params)(dyn.params))
+  assert "optimization_barrier" in jaxpr and jaxpr.count("dynamic_slice") >= P.max_depth(dyn.params)
+  assert "dynamic_slice" not in str(jax.make_jaxpr(stacked._fn.model_params)(stacked.params))
+  with pytest.raises(ValueError, match="stack_args='sideways'"):
+    P.Policy(cfg, params, STATS, pol.tokenizer, unroll=True, stack_args="sideways")
   toks, mask = stacked.tokenize(list(INSTRUCTIONS[:1]))
   np.testing.assert_allclose(stacked.router_weight(images[:1], toks, mask), want["router_weight"],
                              atol=1e-6)
