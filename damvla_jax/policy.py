@@ -293,8 +293,9 @@ class InferenceFn:
   def router_weight(self, params, images, tokens, token_mask):
     """sigmoid(router logit) float32[B], no action head (and, with dual latents, no LLM layer
     past the one f_rea is read from)."""
-    lat = self.model.apply({"params": self.model_params(params)}, resize_images(images, self.image_size), tokens,
-                           token_mask, method=damvla.DAMVLA.encode)
+    lat = self.model.apply({"params": self.model_params(params)},
+                           resize_images(images, self.image_size), tokens, token_mask,
+                           method=damvla.DAMVLA.encode)
     return jax.nn.sigmoid(lat["router_logit"].astype(jnp.float32)).reshape(images.shape[0])
 
   def __call__(self, params, images, tokens, token_mask, keys, q01, q99, identity):
@@ -395,6 +396,7 @@ def max_depth(params) -> int:
 
 
 def check_stack_args(value) -> bool | str:
+  """Policy(stack_args=) normalised: False, True (static slices) or "dynamic"."""
   if value in (False, None, "", "off"):
     return False
   if value in (True, "static"):
