@@ -286,9 +286,9 @@ def main(argv=None) -> list[dict]:
     if len(variants) > 1:  # one init serves every variant (its time is in the first row)
       base = config_lib.load_config(name, overrides)
       params, init_s = init(base, param_dtype)
-      shapes = jax.tree.map(lambda x: x.shape, policy_lib.abstract_params(base))
+      shapes = jax.tree.map(lambda x: x.shape, params)
     for label, v_over, va in variants:
-      if params is not None and label:
+      if params is not None and v_over != overrides:  # only --config.* can change the shapes
         cfg = config_lib.load_config(name, v_over)
         if jax.tree.map(lambda x: x.shape, policy_lib.abstract_params(cfg)) != shapes:
           raise SystemExit(f"--variant {label}: {' '.join(v_over)} changes the params' shapes; "

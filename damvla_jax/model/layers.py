@@ -157,7 +157,7 @@ def reduce_attention(q, k, v, *, causal: bool, key_mask=None):
 
 def attention_op(q, k, v, *, causal: bool, implementation: str | None, key_mask=None):
   """[B, T, N, H] x [B, S, K, H] -> [B, T, N, H]; GQA when K < N. key_mask: bool [B, S], the
-  keys every query may attend to (None: all); a masked call runs XLA's attention.
+  keys every query may attend to (None: all); a masked call runs XLA's attention (or "reduce").
 
   implementation "reduce" is `reduce_attention` (no GEMMs: short sequences). "cudnn" runs cuDNN
   flash attention where it supports the call (bf16/fp16 on
