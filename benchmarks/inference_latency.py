@@ -140,6 +140,8 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
                  same_inputs_median_ms=percentile_ms(same, 50), min_ms=percentile_ms(times, 0))
       row["chunks_per_s"] = b * 1000.0 / row["median_ms"]
       log(f"{tag} b{b}: policy median {row['median_ms']:.2f} ms")
+      if on_row:  # written now, rewritten when the row ends: a call cut off while profiling keeps it
+        on_row(row)
       # What the program computed for two keys (after all timing): rows run under other XLA
       # flags (command-buffer update modes) must agree with the default's, and the two differ.
       row["out_checksums"] = [float(np.asarray(jax.tree.leaves(run(k))[0], np.float64).sum())
@@ -272,7 +274,8 @@ def main(argv=None) -> list[dict]:
   rows: list[dict] = []
 
   def add(row: dict) -> None:  # rewrite --out after every row: a cut-off run keeps its rows
-    rows.append(row)
+    if not any(r is row for r in rows):  # a row is added when timed, rewritten when complete
+      rows.append(row)
     if a.out:
       tmp = a.out + ".tmp"
       with open(tmp, "w") as f:
@@ -290,7 +293,7 @@ def main(argv=None) -> list[dict]:
     for label, v_over, va in variants:
       if params is not None and v_over != overrides:  # only --config.* can change the shapes
         cfg = config_lib.load_config(name, v_over)
-        if jax.tree.map(lambda x: x.shape, policy_lib.abstract_params(cfg)) != shapes:
+        if jax.tree.map(lambda x: x.shape, policy_lib.abstract_params(policy_lib.trained_config(cfg))) != shapes:
           raise SystemExit(f"--variant {label}: {' '.join(v_over)} changes the params' shapes; "
                            "run it as its own command")
       for u in unrolls[va.unroll]:

@@ -46,14 +46,18 @@ def vit_siglip(size: str = "So400m") -> dict:
 
 
 def llama(size: str = "7B") -> dict:
-  """LLaMA-2 decoder sizes (vocab padded to 32064 for <PAD>)."""
+  """LLaMA-2 decoder sizes (vocab padded to 32064 for <PAD>).
+
+  matmul: the decoder layers' projections. "" computes them in model.dtype; "fp8" (inference
+  only) runs each as one FP8 GEMM with per-tensor scales (layers.fp8_matmul) on params that
+  `Policy` converts from the trained ones (layers.quantize_fp8)."""
   width, depth, heads, kv_heads, mlp = {
       "7B": (4096, 32, 32, 32, 11008),
       "13B": (5120, 40, 40, 40, 13824),
       "1B": (2048, 16, 16, 16, 5632),  # TinyLlama-like width, MHA
   }[size]
   return dict(vocab_size=32064, width=width, depth=depth, heads=heads, kv_heads=kv_heads,
-              mlp_dim=mlp, rope_theta=10000.0, norm_eps=1e-5, reasoning_layer=2)
+              mlp_dim=mlp, rope_theta=10000.0, norm_eps=1e-5, reasoning_layer=2, matmul="")
 
 
 def dit(size: str = "B") -> dict:

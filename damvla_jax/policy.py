@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
+from damvla_jax import config as config_lib
 from damvla_jax.model import damvla, layers
 
 HEAD_NAMES = {0: damvla.ARM_HEAD, 1: damvla.GRIPPER_HEAD}
@@ -150,6 +151,35 @@ def fp32_subtrees(config, dtype: str | None) -> tuple[str, ...]:
   return FP32_SUBTREES
 
 
+_CASTABLE = tuple(jnp.dtype(d) for d in ("float64", "float32", "bfloat16", "float16"))
+
+
+def trained_config(config):
+  """The config of the params training writes: model.llm.matmul=fp8 is an inference layout
+  (Policy converts trained params to it), so it is turned off here."""
+  if config.model.llm.get("matmul", "") != "fp8":
+    return config
+  c = as_config(config.to_dict())
+  c.model.llm.matmul = ""
+  return c
+
+
+def quantize_params(config, params):
+  """Trained params -> the params `config` reads: with model.llm.matmul=fp8 the LLM layers'
+  kernels become float8 with per-column scales (layers.quantize_fp8; params already in that
+  layout pass through). Other configs: unchanged."""
+  if config.model.llm.get("matmul", "") != "fp8":
+    return params
+  llm = params.get("llm", {}).get("layers") if isinstance(params, Mapping) else None
+  if llm is not None and any(getattr(p[-1], "key", None) == "kernel_fp8"
+                             for p, _ in jax.tree_util.tree_flatten_with_path(llm)[0]):
+    return params
+  target = abstract_params(config)
+  out = dict(params)
+  out["llm"] = layers.quantize_fp8(params["llm"], target["llm"])
+  return out
+
+
 def cast_params(params, dtype: str | None, keep_fp32: Sequence[str] = FP32_SUBTREES):
   """Floating leaves to `dtype` (e.g. bfloat16: half the memory and weight-read time), except the
   subtrees named in keep_fp32. Works on arrays and on ShapeDtypeStructs."""
@@ -159,7 +189,9 @@ def cast_params(params, dtype: str | None, keep_fp32: Sequence[str] = FP32_SUBTR
 
   def cast(path, x):
     top = str(getattr(path[0], "key", path[0])) if path else ""
-    if top in keep_fp32 or not jnp.issubdtype(x.dtype, jnp.floating):
+    last = str(getattr(path[-1], "key", path[-1])) if path else ""
+    # float8 kernels and their float32 scales (model.llm.matmul=fp8) keep their dtypes
+    if top in keep_fp32 or x.dtype not in _CASTABLE or last == "kernel_scale":
       return x
     if isinstance(x, jax.ShapeDtypeStruct):
       return jax.ShapeDtypeStruct(x.shape, dt, sharding=getattr(x, "sharding", None))
@@ -461,8 +493,9 @@ class Policy:
     self._fn = inference_fn(self.config, self.unroll, compiler_options, self.stack_args)
     self.model = self._fn.model
     # One canonical placement, so every Policy of a config hits the same compiled program.
-    params = jax.device_put(cast_params(nn.meta.unbox(params), param_dtype,
-                                        fp32_subtrees(self.config, param_dtype)),
+    # fp8 LLM layers (model.llm.matmul=fp8) are quantized from the trained weights here, once
+    params = jax.device_put(cast_params(quantize_params(self.config, nn.meta.unbox(params)),
+                                        param_dtype, fp32_subtrees(self.config, param_dtype)),
                             jax.sharding.SingleDeviceSharding(self.device))
     if self._fn.config.model.head.fused_qkv:  # separate q / k / v -> one projection per layer
       params = {k: layers.fuse_qkv(v) if k in HEAD_SUBTREES else v for k, v in params.items()}
@@ -493,17 +526,25 @@ class Policy:
 
   @classmethod
   def from_checkpoint(cls, path: str, *, step: int | None = None, tokenizer=None,
-                      param_dtype: str | None = None, **kwargs) -> "Policy":
+                      param_dtype: str | None = None, overrides: Sequence[str] = (),
+                      **kwargs) -> "Policy":
     """Loads the `params` and `assets` items of a training checkpoint (never the optimizer).
 
     path: WORKDIR, WORKDIR/checkpoints or WORKDIR/checkpoints/<step>. `tokenizer` overrides
     the checkpoint's (synthetic-data checkpoints carry none). With param_dtype the params are
-    restored directly in that dtype (no fp32 copy on device).
+    restored directly in that dtype (no fp32 copy on device). `overrides` change the
+    checkpoint's config for inference, e.g. ["--config.model.llm.matmul=fp8"] (FP8 LLM GEMMs,
+    the weights quantized at load) or ["--config.model.attention=cudnn"].
     """
     from damvla_jax import checkpoints as ckpt_lib
     assets = ckpt_lib.load_assets(path, step=step)
     config = as_config(assets["config"])
-    abstract = cast_params(abstract_params(config), param_dtype, fp32_subtrees(config, param_dtype))
+    if overrides:
+      if "matmul" not in config.model.llm:  # checkpoints from before the field existed
+        config.model.llm.matmul = ""
+      config = config_lib.apply_overrides(config, list(overrides))
+    trained = trained_config(config)
+    abstract = cast_params(abstract_params(trained), param_dtype, fp32_subtrees(trained, param_dtype))
     dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev), abstract)
     try:

@@ -290,3 +290,62 @@ def test_head_attention_override_changes_only_how_the_heads_attend():
     got = red.apply({"params": params}, x, t, f, vis, key_mask=mask)
     assert float(jnp.abs(want).mean()) > 1e-2
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)
+
+
+def test_fp8_matmul_is_one_product_of_row_and_column_scaled_fp8_operands():
+  """layers.fp8_matmul: exactly (x_q * s_row) @ (w_q * s_col)^T, each e4m3 value within its
+  rounding (2^-4 relative) of the input, and one outlier token leaves the others' precision."""
+  from damvla_jax.model import layers
+  rng = np.random.default_rng(0)
+  x = rng.normal(size=(2, 24, 64)).astype(np.float32)
+  x[0, 0] *= 1000.0  # a BOS-like massive activation: per-tensor scaling would flush the rest
+  w = (rng.normal(size=(64, 4, 8)) * 0.02).astype(np.float32)  # [K, *features] like q's kernel
+  q, s = layers.fp8_kernel(jnp.asarray(w), 0, 32)
+  assert q.dtype == jnp.float8_e4m3fn and q.shape == (32, 64) and s.shape == (32,)
+  w_deq = np.asarray(q, np.float64) * np.asarray(s, np.float64)[:, None]  # [F, K]
+  w2 = w.reshape(64, 32).T
+  assert np.all(np.abs(w_deq - w2) <= np.abs(w2) * 2.0 ** -4 + np.abs(w2).max(1, keepdims=True) * 2.0 ** -9)
+  y = np.asarray(layers.fp8_matmul(jnp.asarray(x), q, s, 1, jnp.float32), np.float64)
+  xq, xs = layers.fp8_quantize(jnp.asarray(x.reshape(2, 24, 64)), axis=-1)
+  x_deq = np.asarray(xq, np.float64) * np.asarray(xs, np.float64)
+  np.testing.assert_allclose(y, x_deq @ w_deq.T, rtol=1e-5, atol=1e-6)
+  exact = x.astype(np.float64) @ w2.T
+  err = np.linalg.norm(y - exact, axis=-1) / np.linalg.norm(exact, axis=-1)
+  assert err.max() < 0.08 and np.median(err) < 0.05, err  # every token, the outlier's neighbours too
+  # a stacked o-projection kernel [L, heads, head_dim, E] (two contracted axes)
+  wo = jnp.asarray(rng.normal(size=(3, 4, 8, 16)), jnp.float32)
+  qo, so = layers.fp8_kernel(wo, 1, 16)
+  assert qo.shape == (3, 16, 32) and so.shape == (3, 16)
+  back = np.asarray(qo, np.float32) * np.asarray(so)[..., None]
+  np.testing.assert_allclose(np.swapaxes(back, 1, 2).reshape(wo.shape), wo, rtol=0.07, atol=0.02)
+
+
+def test_fp8_llm_runs_fp8_products_on_converted_params_and_fails_clearly_otherwise():
+  """model.llm.matmul=fp8: every decoder projection is a float8 x float8 dot_general on params
+  layers.quantize_fp8 converts; outputs stay near the float model's; unconverted params fail."""
+  from damvla_jax.model import layers
+  cfg = C.load_config("debug")
+  cfg8 = C.load_config("debug", ["--config.model.llm.matmul=fp8"])
+  m, m8 = llm.make_llm(cfg.model), llm.make_llm(cfg8.model)
+  tok = jax.random.randint(jax.random.key(1), (2, 12), 0, 1000)
+  p = nn.meta.unbox(m.init(jax.random.key(0), tok)["params"])
+  target = nn.meta.unbox(jax.eval_shape(lambda: m8.init(jax.random.key(0), tok)["params"]))
+  p8 = layers.quantize_fp8(p, target)
+  attn = p8["layers"]["layers"]["block"]["attn"]
+  assert attn["q"]["dense"]["kernel_fp8"].dtype == jnp.float8_e4m3fn
+  assert attn["o"]["dense"]["kernel_fp8"].shape == (3, 64, 64)  # [L, E, heads * head_dim]
+  assert attn["k"]["dense"]["kernel_scale"].shape == (3, 32)  # GQA: 2 kv heads x 16
+  assert p8["embed"]["embedding"] is p["embed"]["embedding"]  # only the decoder layers' projections are converted
+  h = np.asarray(m.apply({"params": p}, tok)[0], np.float64)
+  h8 = np.asarray(m8.apply({"params": p8}, tok)[0], np.float64)
+  cos = np.sum(h * h8, -1) / np.linalg.norm(h, axis=-1) / np.linalg.norm(h8, axis=-1)
+  assert cos.min() > 0.95, cos.min()  # 0.978 measured: fp8's ~4% per product, 3 random layers
+  text = jax.jit(lambda p_, t: m8.apply({"params": p_}, t)).lower(p8, tok).as_text()
+  f8_dots = [l for l in text.splitlines() if "dot_general" in l and "xf8E4M3FN>, tensor" in l]
+  assert len(f8_dots) == 7, f8_dots  # q k v o gate up down, once in the scanned layer body
+  with pytest.raises(ValueError, match="quantize_fp8"):
+    m8.apply({"params": p}, tok)
+  broken = jax.tree.map(lambda x: x, p)
+  del broken["layers"]["layers"]["block"]["mlp"]["up"]["dense"]["kernel"]
+  with pytest.raises(ValueError, match="layers/layers/block/mlp/up/dense has no 'kernel'"):
+    layers.quantize_fp8(broken, target)

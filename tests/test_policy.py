@@ -296,6 +296,18 @@ def test_from_checkpoint_round_trip(setup, tokenizer_path, tmp_path):
   assert bf16.params["arm_head"]["final_proj"]["dense"]["bias"].dtype == jnp.float32
   with pytest.raises(FileNotFoundError, match="no checkpoint for step 7"):
     P.Policy.from_checkpoint(str(tmp_path), step=7)
+  # FP8 LLM GEMMs for inference: the checkpoint's (float) params restored, quantized at load
+  fp8 = P.Policy.from_checkpoint(str(tmp_path), param_dtype="bfloat16",
+                                 overrides=["--config.model.llm.matmul=fp8"])
+  dense = fp8.params["llm"]["layers"]["layers"]["block"]["mlp"]["down"]["dense"]
+  assert dense["kernel_fp8"].dtype == jnp.float8_e4m3fn and dense["kernel_scale"].dtype == jnp.float32
+  assert "kernel" not in dense and fp8.params["llm"]["embed"]["embedding"].dtype == jnp.bfloat16
+  a8 = fp8.act(_image(6), INSTRUCTIONS[1], key=key)
+  ab = bf16.act(_image(6), INSTRUCTIONS[1], key=key)
+  assert a8["actions"].shape == (16, 7) and np.all(np.isfinite(a8["actions"]))
+  assert abs(a8["router_weight"] - ab["router_weight"]) < 0.05  # f_rea after 2 fp8 layers
+  with pytest.raises(KeyError, match="Unknown config key 'model.llm.matmull'"):
+    P.Policy.from_checkpoint(str(tmp_path), overrides=["--config.model.llm.matmull=fp8"])
 
 
 def test_bf16_policy_casts_bf16_heads_without_changing_a_bit(tokenizer_path):

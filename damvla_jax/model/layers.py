@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 from typing import Any, Callable
 
 import jax
@@ -31,25 +32,154 @@ def partitioned(init: Callable, axes: tuple) -> Callable:
   return nn.with_logical_partitioning(init, axes)
 
 
+FP8 = jnp.float8_e4m3fn
+FP8_MAX = float(jnp.finfo(FP8).max)  # 448
+
+
+def fp8_quantize(x: jax.Array, axis: int | None = -1) -> tuple[jax.Array, jax.Array]:
+  """x -> (q float8_e4m3fn, scale float32) with x ~ q * scale: one scale per slice along
+  `axis` (None: one for the whole tensor), the slice's absolute maximum mapped to e4m3's
+  largest finite value (448). scale keeps `axis` as a size-1 dimension."""
+  amax = jnp.max(jnp.abs(x), axis=axis, keepdims=axis is not None).astype(jnp.float32)
+  scale = jnp.maximum(amax, jnp.float32(1e-12)) / FP8_MAX
+  q = jnp.clip(x.astype(jnp.float32) / scale, -FP8_MAX, FP8_MAX).astype(FP8)
+  return q, scale
+
+
+def fp8_matmul(x: jax.Array, kernel_t: jax.Array, kernel_scale: jax.Array, n_in: int,
+               out_dtype: Dtype) -> jax.Array:
+  """x [..., *in] @ a quantized kernel -> [..., F] in out_dtype.
+
+  kernel_t: float8 [F, K] (the kernel flattened to [K, F], transposed); kernel_scale: float32
+  [F], one per output column. The activation is quantized per row (token) on the fly, so one
+  outlier token (LLaMA's BOS) does not flatten the others' precision. The product of the two
+  float8 operands is one FP8 GEMM on Hopper / Ada GPUs (both operands K-major: XLA inserts no
+  transpose), accumulated in float32 and written in bf16 (or float32); the row and column
+  scales are applied to its output, an elementwise op XLA fuses into the consumer. Elsewhere
+  XLA upcasts the operands: the same values."""
+  lead = x.shape[:x.ndim - n_in]
+  xq, x_scale = fp8_quantize(x.reshape(*lead, -1), axis=-1)  # [..., K], [..., 1]
+  acc = jnp.float32 if jnp.dtype(out_dtype) == jnp.float32 else jnp.bfloat16
+  y = jax.lax.dot_general(xq, kernel_t, (((xq.ndim - 1,), (1,)), ((), ())),
+                          preferred_element_type=acc)
+  return (y.astype(jnp.float32) * (x_scale * kernel_scale.astype(jnp.float32))).astype(out_dtype)
+
+
+def fp8_kernel(kernel: jax.Array, n_lead: int, f: int) -> tuple[jax.Array, jax.Array]:
+  """A Dense kernel [*lead, *in, *features] -> (float8 [*lead, F, K], float32 scale [*lead, F]):
+  the layout and per-column scales `fp8_matmul` reads. n_lead: the stacked-layers axes (1
+  under scan_layers, else 0); f: the product of the features."""
+  lead = kernel.shape[:n_lead]
+  w = jnp.swapaxes(kernel.reshape(*lead, -1, f), -1, -2)  # [*lead, F, K]
+  q, scale = fp8_quantize(w, axis=-1)
+  return q, scale[..., 0]
+
+
+_fp8_kernel_jit = jax.jit(fp8_kernel, static_argnums=(1, 2))  # one program per kernel shape
+
+
+def quantize_fp8(params, target):
+  """Trained params -> the params of the same model with some Dense layers at matmul=fp8.
+
+  target: the fp8 model's param tree (shapes suffice: `jax.eval_shape` of its init). Wherever
+  it holds `kernel_fp8`, the trained `kernel` is converted by `fp8_kernel`; every other leaf is
+  passed through (and must exist in `params`). Raises ValueError naming the path otherwise."""
+  def walk(p, t, path):
+    if not isinstance(t, dict):
+      return p
+    if not isinstance(p, dict):
+      raise ValueError(f"quantize_fp8: {'/'.join(path)} is a leaf in params, a subtree in the target")
+    if "kernel_fp8" in t:
+      if "kernel" not in p:
+        raise ValueError(f"quantize_fp8: {'/'.join(path)} has no 'kernel' to quantize "
+                         f"(keys {sorted(p)})")
+      shape = nn.meta.unbox(t["kernel_fp8"]).shape
+      q, scale = _fp8_kernel_jit(p["kernel"], len(shape) - 2, shape[-2])
+      if q.shape != tuple(shape):
+        raise ValueError(f"quantize_fp8: {'/'.join(path)}/kernel {tuple(p['kernel'].shape)} does "
+                         f"not flatten to the fp8 kernel's {tuple(shape)}")
+      out = {"kernel_fp8": q, "kernel_scale": scale}
+      if "bias" in t:
+        out["bias"] = p["bias"]
+      return out
+    missing = sorted(set(t) - set(p))
+    if missing:
+      raise ValueError(f"quantize_fp8: params lack {missing} under '{'/'.join(path) or '<root>'}'")
+    return {k: walk(p[k], t[k], path + (k,)) for k in t}
+  return walk(params, target, ())
+
+
 class Dense(nn.Module):
-  """DenseGeneral with logical partitioning. kernel: [*in_shape, *features]."""
+  """DenseGeneral with logical partitioning. kernel: [*in_shape, *features].
+
+  matmul "fp8" (inference): the params hold `kernel_fp8` [F, K] float8 and `kernel_scale` [F]
+  instead of `kernel` (`quantize_fp8` converts trained params) and the product is one FP8 GEMM
+  per call (`fp8_matmul`). Initialising an fp8 Dense gives those leaves' shapes (zeros): it is
+  not trainable.
+  """
   features: int | tuple[int, ...]
   axis: int | tuple[int, ...] = -1
   kernel_axes: tuple = ()
   use_bias: bool = True
   dtype: Dtype = jnp.float32
   kernel_init: Callable = default_kernel_init
+  matmul: str = ""  # "" (dtype's dot) | "fp8"
 
   @nn.compact
   def __call__(self, x):
     features = (self.features,) if isinstance(self.features, int) else tuple(self.features)
     bias_axes = self.kernel_axes[-len(features):] if self.kernel_axes else ()
+    if self.matmul == "fp8":
+      return self._fp8(x, features, bias_axes)
+    if self.matmul:
+      raise ValueError(f"Dense matmul={self.matmul!r}; expected '' or 'fp8'")
     return nn.DenseGeneral(
         features=features, axis=self.axis, use_bias=self.use_bias, dtype=self.dtype,
         param_dtype=jnp.float32,
         kernel_init=partitioned(self.kernel_init, self.kernel_axes),
         bias_init=partitioned(nn.initializers.zeros_init(), bias_axes),
         name="dense")(x)
+
+  def _fp8(self, x, features, bias_axes):
+    axis = (self.axis,) if isinstance(self.axis, int) else tuple(self.axis)
+    n_in = len(axis)
+    if tuple(a % x.ndim for a in axis) != tuple(range(x.ndim - n_in, x.ndim)):
+      raise ValueError(f"Dense matmul=fp8 contracts trailing axes only, got axis={self.axis}")
+    k = math.prod(x.shape[x.ndim - n_in:])
+    f = math.prod(features)
+    ax = tuple(self.kernel_axes)
+    w_axes = (ax[n_in], ax[0]) if ax else ()  # [F, K] named by the first out and in axes
+    # A trained kernel under this name means the params were not converted: fail clearly
+    # rather than read zeros.
+    if self.has_variable("params", "dense") and "kernel" in self.variables["params"]["dense"]:
+      raise ValueError(f"{'/'.join(self.scope.path)}: model matmul=fp8 needs params converted by "
+                       "damvla_jax.model.layers.quantize_fp8 (found a float kernel)")
+    dense = _Fp8Params(k, f, w_axes, self.use_bias, bias_axes, features, name="dense")
+    kernel_t, scale, bias = dense()
+    y = fp8_matmul(x, kernel_t, scale, n_in, self.dtype).reshape(*x.shape[:x.ndim - n_in], *features)
+    if bias is not None:
+      y = y + bias.astype(self.dtype)
+    return y
+
+
+class _Fp8Params(nn.Module):
+  """The leaves of an fp8 Dense, under the same `dense` scope as nn.DenseGeneral's."""
+  k: int
+  f: int
+  kernel_axes: tuple
+  use_bias: bool
+  bias_axes: tuple
+  features: tuple
+
+  @nn.compact
+  def __call__(self):
+    zeros = nn.initializers.zeros_init()
+    kernel_t = self.param("kernel_fp8", partitioned(zeros, self.kernel_axes), (self.f, self.k), FP8)
+    scale = self.param("kernel_scale", partitioned(nn.initializers.ones_init(), self.kernel_axes[:1]),
+                       (self.f,), jnp.float32)
+    bias = (self.param("bias", partitioned(zeros, self.bias_axes), self.features, jnp.float32)
+            if self.use_bias else None)
+    return kernel_t, scale, bias
 
 
 class Norm(nn.Module):
@@ -197,12 +327,13 @@ class Attention(nn.Module):
   causal: bool = False
   implementation: str = "xla"
   fused_qkv: bool = False  # one [embed, 3, heads, head_dim] projection (fuse_qkv's layout)
+  matmul: str = ""  # Dense.matmul of the four projections
   dtype: Dtype = jnp.float32
 
   @nn.compact
   def __call__(self, x, positions=None, key_mask=None):
     d = x.shape[-1]
-    dense = functools.partial(Dense, use_bias=self.use_bias, dtype=self.dtype)
+    dense = functools.partial(Dense, use_bias=self.use_bias, dtype=self.dtype, matmul=self.matmul)
     if self.fused_qkv:
       if self.num_kv_heads != self.num_heads:
         raise ValueError(f"fused_qkv needs as many kv heads as heads, got {self.num_kv_heads} "
@@ -228,12 +359,13 @@ class Mlp(nn.Module):
   hidden: int
   kind: str = "gelu"  # gelu | gelu_tanh | swiglu
   use_bias: bool = True
+  matmul: str = ""  # Dense.matmul of the projections
   dtype: Dtype = jnp.float32
 
   @nn.compact
   def __call__(self, x):
     d = x.shape[-1]
-    dense = functools.partial(Dense, use_bias=self.use_bias, dtype=self.dtype)
+    dense = functools.partial(Dense, use_bias=self.use_bias, dtype=self.dtype, matmul=self.matmul)
     if self.kind == "swiglu":
       h = nn.silu(dense(self.hidden, kernel_axes=("embed", "mlp"), name="gate")(x))
       h = h * dense(self.hidden, kernel_axes=("embed", "mlp"), name="up")(x)
@@ -260,6 +392,7 @@ class Block(nn.Module):
   causal: bool = False
   attention: str = "xla"
   fused_qkv: bool = False
+  matmul: str = ""  # Dense.matmul of every projection ("fp8": inference only)
   dtype: Dtype = jnp.float32
 
   @nn.compact
@@ -270,13 +403,13 @@ class Block(nn.Module):
     h = Attention(num_heads=self.num_heads, num_kv_heads=self.num_kv_heads or self.num_heads,
                   head_dim=d // self.num_heads, use_bias=self.use_bias, use_rope=self.use_rope,
                   rope_theta=self.rope_theta, causal=self.causal, implementation=self.attention,
-                  fused_qkv=self.fused_qkv, dtype=self.dtype, name="attn")(norm(name="norm1")(x), positions,
+                  fused_qkv=self.fused_qkv, matmul=self.matmul, dtype=self.dtype, name="attn")(norm(name="norm1")(x), positions,
                                                                            key_mask)
     if self.layerscale:
       h = h * self.param("ls1", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
     x = x + h
-    h = Mlp(self.mlp_dim, kind=self.mlp, use_bias=self.use_bias, dtype=self.dtype,
-            name="mlp")(norm(name="norm2")(x))
+    h = Mlp(self.mlp_dim, kind=self.mlp, use_bias=self.use_bias, matmul=self.matmul,
+            dtype=self.dtype, name="mlp")(norm(name="norm2")(x))
     if self.layerscale:
       h = h * self.param("ls2", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
     return x + h

@@ -56,6 +56,7 @@ class Llama(nn.Module):
   scan_unroll: bool = False
   remat: str = "none"
   attention: str = "xla"
+  matmul: str = ""  # the decoder layers' projections: "" (dtype) | "fp8" (inference: layers.Dense)
 
   def setup(self):
     self.embed = nn.Embed(self.vocab_size, self.width, dtype=self.dtype, param_dtype=jnp.float32,
@@ -63,7 +64,7 @@ class Llama(nn.Module):
     block = dict(num_heads=self.heads, num_kv_heads=self.kv_heads, mlp_dim=self.mlp_dim,
                  norm="rmsnorm", norm_eps=self.norm_eps, mlp="swiglu", use_bias=False,
                  use_rope=True, rope_theta=self.rope_theta, causal=True,
-                 attention=self.attention, dtype=self.dtype)
+                 attention=self.attention, matmul=self.matmul, dtype=self.dtype)
     self.layers = Stack(self.depth, block, scan=self.scan, remat=self.remat, scan_unroll=self.scan_unroll)
     self.final_norm = Norm("rmsnorm", eps=self.norm_eps, dtype=self.dtype)
     if self.lm_head:
@@ -103,4 +104,5 @@ def make_llm(model_cfg, lm_head: bool = False) -> Llama:
                kv_heads=l.kv_heads, mlp_dim=l.mlp_dim, rope_theta=l.rope_theta,
                norm_eps=l.norm_eps, reasoning_layer=l.reasoning_layer, lm_head=lm_head,
                dtype=_dtype(m.dtype), scan=m.scan_layers, remat=m.remat, attention=m.attention,
-               scan_unroll=bool(m.get("scan_unroll", False)), name="llm")
+               scan_unroll=bool(m.get("scan_unroll", False)), matmul=l.get("matmul", ""),
+               name="llm")
