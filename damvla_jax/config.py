@@ -108,7 +108,10 @@ def base_config() -> ConfigDict:
   # the unrolled inference program without one argument per layer (docs/inference.md).
   m.scan_unroll = False
   m.remat = "nothing_saveable"  # none | nothing_saveable | dots | qkv_proj_out
-  m.attention = "xla"  # xla | cudnn
+  # xla | cudnn | reduce. cudnn: cuDNN flash attention where it takes the call (bf16 on a GPU;
+  # anything else, CPU included, runs the XLA path bit for bit). On an H100 it made the 7B-width
+  # train step 12% faster and batch-1 inference 1.7 ms faster (docs/benchmarks.md, session 10).
+  m.attention = "cudnn"
   # Batch-1 inference runs only the routed head: "select" picks its weights and runs one
   # straight-line DDIM program; "cond" a lax.cond over the two heads' programs (damvla.predict).
   m.routed_head = "cond"

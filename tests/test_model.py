@@ -274,7 +274,7 @@ def test_head_attention_override_changes_only_how_the_heads_attend():
   cfg = C.load_config("debug")
   red_cfg = C.load_config("debug", ["--config.model.head.attention=reduce"])
   assert dit.make_head(red_cfg.model, 4, "h").attention == "reduce"
-  assert dit.make_head(cfg.model, 4, "h").attention == cfg.model.attention == "xla"
+  assert dit.make_head(cfg.model, 4, "h").attention == cfg.model.attention == "cudnn"
   rng = np.random.default_rng(0)
   b, h, a = 2, cfg.model.horizon, cfg.model.action_dim
   x, f = jnp.asarray(rng.normal(size=(b, h, a)), jnp.float32), jnp.asarray(rng.normal(size=(b, 32)), jnp.float32)

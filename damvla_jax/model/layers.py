@@ -308,7 +308,10 @@ def attention_op(q, k, v, *, causal: bool, implementation: str | None, key_mask=
       except (NotImplementedError, ValueError, RuntimeError) as e:  # raised while tracing
         reason = f"{type(e).__name__}: {e}"
     key = (q.shape, k.shape, str(q.dtype), causal)
-    if key not in _CUDNN_FALLBACKS:
+    # Off a GPU, and for float32 calls, the XLA path is what cudnn means (the default config
+    # runs unchanged on CPU): warn only about a GPU call cuDNN could not take.
+    quiet = jax.default_backend() != "gpu" or q.dtype == jnp.float32
+    if key not in _CUDNN_FALLBACKS and not quiet:
       _CUDNN_FALLBACKS.add(key)
       logging.warning("attention=cudnn falls back to xla for q%s k%s %s causal=%s: %s",
                       q.shape, k.shape, q.dtype, causal, reason)
