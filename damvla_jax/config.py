@@ -107,6 +107,11 @@ def base_config() -> ConfigDict:
   # With scan_layers: unroll each scan fully. Same params (stacked), a straight-line program;
   # the unrolled inference program without one argument per layer (docs/inference.md).
   m.scan_unroll = False
+  # Train step: cast the scanned layers' float32 kernels to model.dtype once per step, outside
+  # the scans, instead of in every layer of the forward and again in the rematerialised
+  # backward (the same values and gradients; one bf16 copy of those kernels lives during the
+  # step). Issue 8's profile: 1,150 such casts, 14 ms of a 376 ms step (docs/benchmarks.md).
+  m.cast_kernels_once = False
   m.remat = "nothing_saveable"  # none | nothing_saveable | dots | qkv_proj_out
   # xla | cudnn | reduce. cudnn: cuDNN flash attention where it takes the call (bf16 on a GPU;
   # anything else, CPU included, runs the XLA path bit for bit). On an H100 it made the 7B-width

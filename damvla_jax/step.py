@@ -7,7 +7,6 @@ the state donated. train.py and the benchmarks call exactly these functions.
 
 from __future__ import annotations
 
-import functools
 import re
 from typing import Any
 
@@ -20,7 +19,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 
 from damvla_jax import batch as batch_lib
 from damvla_jax import losses, sharding
-from damvla_jax.model import damvla
+from damvla_jax.model import damvla, layers
 
 SHIFT_STREAM = 1000  # fold_in index of the augmentation's key (the loss folds in 0, 1 per head)
 
@@ -109,7 +108,11 @@ class Trainer:
 
   # -- step -------------------------------------------------------------------------------
   def loss_and_grads(self, params, batch, rng):
-    grad_fn = jax.value_and_grad(functools.partial(losses.compute_loss, self.model), has_aux=True)
+    def loss(p, *args):
+      if self.config.model.get("cast_kernels_once", False):  # bf16 layer kernels, cast once
+        p = layers.cast_stacked_kernels(p, self.config.model.dtype)
+      return losses.compute_loss(self.model, p, *args)
+    grad_fn = jax.value_and_grad(loss, has_aux=True)
     (_, metrics), grads = grad_fn(params, batch, rng, self.config)
     return metrics, grads
 

@@ -349,3 +349,37 @@ def test_fp8_llm_runs_fp8_products_on_converted_params_and_fails_clearly_otherwi
   del broken["layers"]["layers"]["block"]["mlp"]["up"]["dense"]["kernel"]
   with pytest.raises(ValueError, match="layers/layers/block/mlp/up/dense has no 'kernel'"):
     layers.quantize_fp8(broken, target)
+
+
+def test_cast_kernels_once_gives_the_same_loss_and_gradients_with_bf16_layer_stacks():
+  """model.cast_kernels_once: the scanned stacks' kernels enter the model as bf16 (cast once,
+  outside the scans) and the loss and every gradient are bit for bit those of casting inside
+  each layer."""
+  from damvla_jax.model import layers
+  cfg, model, params = make(["--config.model.dtype=bfloat16", "--config.model.remat=dots"])
+  batch = {k: jnp.asarray(v) for k, v in B.fake_batch(cfg, batch_size=2).items()}
+  rng = jax.random.key(5)
+
+  def run(cast):
+    f = lambda p: losses.compute_loss(model, layers.cast_stacked_kernels(p, "bfloat16") if cast else p,
+                                      batch, rng, cfg)
+    return jax.jit(jax.value_and_grad(f, has_aux=True))(params)
+  (loss_a, _), grads_a = run(False)
+  (loss_b, _), grads_b = run(True)
+  assert float(loss_a) == float(loss_b)
+  jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), grads_a, grads_b)
+  assert jax.tree.map(lambda g: g.dtype, grads_b) == jax.tree.map(lambda p: p.dtype, params)
+  cast = layers.cast_stacked_kernels(params, "bfloat16")
+  assert cast["llm"]["layers"]["layers"]["block"]["mlp"]["up"]["dense"]["kernel"].dtype == jnp.bfloat16
+  assert cast["llm"]["layers"]["layers"]["block"]["norm1"]["scale"].dtype == jnp.float32  # norms stay
+  assert cast["llm"]["embed"]["embedding"].dtype == jnp.float32  # outside the stacks: as is
+  assert cast["router"]["fc"]["dense"]["kernel"].dtype == jnp.float32
+  # the scanned LLM's loop now closes over bf16 kernel stacks: no float32 [L, ...] kernel enters it
+  f = lambda p: losses.compute_loss(model, layers.cast_stacked_kernels(p, "bfloat16"), batch, rng, cfg)[0]
+  jaxpr = jax.make_jaxpr(f)(params)
+  scans = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan"]
+  assert scans
+  stacked_in = [v.aval for e in scans for v in e.invars if getattr(v.aval, "ndim", 0) >= 3]
+  assert any(a.dtype == jnp.bfloat16 for a in stacked_in)
+  assert not any(a.dtype == jnp.float32 and a.shape[0] == cfg.model.llm.depth and a.ndim == 3 and
+                 a.shape[1:] == (cfg.model.llm.width, cfg.model.llm.mlp_dim) for a in stacked_in)

@@ -435,6 +435,25 @@ def fuse_qkv(tree):
   return out
 
 
+def cast_stacked_kernels(params, dtype):
+  """Every `kernel` inside a scanned layer stack (a `layers` subtree) -> `dtype`; all else as is.
+
+  The train step applies this to the float32 params once, outside the scans
+  (model.cast_kernels_once), so the scanned forward and its rematerialised backward read bf16
+  slices instead of casting each layer's weights on every pass. The values are the ones the
+  layers' Dense would cast to, and each slice is used once per forward, so the gradients are
+  the same too (the cast's transpose converts each layer's cotangent back to float32)."""
+  dt = jnp.dtype(dtype)
+
+  def cast(path, x):
+    keys = [str(getattr(k, "key", k)) for k in path]
+    if (keys and keys[-1] == "kernel" and "layers" in keys[:-1] and x.dtype == jnp.float32
+        and dt != jnp.float32):
+      return x.astype(dt)
+    return x
+  return jax.tree_util.tree_map_with_path(cast, params)
+
+
 REMAT_POLICIES = {
     "nothing_saveable": jax.checkpoint_policies.nothing_saveable,
     "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
