@@ -11,7 +11,9 @@
 #           ms, quantization +1.8 ms);
 #  fp8_t46  fp8 with a 46-token text field: 304 LLM positions, a multiple of 16, so cuBLASLt's
 #           FP8 GEMM needs no pad of its input and slice of its output (32 of each per call);
-#  t46      the same text field in bf16 (expected: no change; M = 304 and 306 tile alike);
+#  fp8u_t46 fp8_t46 with model.llm.matmul=fp8_unfused: the quantized activation materialised
+#           before each GEMM, so the MLP's FP8 GEMMs stay on cuBLASLt instead of Triton fusions
+#           (session 10: those ran no faster than bf16; q/k/v and o on cuBLASLt ran 1.5-1.7x);
 #  xla      XLA attention (the old default), for the same-process difference;
 #  stacked  Policy(stack_args=True): 115 program arguments instead of 1,454. Last: its GPU compile
 #           took over 85 s in session 9; stack_args="dynamic" compiled in 62 s in session 10 but
@@ -25,7 +27,7 @@ timeout "${LIMIT:-570}" python3 benchmarks/inference_latency.py --configs=bridge
   --iters=20 --unroll=on --profile=/tmp/prof --out="$OUT/inf.json" \
   --variant "fp8=--policy-only --config.model.llm.matmul=fp8" \
   --variant "fp8_t46=--policy-only --config.model.llm.matmul=fp8 --text-buckets=46" \
-  --variant "t46=--policy-only --text-buckets=46" \
+  --variant "fp8u_t46=--policy-only --config.model.llm.matmul=fp8_unfused --text-buckets=46" \
   --variant "xla=--policy-only --config.model.attention=xla" \
   --variant "stacked=--policy-only --stack-args" \
   2>&1 | grep -v '^{' | tail -40

@@ -73,6 +73,9 @@ def train(config, workdir: str, *, overwrite: bool = False) -> dict:
   if config.model.head.get("kernel", "xla") != "xla":
     raise ValueError(f"model.head.kernel={config.model.head.kernel!r} is an inference kernel "
                      "(no backward pass); train with model.head.kernel=xla")
+  if config.model.llm.get("matmul", ""):
+    raise ValueError(f"model.llm.matmul={config.model.llm.matmul!r} is an inference layout (float8 "
+                     "weights converted from trained ones); train with model.llm.matmul=''")
   is_main = jax.process_index() == 0
   prepare_workdir(workdir, config, overwrite=overwrite, is_main=is_main)
   if jax.process_count() > 1:

@@ -183,3 +183,15 @@ def test_resume_real_bridge_pipeline(oxe_debug_dir, tmp_path):
 def checkpoints_assets(workdir):
   from damvla_jax import checkpoints
   return checkpoints.load_assets(workdir)
+
+
+@pytest.mark.parametrize("override,match", [
+    ("--config.model.llm.matmul=fp8", "model.llm.matmul='fp8' is an inference layout"),
+    ("--config.model.head.kernel=pallas", "model.head.kernel='pallas' is an inference kernel")])
+def test_inference_only_layouts_refuse_to_train(tmp_path, override, match):
+  """Inference-only switches fail at once, naming the field, and write nothing."""
+  from damvla_jax import config as config_lib, train
+  config = config_lib.load_config("debug", [override, "--config.data.name=synthetic"])
+  with pytest.raises(ValueError, match=match):
+    train.train(config, str(tmp_path / "wd"))
+  assert not (tmp_path / "wd").exists()
