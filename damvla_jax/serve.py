@@ -13,6 +13,7 @@ payloads over --max-request-mb) get {"type": "error"} replies and the connection
 frames over the hard websocket limit (4x that) close only that connection (code 1009).
 
   python -m damvla_jax.serve --checkpoint=WORKDIR --port=8000 [--unnorm-key=bridge_orig]
+      [--param-dtype=bfloat16 --config.model.llm.matmul=fp8]    # inference overrides of its config
   python -m damvla_jax.serve --config=debug --random-init --port=8000     # tests, benchmarks
 """
 
@@ -260,7 +261,10 @@ def make_policy(args, overrides: Sequence[str]):
   kw = dict(unnorm_key=args.unnorm_key, param_dtype=args.param_dtype,
             text_buckets=tuple(int(k) for k in args.text_buckets.split(",") if k.strip()))
   if args.checkpoint:
-    return policy_lib.Policy.from_checkpoint(args.checkpoint, step=args.step, tokenizer=args.tokenizer, **kw)
+    # --config.* overrides change the checkpoint's config for inference, e.g.
+    # --config.model.llm.matmul=fp8 (FP8 LLM GEMMs, the weights quantized at load)
+    return policy_lib.Policy.from_checkpoint(args.checkpoint, step=args.step, tokenizer=args.tokenizer,
+                                             overrides=overrides, **kw)
   import jax
   from damvla_jax import config as config_lib
   config = config_lib.load_config(args.config, overrides)
