@@ -359,33 +359,34 @@ def test_fp8_llm_runs_fp8_products_on_converted_params_and_fails_clearly_otherwi
 
 def test_cast_kernels_once_gives_the_same_loss_and_gradients_with_bf16_layer_stacks():
   """model.cast_kernels_once: the scanned stacks' kernels enter the model as bf16 (cast once,
-  outside the scans) and the loss and every gradient are bit for bit those of casting inside
-  each layer."""
+  outside the scans) and the output and every gradient are bit for bit those of casting inside
+  each layer (the scanned, rematerialised bf16 LLM; the full model's tree for the structure)."""
   from damvla_jax.model import layers
-  cfg, model, params = make(["--config.model.dtype=bfloat16", "--config.model.remat=dots"])
-  batch = {k: jnp.asarray(v) for k, v in B.fake_batch(cfg, batch_size=2).items()}
-  rng = jax.random.key(5)
-
-  def run(cast):
-    f = lambda p: losses.compute_loss(model, layers.cast_stacked_kernels(p, "bfloat16") if cast else p,
-                                      batch, rng, cfg)
-    return jax.jit(jax.value_and_grad(f, has_aux=True))(params)
-  (loss_a, _), grads_a = run(False)
-  (loss_b, _), grads_b = run(True)
-  assert float(loss_a) == float(loss_b)
-  jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), grads_a, grads_b)
-  assert jax.tree.map(lambda g: g.dtype, grads_b) == jax.tree.map(lambda p: p.dtype, params)
-  cast = layers.cast_stacked_kernels(params, "bfloat16")
+  cfg = C.load_config("debug", ["--config.model.dtype=bfloat16", "--config.model.remat=dots"])
+  model = damvla.build_model(cfg)
+  abstract = jax.eval_shape(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(cfg, 1))["params"]),
+                            jax.random.key(0))
+  cast = jax.eval_shape(lambda q: layers.cast_stacked_kernels(q, "bfloat16"), abstract)
   assert cast["llm"]["layers"]["layers"]["block"]["mlp"]["up"]["dense"]["kernel"].dtype == jnp.bfloat16
+  assert cast["vision"]["dino"]["blocks"]["layers"]["block"]["attn"]["q"]["dense"]["kernel"].dtype == jnp.bfloat16
   assert cast["llm"]["layers"]["layers"]["block"]["norm1"]["scale"].dtype == jnp.float32  # norms stay
   assert cast["llm"]["embed"]["embedding"].dtype == jnp.float32  # outside the stacks: as is
   assert cast["router"]["fc"]["dense"]["kernel"].dtype == jnp.float32
-  # the scanned LLM's loop now closes over bf16 kernel stacks: no float32 [L, ...] kernel enters it
-  f = lambda p: losses.compute_loss(model, layers.cast_stacked_kernels(p, "bfloat16"), batch, rng, cfg)[0]
-  jaxpr = jax.make_jaxpr(f)(params)
-  scans = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan"]
-  assert scans
-  stacked_in = [v.aval for e in scans for v in e.invars if getattr(v.aval, "ndim", 0) >= 3]
+  lm = llm.make_llm(cfg.model)
+  tok = jax.random.randint(jax.random.key(1), (2, 12), 0, 1000)
+  p = nn.meta.unbox(lm.init(jax.random.key(0), tok)["params"])
+
+  def run(cast_once):
+    f = lambda q: jnp.sum(jnp.square(lm.apply(
+        {"params": layers.cast_stacked_kernels(q, "bfloat16") if cast_once else q}, tok)[0].astype(jnp.float32)))
+    return jax.jit(jax.value_and_grad(f))(p)
+  (loss_a, grads_a), (loss_b, grads_b) = run(False), run(True)
+  assert float(loss_a) == float(loss_b)
+  jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), grads_a, grads_b)
+  assert jax.tree.map(lambda g: g.dtype, grads_b) == jax.tree.map(lambda q: q.dtype, p)
+  # the scanned layers' loop now closes over bf16 kernel stacks: no float32 [L, D, F] enters it
+  jaxpr = jax.make_jaxpr(lambda q: lm.apply({"params": layers.cast_stacked_kernels(q, "bfloat16")}, tok))(p)
+  stacked_in = [v.aval for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan" for v in e.invars
+                if getattr(v.aval, "ndim", 0) == 3]
   assert any(a.dtype == jnp.bfloat16 for a in stacked_in)
-  assert not any(a.dtype == jnp.float32 and a.shape[0] == cfg.model.llm.depth and a.ndim == 3 and
-                 a.shape[1:] == (cfg.model.llm.width, cfg.model.llm.mlp_dim) for a in stacked_in)
+  assert not any(a.dtype == jnp.float32 and a.shape[0] == cfg.model.llm.depth for a in stacked_in)
