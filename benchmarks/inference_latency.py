@@ -293,7 +293,8 @@ def main(argv=None) -> list[dict]:
     for label, v_over, va in variants:
       if params is not None and v_over != overrides:  # only --config.* can change the shapes
         cfg = config_lib.load_config(name, v_over)
-        if jax.tree.map(lambda x: x.shape, policy_lib.abstract_params(policy_lib.trained_config(cfg))) != shapes:
+        trained = policy_lib.trained_config(cfg)  # an fp8 variant converts the shared params
+        if jax.tree.map(lambda x: x.shape, policy_lib.abstract_params(trained)) != shapes:
           raise SystemExit(f"--variant {label}: {' '.join(v_over)} changes the params' shapes; "
                            "run it as its own command")
       for u in unrolls[va.unroll]:

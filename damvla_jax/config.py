@@ -49,9 +49,10 @@ def llama(size: str = "7B") -> dict:
   """LLaMA-2 decoder sizes (vocab padded to 32064 for <PAD>).
 
   matmul: the decoder layers' projections. "" computes them in model.dtype; "fp8" (inference
-  only) runs each as one FP8 GEMM with per-tensor scales (layers.fp8_matmul) on params that
-  `Policy` converts from the trained ones (layers.quantize_fp8); "fp8_unfused" the same with
-  the quantized activation materialised before each GEMM (layers.fp8_matmul)."""
+  only) runs each as one FP8 GEMM, with per-token activation and per-column weight scales
+  (layers.fp8_matmul), on params that `Policy` converts from the trained ones
+  (layers.quantize_fp8); "fp8_unfused" the same with the quantized activation materialised
+  before each GEMM."""
   width, depth, heads, kv_heads, mlp = {
       "7B": (4096, 32, 32, 32, 11008),
       "13B": (5120, 40, 40, 40, 13824),

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from damvla_jax import config as config_lib
-from damvla_jax.model import damvla, layers
+from damvla_jax.model import damvla, layers, llm as llm_lib
 
 HEAD_NAMES = {0: damvla.ARM_HEAD, 1: damvla.GRIPPER_HEAD}
 # Parameter subtrees kept in float32 when the rest is cast to bf16: the router (its fp32 logit
@@ -174,9 +174,12 @@ def quantize_params(config, params):
   if llm is not None and any(getattr(p[-1], "key", None) == "kernel_fp8"
                              for p, _ in jax.tree_util.tree_flatten_with_path(llm)[0]):
     return params
-  target = abstract_params(config)
+  # the fp8 LLM's param shapes: an abstract init of the LLM alone (not the towers and heads)
+  lm = llm_lib.make_llm(config.model)
+  target = jax.eval_shape(lambda r: nn.meta.unbox(lm.init(r, jnp.zeros((1, 2), jnp.int32))["params"]),
+                          jax.random.key(0))
   out = dict(params)
-  out["llm"] = layers.quantize_fp8(params["llm"], target["llm"])
+  out["llm"] = layers.quantize_fp8(params["llm"], target)
   return out
 
 
