@@ -3,10 +3,13 @@
 # times every row with them (inference_latency --variant): each row then costs its compile
 # (~40-60 s on an H100) instead of an init plus a compile. Every row logs its stages to stderr
 # and lands in $OUT/inf.json as soon as it is timed, so a cut-off call keeps what finished.
-# Rows, in order (docs/benchmarks.md, session 10, for what each earlier row measured):
-#  base     the policy at batch 1, unrolled, profiled, with the router program (towers + LLM
+# Rows (run in the order of the --variant lines below; docs/benchmarks.md, session 10, for what each earlier row measured):
+#  base     the policy at batch 1, unrolled (heads' q/k/v fused since session 11), profiled, with the router program (towers + LLM
 #           layers 1-2) and the whole VLM (every LLM layer) timed and profiled. cuDNN attention
 #           (the default since session 10: 21.8 ms against XLA attention's 23.6);
+#  pack     Policy(pack_args=True): the 776 small leaves (biases, norms, layer scales) as two
+#           buffers, 680 program arguments instead of 1,454 (the host prepares each one per
+#           call: ~2.5 ms before the graph launch in session 10);
 #  fp8      the LLM's projections as FP8 GEMMs (model.llm.matmul=fp8; session 10: GEMMs -1.7
 #           ms, quantization +1.8 ms);
 #  fp8_t46  fp8 with a 46-token text field: 304 LLM positions, a multiple of 16, so cuBLASLt's
@@ -25,9 +28,10 @@ mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null
 timeout "${LIMIT:-570}" python3 benchmarks/inference_latency.py --configs=bridge --batch-sizes=1 \
   --iters=20 --unroll=on --profile=/tmp/prof --out="$OUT/inf.json" \
-  --variant "fp8=--policy-only --config.model.llm.matmul=fp8" \
-  --variant "fp8_t46=--policy-only --config.model.llm.matmul=fp8 --text-buckets=46" \
+  --variant "pack=--policy-only --pack-args" \
   --variant "fp8u_t46=--policy-only --config.model.llm.matmul=fp8_unfused --text-buckets=46" \
+  --variant "fp8_t46=--policy-only --config.model.llm.matmul=fp8 --text-buckets=46" \
+  --variant "fp8=--policy-only --config.model.llm.matmul=fp8" \
   --variant "xla=--policy-only --config.model.attention=xla" \
   --variant "stacked=--policy-only --stack-args" \
   2>&1 | grep -v '^{' | tail -40

@@ -187,7 +187,7 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
               for p, kk in zip(leaves, ks)]
     return jax.tree.unflatten(treedef, leaves)
   params = jax.jit(random_params)(jax.random.key(seed))
-  if m.head.fused_qkv and not base.model.head.fused_qkv:  # kernel=pallas: as Policy does
+  if m.head.fused_qkv and not base.model.head.fused_qkv:  # unrolled or pallas: as Policy does
     params = {k: layers.fuse_qkv(v) for k, v in params.items()}
   if unroll and base.model.scan_layers:
     params = policy_lib.unstack_layers(params)

@@ -66,7 +66,8 @@ def dit(size: str = "B") -> dict:
   """CogACT DiT action-head sizes (SPEC §1.4)."""
   width, depth, heads = {"S": (384, 6, 4), "B": (768, 12, 12), "L": (1024, 24, 16)}[size]
   # fused_qkv: one q/k/v projection per layer (one GEMM launch instead of three; the layout
-  # layers.fuse_qkv converts separate-projection params to).
+  # layers.fuse_qkv converts separate-projection params to). The unrolled inference program
+  # always uses it: Policy fuses the trained params at load (policy.inference_config).
   # kernel: "pallas" runs each block as four Pallas (Triton) kernels at inference
   # (model/fused_dit.py; no backward pass, so training needs "xla").
   # attention: the heads' attention implementation; "" means model.attention's. "reduce" writes

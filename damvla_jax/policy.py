@@ -319,7 +319,10 @@ class InferenceFn:
 
   def model_params(self, params):
     """The params as the model reads them (inside the program: with stack_args, each layer
-    sliced out of its stack)."""
+    sliced out of its stack; packed small leaves, Policy(pack_args=), sliced out of their
+    buffers)."""
+    if isinstance(params, PackedParams):
+      params = params.unpack()
     if self.stack_args == "dynamic":  # a layer index XLA cannot fold into a constant
       index = jax.lax.optimization_barrier(jnp.arange(max_depth(params), dtype=jnp.int32))
       return unstack_layers(params, index)
@@ -383,16 +386,17 @@ def inference_config(config, unroll: bool):
   unrolled (model.scan_layers=False, diffusion.ddim_unroll=True). On a GPU a scanned stack is
   a while loop (a host round trip per iteration and no fusion across layers): at batch 1 the
   ~150 loop iterations of towers + LLM + 10 DDIM steps x DiT layers dominate the latency.
-  model.head.kernel=pallas implies head.fused_qkv."""
+  The unrolled program and model.head.kernel=pallas also imply head.fused_qkv (Policy fuses
+  the heads' params at load): one q/k/v projection per DiT layer, 120 fewer slicing fusions
+  per call (-0.3 ms on an H100, docs/benchmarks.md session 6) and 4 fewer arguments a layer."""
   pallas = config.model.head.get("kernel", "xla") == "pallas"
-  if not unroll and not (pallas and not config.model.head.fused_qkv):
+  if not (unroll or pallas) or (not unroll and config.model.head.fused_qkv):
     return config
   c = as_config(config.to_dict())
   if unroll:
     c.model.scan_layers = False
     c.model.diffusion.ddim_unroll = True
-  if pallas:  # the kernels read one [D, 3D] q/k/v matrix: Policy fuses the heads' params
-    c.model.head.fused_qkv = True
+  c.model.head.fused_qkv = True  # one [D, 3, N, H] q/k/v matrix: Policy fuses the heads' params
   return c
 
 
@@ -441,6 +445,71 @@ def check_stack_args(value) -> bool | str:
   raise ValueError(f"stack_args={value!r}; expected False, True ('static') or 'dynamic'")
 
 
+# Leaves of at most this many elements (biases, norm scales, layer scales, fp8 column scales,
+# the cognition token) are what Policy(pack_args=True) packs into one buffer per dtype.
+PACK_MAX_SIZE = 1 << 16
+
+
+@jax.tree_util.register_pytree_node_class
+class PackedParams:
+  """Params with their small leaves concatenated into one 1-D buffer per dtype.
+
+  A jitted call costs host time per array argument (~1.7 us each on an H100: argument parsing,
+  buffer preparation, input events): for `bridge` the unrolled params are 1,454 arrays, 776
+  of them of at most PACK_MAX_SIZE elements (2.5 MB in all). Packed, the program takes 680
+  arrays and slices the small leaves back out at static offsets; each slice is read only by
+  elementwise fusions (a bias add, a norm), never by a GEMM operand, so nothing is copied.
+  `unpack()` (inside the program) gives the original tree, leaf for leaf.
+  """
+
+  def __init__(self, big, buffers, treedef, layout):
+    self.big, self.buffers = tuple(big), tuple(buffers)
+    # static: the tree, and per leaf ("big", index) or ("small", buffer, offset, shape)
+    self.treedef, self.layout = treedef, layout
+
+  def tree_flatten(self):
+    return (self.big, self.buffers), (self.treedef, self.layout)
+
+  @classmethod
+  def tree_unflatten(cls, aux, children):
+    return cls(*children, *aux)
+
+  def unpack(self):
+    leaves = []
+    for entry in self.layout:
+      if entry[0] == "big":
+        leaves.append(self.big[entry[1]])
+      else:
+        _, b, off, shape = entry
+        n = int(np.prod(shape, dtype=np.int64))
+        leaves.append(jax.lax.slice_in_dim(self.buffers[b], off, off + n).reshape(shape))
+    return jax.tree.unflatten(self.treedef, leaves)
+
+
+def pack_params(params, max_size: int = PACK_MAX_SIZE) -> PackedParams:
+  """params -> PackedParams: leaves of <= max_size elements concatenated per dtype (in tree
+  order), the others passed as they are."""
+  if isinstance(params, PackedParams):
+    return params
+  leaves, treedef = jax.tree.flatten(params)
+  big, layout, groups = [], [], {}
+  for x in leaves:
+    if x.size <= max_size:
+      groups.setdefault(jnp.dtype(x.dtype).name, []).append(x)
+  names = sorted(groups)
+  offsets = {n: 0 for n in names}
+  for x in leaves:
+    n = jnp.dtype(x.dtype).name
+    if x.size <= max_size:
+      layout.append(("small", names.index(n), offsets[n], tuple(x.shape)))
+      offsets[n] += int(x.size)
+    else:
+      layout.append(("big", len(big)))
+      big.append(x)
+  buffers = [jnp.concatenate([jnp.ravel(x) for x in groups[n]]) for n in names]
+  return PackedParams(big, buffers, treedef, tuple(layout))
+
+
 # ----------------------------------------------------------------------------------------
 # The policy.
 # ----------------------------------------------------------------------------------------
@@ -473,6 +542,9 @@ class Policy:
     text_buckets: e.g. (16, 32): cut the text field to the smallest of these sizes that holds
       the batch's longest prompt (`trim_tokens`), so the LLM skips padded positions. The same
       chunks; one compiled program per bucket used instead of one in all (default: off).
+    pack_args: pass the small leaves (<= PACK_MAX_SIZE elements: biases, norms, layer scales)
+      as one buffer per dtype (PackedParams): `bridge` unrolled takes 680 arrays instead of
+      1,454, each costing host time per call. The same program otherwise (default: off).
   """
 
   def __init__(self, config, params, stats: Mapping | None = None, tokenizer=None, *,
@@ -480,7 +552,8 @@ class Policy:
                ensemble_horizon: int | str | None = None, ensemble_alpha: float = 0.1, seed: int = 0,
                device: jax.Device | None = None, unroll: bool | None = None,
                compiler_options: Mapping[str, Any] | None = None,
-               text_buckets: Sequence[int] | None = None, stack_args: bool | str = False):
+               text_buckets: Sequence[int] | None = None, stack_args: bool | str = False,
+               pack_args: bool = False):
     self.config = as_config(config)
     m = self.config.model
     self.image_size, self.horizon, self.action_dim = int(m.image_size), int(m.horizon), int(m.action_dim)
@@ -504,6 +577,9 @@ class Policy:
       params = {k: layers.fuse_qkv(v) if k in HEAD_SUBTREES else v for k, v in params.items()}
     self.params = (unstack_layers(params) if self.unroll and m.scan_layers and not self.stack_args
                    else params)
+    self.pack_args = bool(pack_args)
+    if self.pack_args:
+      self.params = pack_params(self.params)
     self.statistics = None if stats is None else dict(stats)
     self.unnorm_key, q01, q99, identity = resolve_stats(stats, unnorm_key, self.action_dim)
     self.q01, self.q99 = jnp.asarray(q01), jnp.asarray(q99)

@@ -372,6 +372,15 @@ def test_cast_kernels_once_gives_the_same_loss_and_gradients_with_bf16_layer_sta
   assert cast["llm"]["layers"]["layers"]["block"]["norm1"]["scale"].dtype == jnp.float32  # norms stay
   assert cast["llm"]["embed"]["embedding"].dtype == jnp.float32  # outside the stacks: as is
   assert cast["router"]["fc"]["dense"]["kernel"].dtype == jnp.float32
+  # model.scan_layers=False: the unrolled layers (layers_<i>) are stacks too
+  flat = C.load_config("debug", ["--config.model.dtype=bfloat16", "--config.model.scan_layers=false"])
+  fm = damvla.build_model(flat)
+  fcast = jax.eval_shape(lambda r: layers.cast_stacked_kernels(nn.meta.unbox(
+      fm.init(r, *damvla.init_inputs(flat, 1))["params"]), "bfloat16"), jax.random.key(0))
+  assert fcast["vision"]["dino"]["blocks"]["layers_1"]["block"]["attn"]["q"]["dense"]["kernel"].dtype == jnp.bfloat16
+  assert fcast["llm"]["layers"]["layers_0"]["block"]["mlp"]["up"]["dense"]["kernel"].dtype == jnp.bfloat16
+  assert fcast["llm"]["layers"]["layers_0"]["block"]["norm1"]["scale"].dtype == jnp.float32
+  assert fcast["llm"]["embed"]["embedding"].dtype == jnp.float32
   lm = llm.make_llm(cfg.model)
   tok = jax.random.randint(jax.random.key(1), (2, 12), 0, 1000)
   p = nn.meta.unbox(lm.init(jax.random.key(0), tok)["params"])

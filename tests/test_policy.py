@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from damvla_jax import checkpoints as ckpt_lib, config as C, policy as P, step as step_lib, sharding
 from damvla_jax import tokenizer as tok_lib
 from damvla_jax.data import transforms
+from damvla_jax.model import layers
 
 INSTRUCTIONS = ("put the spoon on the towel", "put carrot on plate",
                 "stack the green block on the yellow block", "put eggplant into yellow basket")
@@ -143,9 +144,11 @@ def test_unrolled_inference_equals_scanned(setup):
   # of a stack, the layers sliced inside it): fewer arguments, the same chunks.
   stacked = P.Policy(cfg, params, STATS, pol.tokenizer, unroll=True, stack_args=True)
   assert stacked.stack_args and stacked.unroll
-  assert jax.tree.structure(stacked.params) == jax.tree.structure(pol.params)
+  # the scanned layout, with the heads' q / k / v fused (the unrolled program's layout)
+  want_stacked = {k: layers.fuse_qkv(v) if k in P.HEAD_SUBTREES else v for k, v in pol.params.items()}
+  assert jax.tree.structure(stacked.params) == jax.tree.structure(want_stacked)
   n_stacked, n_unrolled = len(jax.tree.leaves(stacked.params)), len(jax.tree.leaves(fast.params))
-  assert n_stacked == len(jax.tree.leaves(pol.params)) < n_unrolled, (n_stacked, n_unrolled)
+  assert n_stacked == len(jax.tree.leaves(want_stacked)) < n_unrolled, (n_stacked, n_unrolled)
   want = fast.act_batch(images[:1], list(INSTRUCTIONS[:1]), keys=keys[:1])
   got = stacked.act_batch(images[:1], list(INSTRUCTIONS[:1]), keys=keys[:1])
   np.testing.assert_array_equal(got["normalized_actions"], want["normalized_actions"])
@@ -510,3 +513,37 @@ def test_text_buckets_skip_the_padding_and_act_the_same(setup):
   tokens, mask = pol.tokenize([short])
   with pytest.raises(ValueError, match="right padding"):
     cut.trim_tokens(tokens, np.roll(mask, 10, axis=1))  # 19 True at columns 10..28
+
+
+def test_pack_args_passes_small_leaves_as_one_buffer_and_acts_the_same(setup):
+  """Policy(pack_args=True): leaves of <= PACK_MAX_SIZE elements go into one 1-D buffer per
+  dtype (fewer program arguments, each costing host time per call); the program slices them
+  back out, so chunks and routes are bit for bit those of the unpacked policy."""
+  cfg, params, pol = setup
+  packed = P.Policy(cfg, params, STATS, pol.tokenizer, pack_args=True)
+  assert isinstance(packed.params, P.PackedParams) and packed.pack_args
+  leaves = jax.tree.leaves(pol.params)
+  n_small = sum(x.size <= P.PACK_MAX_SIZE for x in leaves)
+  assert n_small > 50  # biases, norm scales, layer scales ...
+  dtypes = {x.dtype for x in leaves if x.size <= P.PACK_MAX_SIZE}
+  assert len(jax.tree.leaves(packed.params)) == len(leaves) - n_small + len(dtypes)
+  assert [b.ndim for b in packed.params.buffers] == [1] * len(dtypes)
+  # unpack() is the original tree, leaf for leaf (also as the jitted program sees it)
+  back = jax.jit(packed._fn.model_params)(packed.params)
+  assert jax.tree.structure(back) == jax.tree.structure(pol.params)
+  for a, b in zip(jax.tree.leaves(back), leaves):
+    assert a.shape == b.shape and a.dtype == b.dtype
+    np.testing.assert_array_equal(a, b)
+  assert P.pack_params(packed.params) is packed.params  # packing twice is a no-op
+  images = np.stack([_image(80 + i) for i in range(2)])
+  keys = jax.random.split(jax.random.key(5), 2)
+  want = pol.act_batch(images[:1], list(INSTRUCTIONS[:1]), keys=keys[:1])
+  got = packed.act_batch(images[:1], list(INSTRUCTIONS[:1]), keys=keys[:1])
+  np.testing.assert_array_equal(got["normalized_actions"], want["normalized_actions"])
+  np.testing.assert_array_equal(got["router_weight"], want["router_weight"])
+  assert got["head"] == want["head"]
+  toks, mask = pol.tokenize(list(INSTRUCTIONS[:1]))
+  np.testing.assert_array_equal(packed.router_weight(images[:1], toks, mask), want["router_weight"])
+  # the bf16 inference layout keeps two dtypes (the router and heads stay fp32): two buffers
+  bf16 = P.pack_params(P.cast_params(params, "bfloat16"))
+  assert sorted(b.dtype.name for b in bf16.buffers) == ["bfloat16", "float32"]

@@ -447,7 +447,8 @@ def fuse_qkv(tree):
 
 
 def cast_stacked_kernels(params, dtype):
-  """Every `kernel` inside a scanned layer stack (a `layers` subtree) -> `dtype`; all else as is.
+  """Every `kernel` inside a layer stack (a `layers` subtree, scanned, or `layers_<i>` with
+  model.scan_layers=False) -> `dtype`; all else as is.
 
   The train step applies this to the float32 params once, outside the scans
   (model.cast_kernels_once), so the scanned forward and its rematerialised backward read bf16
@@ -458,8 +459,8 @@ def cast_stacked_kernels(params, dtype):
 
   def cast(path, x):
     keys = [str(getattr(k, "key", k)) for k in path]
-    if (keys and keys[-1] == "kernel" and "layers" in keys[:-1] and x.dtype == jnp.float32
-        and dt != jnp.float32):
+    in_stack = any(k == "layers" or k.startswith("layers_") for k in keys[:-1])
+    if keys and keys[-1] == "kernel" and in_stack and x.dtype == jnp.float32 and dt != jnp.float32:
       return x.astype(dt)
     return x
   return jax.tree_util.tree_map_with_path(cast, params)
