@@ -115,6 +115,11 @@ def base_config() -> ConfigDict:
   # backward (the same values and gradients; one bf16 copy of those kernels lives during the
   # step). Issue 8's profile: 1,150 such casts, 14 ms of a 376 ms step (docs/benchmarks.md).
   m.cast_kernels_once = False
+  # The towers' and the LLM's q/k/v as one [D, 3, N, H] projection per layer (layers.fuse_qkv's
+  # layout); the LLM's only where it has as many kv heads as heads and no fp8 GEMMs
+  # (llm.fuses_qkv). The unrolled inference program turns it on and Policy fuses the trained
+  # params at load; training keeps separate projections (the checkpoint layout).
+  m.fused_qkv = False
   m.remat = "nothing_saveable"  # none | nothing_saveable | dots | qkv_proj_out
   # xla | cudnn | reduce. cudnn: cuDNN flash attention where it takes the call (bf16 on a GPU;
   # anything else, CPU included, runs the XLA path bit for bit). On an H100 it made the 7B-width

@@ -386,9 +386,11 @@ def inference_config(config, unroll: bool):
   unrolled (model.scan_layers=False, diffusion.ddim_unroll=True). On a GPU a scanned stack is
   a while loop (a host round trip per iteration and no fusion across layers): at batch 1 the
   ~150 loop iterations of towers + LLM + 10 DDIM steps x DiT layers dominate the latency.
-  The unrolled program and model.head.kernel=pallas also imply head.fused_qkv (Policy fuses
-  the heads' params at load): one q/k/v projection per DiT layer, 120 fewer slicing fusions
-  per call (-0.3 ms on an H100, docs/benchmarks.md session 6) and 4 fewer arguments a layer."""
+  The unrolled program and model.head.kernel=pallas also imply head.fused_qkv, and the
+  unrolled program model.fused_qkv (the towers' and, without GQA or fp8, the LLM's): one q/k/v
+  projection per layer, whose params Policy fuses at load (fused_subtrees). XLA merges the
+  three GEMMs anyway; what goes is one slicing fusion per layer (-0.3 ms for the heads' 120
+  on an H100, docs/benchmarks.md session 6) and 2-4 program arguments per layer."""
   pallas = config.model.head.get("kernel", "xla") == "pallas"
   if not (unroll or pallas) or (not unroll and config.model.head.fused_qkv):
     return config
@@ -396,8 +398,19 @@ def inference_config(config, unroll: bool):
   if unroll:
     c.model.scan_layers = False
     c.model.diffusion.ddim_unroll = True
+    c.model.fused_qkv = True
   c.model.head.fused_qkv = True  # one [D, 3, N, H] q/k/v matrix: Policy fuses the heads' params
   return c
+
+
+def fused_subtrees(config) -> tuple[str, ...]:
+  """The top-level param subtrees whose q / k / v projections `config` (an inference config)
+  reads fused (layers.fuse_qkv's layout), so Policy fuses the trained params there."""
+  m = config.model
+  out = HEAD_SUBTREES if m.head.fused_qkv else ()
+  if m.get("fused_qkv", False):
+    out += ("vision",) + (("llm",) if llm_lib.fuses_qkv(m) else ())
+  return out
 
 
 def _is_stack(k, v) -> bool:
@@ -575,8 +588,8 @@ class Policy:
     params = jax.device_put(cast_params(quantize_params(self.config, nn.meta.unbox(params)),
                                         param_dtype, fp32_subtrees(self.config, param_dtype)),
                             jax.sharding.SingleDeviceSharding(self.device))
-    if self._fn.config.model.head.fused_qkv:  # separate q / k / v -> one projection per layer
-      params = {k: layers.fuse_qkv(v) if k in HEAD_SUBTREES else v for k, v in params.items()}
+    fused = fused_subtrees(self._fn.config)  # separate q / k / v -> one projection per layer
+    params = {k: layers.fuse_qkv(v) if k in fused else v for k, v in params.items()}
     self.params = (unstack_layers(params) if self.unroll and m.scan_layers and not self.stack_args
                    else params)
     self.pack_args = bool(pack_args)

@@ -216,6 +216,37 @@ def test_fused_qkv_dit_equals_separate_projections():
   assert layers.fuse_qkv(converted) == converted  # already fused: unchanged
 
 
+def test_fused_qkv_llm_and_towers_equal_separate_projections():
+  """model.fused_qkv (the unrolled inference layout): the LLM without grouped-query attention
+  and the vision towers read one q/k/v projection per layer; fuse_qkv maps the trained
+  params onto it and the whole VLM's latents are the same. GQA and fp8 LLMs keep theirs."""
+  from damvla_jax.model import layers
+  over = ["--config.model.llm.kv_heads=4", "--config.model.scan_layers=false"]
+  cfg = C.load_config("debug", over)
+  fcfg = C.load_config("debug", over + ["--config.model.fused_qkv=true"])
+  assert llm.fuses_qkv(fcfg.model) and not llm.fuses_qkv(cfg.model)
+  assert not llm.fuses_qkv(C.load_config("debug", ["--config.model.fused_qkv=true"]).model)  # GQA
+  assert not llm.fuses_qkv(C.load_config("debug", over + ["--config.model.fused_qkv=true",
+                                                          "--config.model.llm.matmul=fp8"]).model)
+  sep, fused = damvla.build_model(cfg), damvla.build_model(fcfg)
+  inputs = damvla.init_inputs(cfg, 2)
+  params = nn.meta.unbox(sep.init(jax.random.key(0), *inputs)["params"])
+  converted = {k: layers.fuse_qkv(v) if k in ("vision", "llm") else v for k, v in params.items()}
+  want = jax.tree.map(jnp.shape, nn.meta.unbox(jax.eval_shape(fused.init, jax.random.key(1), *inputs)["params"]))
+  assert jax.tree.map(jnp.shape, converted) == want
+  assert "qkv" in converted["llm"]["layers"]["layers_0"]["block"]["attn"]
+  assert "qkv" in converted["vision"]["dino"]["blocks"]["layers_0"]["block"]["attn"]
+  rng = np.random.default_rng(0)
+  images = jnp.asarray(rng.integers(0, 256, inputs[0].shape), jnp.uint8)
+  tokens = jnp.asarray(rng.integers(3, 500, inputs[1].shape), jnp.int32)
+  mask = jnp.ones(inputs[1].shape, bool)
+  a = sep.apply({"params": params}, images, tokens, mask, method=damvla.DAMVLA.encode)
+  b = fused.apply({"params": converted}, images, tokens, mask, method=damvla.DAMVLA.encode)
+  for k in ("f_cog", "f_rea", "f_cls", "f_reg"):
+    assert float(jnp.abs(a[k]).max()) > 1e-3, k
+    np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), atol=1e-4, rtol=1e-4, err_msg=k)
+
+
 @pytest.mark.parametrize("t,s,n,k,causal", [(21, 21, 4, 4, False),   # the gripper head's 21
                                             (261 // 29, 261 // 29, 4, 2, False),  # odd, GQA
                                             (7, 6, 2, 2, False),     # odd queries, even keys

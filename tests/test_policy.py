@@ -145,7 +145,9 @@ def test_unrolled_inference_equals_scanned(setup):
   stacked = P.Policy(cfg, params, STATS, pol.tokenizer, unroll=True, stack_args=True)
   assert stacked.stack_args and stacked.unroll
   # the scanned layout, with the heads' q / k / v fused (the unrolled program's layout)
-  want_stacked = {k: layers.fuse_qkv(v) if k in P.HEAD_SUBTREES else v for k, v in pol.params.items()}
+  fused = P.fused_subtrees(stacked._fn.config)
+  assert fused == P.HEAD_SUBTREES + ("vision",)  # the debug LLM has grouped-query attention
+  want_stacked = {k: layers.fuse_qkv(v) if k in fused else v for k, v in pol.params.items()}
   assert jax.tree.structure(stacked.params) == jax.tree.structure(want_stacked)
   n_stacked, n_unrolled = len(jax.tree.leaves(stacked.params)), len(jax.tree.leaves(fast.params))
   assert n_stacked == len(jax.tree.leaves(want_stacked)) < n_unrolled, (n_stacked, n_unrolled)

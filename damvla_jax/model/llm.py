@@ -57,6 +57,7 @@ class Llama(nn.Module):
   remat: str = "none"
   attention: str = "xla"
   matmul: str = ""  # the decoder layers' projections: "" (dtype) | "fp8" (inference: layers.Dense)
+  fused_qkv: bool = False  # one q/k/v projection per layer (needs kv_heads == heads)
 
   def setup(self):
     self.embed = nn.Embed(self.vocab_size, self.width, dtype=self.dtype, param_dtype=jnp.float32,
@@ -64,7 +65,8 @@ class Llama(nn.Module):
     block = dict(num_heads=self.heads, num_kv_heads=self.kv_heads, mlp_dim=self.mlp_dim,
                  norm="rmsnorm", norm_eps=self.norm_eps, mlp="swiglu", use_bias=False,
                  use_rope=True, rope_theta=self.rope_theta, causal=True,
-                 attention=self.attention, matmul=self.matmul, dtype=self.dtype)
+                 attention=self.attention, matmul=self.matmul, fused_qkv=self.fused_qkv,
+                 dtype=self.dtype)
     self.layers = Stack(self.depth, block, scan=self.scan, remat=self.remat, scan_unroll=self.scan_unroll)
     self.final_norm = Norm("rmsnorm", eps=self.norm_eps, dtype=self.dtype)
     if self.lm_head:
@@ -98,6 +100,15 @@ class Llama(nn.Module):
     return f_rea.astype(jnp.float32), f_cog.astype(jnp.float32)
 
 
+def fuses_qkv(model_cfg) -> bool:
+  """Whether the LLM runs one q/k/v projection per layer: model.fused_qkv, where the LLM has as
+  many kv heads as heads (no grouped-query attention) and no fp8 GEMMs (whose quantized
+  kernels keep the separate projections' layout)."""
+  l = model_cfg.llm
+  return (bool(model_cfg.get("fused_qkv", False)) and int(l.kv_heads) == int(l.heads)
+          and not l.get("matmul", ""))
+
+
 def make_llm(model_cfg, lm_head: bool = False) -> Llama:
   l, m = model_cfg.llm, model_cfg
   return Llama(vocab_size=l.vocab_size, width=l.width, depth=l.depth, heads=l.heads,
@@ -105,4 +116,4 @@ def make_llm(model_cfg, lm_head: bool = False) -> Llama:
                norm_eps=l.norm_eps, reasoning_layer=l.reasoning_layer, lm_head=lm_head,
                dtype=_dtype(m.dtype), scan=m.scan_layers, remat=m.remat, attention=m.attention,
                scan_unroll=bool(m.get("scan_unroll", False)), matmul=l.get("matmul", ""),
-               name="llm")
+               fused_qkv=fuses_qkv(m), name="llm")

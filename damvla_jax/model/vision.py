@@ -48,6 +48,7 @@ class ViT(nn.Module):
   dtype: Any = jnp.float32
   scan: bool = True
   scan_unroll: bool = False
+  fused_qkv: bool = False  # one q/k/v projection per block (model.fused_qkv)
   remat: str = "none"
   attention: str = "xla"
 
@@ -73,7 +74,7 @@ class ViT(nn.Module):
       tokens = jnp.concatenate([prefix.astype(self.dtype), tokens], axis=1)
     block = dict(num_heads=self.heads, mlp_dim=self.mlp_dim, norm="layernorm", norm_eps=self.norm_eps,
                  mlp=self.act, use_bias=True, layerscale=self.layerscale, attention=self.attention,
-                 dtype=self.dtype)
+                 fused_qkv=self.fused_qkv, dtype=self.dtype)
     tokens, _ = Stack(self.num_blocks, block, scan=self.scan, remat=self.remat,
                       scan_unroll=self.scan_unroll, name="blocks")(tokens)
     return dict(
@@ -99,7 +100,7 @@ def make_tower(tower_cfg, model_cfg, name: str) -> ViT:
              layerscale=t.layerscale, act=t.act, norm_eps=t.norm_eps,
              dtype=_dtype(model_cfg.dtype), scan=model_cfg.scan_layers, remat=model_cfg.remat,
              scan_unroll=bool(model_cfg.get("scan_unroll", False)), attention=model_cfg.attention,
-             name=name)
+             fused_qkv=bool(model_cfg.get("fused_qkv", False)), name=name)
 
 
 def normalize(image_u8: jax.Array, mean, std) -> jax.Array:
