@@ -7,8 +7,8 @@
 #  base     the policy at batch 1, unrolled (heads' q/k/v fused since session 11), profiled, with the router program (towers + LLM
 #           layers 1-2) and the whole VLM (every LLM layer) timed and profiled. cuDNN attention
 #           (the default since session 10: 21.8 ms against XLA attention's 23.6);
-#  pack     Policy(pack_args=True): the 728 small leaves (biases, norms, layer scales) as two
-#           buffers, 632 program arguments instead of 1,358 (the host prepares each one per
+#  pack     Policy(pack_args=True): the 630 small leaves (biases, norms, layer scales) as two
+#           buffers, 470 program arguments instead of 1,098 (the host prepares each one per
 #           call: ~2.5 ms before the graph launch in session 10);
 #  fp8      the LLM's projections as FP8 GEMMs (model.llm.matmul=fp8; session 10: GEMMs -1.7
 #           ms, quantization +1.8 ms);

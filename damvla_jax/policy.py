@@ -468,9 +468,9 @@ class PackedParams:
   """Params with their small leaves concatenated into one 1-D buffer per dtype.
 
   A jitted call costs host time per array argument (~1.7 us each on an H100: argument parsing,
-  buffer preparation, input events): for `bridge` the unrolled bf16 params are 1,358 arrays,
-  728 of them of at most PACK_MAX_SIZE elements (~2.5 MB in all). Packed, the program takes 632
-  arrays and slices the small leaves back out at static offsets; each slice is read only by
+  buffer preparation, input events): for `bridge` the unrolled bf16 params are 1,098 arrays
+  (q/k/v fused), 630 of them of at most PACK_MAX_SIZE elements (~2.5 MB in all). Packed, the
+  program takes 470 arrays and slices the small leaves back out at static offsets; each slice is read only by
   elementwise fusions (a bias add, a norm) or a GEMM epilogue's bias, never as a GEMM's
   matrix, so XLA can fuse each slice into its reader instead of copying it (measured in
   docs/benchmarks.md, session 11).
@@ -558,8 +558,8 @@ class Policy:
       the batch's longest prompt (`trim_tokens`), so the LLM skips padded positions. The same
       chunks; one compiled program per bucket used instead of one in all (default: off).
     pack_args: pass the small leaves (<= PACK_MAX_SIZE elements: biases, norms, layer scales)
-      as one buffer per dtype (PackedParams): `bridge` unrolled takes 632 arrays instead of
-      1,358, each costing host time per call. The same program otherwise (default: off).
+      as one buffer per dtype (PackedParams): `bridge` unrolled takes 470 arrays instead of
+      1,098, each costing host time per call. The same program otherwise (default: off).
   """
 
   def __init__(self, config, params, stats: Mapping | None = None, tokenizer=None, *,
