@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Issue 8, one device call (up to 10 min): the 7B-shaped train step (8 LLM layers, batch 32)
+# in JAX variants and the PyTorch references, one process each, same card (compare.py).
+# Rows, in order (docs/benchmarks.md, sessions 10-11, for what each earlier row measured):
+#  jax_dots            remat `dots`, cuDNN attention (the best row so far: 375.8 ms on an H100);
+#  jax_dots_cast_once  the same with model.cast_kernels_once (predicted -7 to -10 ms: the 14.4
+#                      ms of in-loop fp32 -> bf16 weight casts replaced by one pass), profiled;
+#  torch_compile_regional_ckpt  the torch.compile reference that fits an 80 GB card;
+#  jax_unrolled_cast_once       model.scan_layers=false: no scan update-slices, zero-filled
+#                      gradient stacks or loop copies (~30 ms of the profile), a longer compile.
+# On an H200 (TORCH_NOCKPT=1) the torch.compile reference without checkpointing runs first.
+#   OUT=/tmp/out bash benchmarks/train_split.sh
+set -u
+OUT=${OUT:-/tmp/train_split}
+mkdir -p "$OUT"
+C="--config=bridge --config.model.llm.depth=8 --batch 32 --steps 20 --warmup 2"
+EXTRA=()
+if [ "${TORCH_NOCKPT:-0}" = 1 ]; then
+  EXTRA=(--run "torch_compile_regional=torch:--mode compile_regional")
+fi
+python3 benchmarks/compare.py --env-check --log "$OUT/log.txt" --json "$OUT/results.json" \
+  --deadline "${DEADLINE:-560}" --timeout 300 --common "$C" "${EXTRA[@]}" \
+  --run "jax_dots=jax:--config.model.remat=dots" \
+  --run "jax_dots_cast_once=jax:--config.model.remat=dots --config.model.cast_kernels_once=true --profile=/tmp/tp" \
+  --run "torch_compile_regional_ckpt=torch:--mode compile_regional_ckpt" \
+  --run "jax_unrolled_cast_once=jax:--config.model.remat=dots --config.model.scan_layers=false --config.model.cast_kernels_once=true"
