@@ -3,20 +3,22 @@
 # times every row with them (inference_latency --variant): each row then costs its compile
 # (~40-60 s on an H100) instead of an init plus a compile. Every row logs its stages to stderr
 # and lands in $OUT/inf.json as soon as it is timed, so a cut-off call keeps what finished.
-# Rows (run in the order of the --variant lines below; docs/benchmarks.md, session 10, for what each earlier row measured):
-#  base     the policy at batch 1, unrolled (heads' q/k/v fused since session 11), profiled, with the router program (towers + LLM
-#           layers 1-2) and the whole VLM (every LLM layer) timed and profiled. cuDNN attention
-#           (the default since session 10: 21.8 ms against XLA attention's 23.6);
+# Rows, in the order of the --variant lines below (docs/benchmarks.md, sessions 10-11, for
+# what each earlier row measured):
+#  base     the policy at batch 1, unrolled (q/k/v fused in the heads, towers and LLM since
+#           session 11), profiled, with the router program (towers + LLM layers 1-2) and the
+#           whole VLM (every LLM layer) timed and profiled. cuDNN attention (the default since
+#           session 10: 21.8 ms against XLA attention's 23.6);
 #  pack     Policy(pack_args=True): the 630 small leaves (biases, norms, layer scales) as two
 #           buffers, 470 program arguments instead of 1,098 (the host prepares each one per
 #           call: ~2.5 ms before the graph launch in session 10);
-#  fp8      the LLM's projections as FP8 GEMMs (model.llm.matmul=fp8; session 10: GEMMs -1.7
-#           ms, quantization +1.8 ms);
-#  fp8_t46  fp8 with a 46-token text field: 304 LLM positions, a multiple of 16, so cuBLASLt's
-#           FP8 GEMM needs no pad of its input and slice of its output (32 of each per call);
-#  fp8u_t46 fp8_t46 with model.llm.matmul=fp8_unfused: the quantized activation materialised
-#           before each GEMM, so the MLP's FP8 GEMMs stay on cuBLASLt instead of Triton fusions
-#           (session 10: those ran no faster than bf16; q/k/v and o on cuBLASLt ran 1.5-1.7x);
+#  fp8u_t46 the LLM's projections as FP8 GEMMs with model.llm.matmul=fp8_unfused (the quantized
+#           activation materialised before each GEMM, so the MLP's FP8 GEMMs stay on cuBLASLt
+#           instead of Triton fusions: session 10's ran no faster than bf16, while q/k/v and o
+#           on cuBLASLt ran 1.5-1.7x) and a 46-token text field (304 LLM positions, a multiple
+#           of 16: cuBLASLt's FP8 GEMM needs no pad of its input and slice of its output);
+#  fp8_t46  the same with model.llm.matmul=fp8 (the quantization fused into Triton GEMMs);
+#  fp8      fp8 with the 48-token field (session 10: GEMMs -1.7 ms, quantization +1.8 ms);
 #  xla      XLA attention (the old default), for the same-process difference;
 #  stacked  Policy(stack_args=True): 115 program arguments instead of 1,454. Last: its GPU compile
 #           took over 85 s in session 9; stack_args="dynamic" compiled in 62 s in session 10 but

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import os
 import threading
 from typing import Any, Mapping, Sequence
@@ -392,7 +393,7 @@ def inference_config(config, unroll: bool):
   three GEMMs anyway; what goes is one slicing fusion per layer (-0.3 ms for the heads' 120
   on an H100, docs/benchmarks.md session 6) and 2-4 program arguments per layer."""
   pallas = config.model.head.get("kernel", "xla") == "pallas"
-  if not (unroll or pallas) or (not unroll and config.model.head.fused_qkv):
+  if not unroll and not (pallas and not config.model.head.fused_qkv):
     return config
   c = as_config(config.to_dict())
   if unroll:
@@ -470,16 +471,17 @@ class PackedParams:
   A jitted call costs host time per array argument (~1.7 us each on an H100: argument parsing,
   buffer preparation, input events): for `bridge` the unrolled bf16 params are 1,098 arrays
   (q/k/v fused), 630 of them of at most PACK_MAX_SIZE elements (~2.5 MB in all). Packed, the
-  program takes 470 arrays and slices the small leaves back out at static offsets; each slice is read only by
-  elementwise fusions (a bias add, a norm) or a GEMM epilogue's bias, never as a GEMM's
-  matrix, so XLA can fuse each slice into its reader instead of copying it (measured in
-  docs/benchmarks.md, session 11).
-  `unpack()` (inside the program) gives the original tree, leaf for leaf.
+  program takes 470 arrays and slices the small leaves back out at static offsets. Each slice
+  is read only by elementwise fusions (a bias add, a norm) or a GEMM epilogue's bias, never as
+  a GEMM's matrix, so XLA can fuse each slice into its reader instead of copying it (to be
+  measured: docs/benchmarks.md, session 11). `unpack()` (inside the program) gives the
+  original tree, leaf for leaf.
   """
 
   def __init__(self, big, buffers, treedef, layout):
-    self.big, self.buffers = tuple(big), tuple(buffers)
-    # static: the tree, and per leaf ("big", index) or ("small", buffer, offset, shape)
+    # big: the leaves passed as they are; buffers: {dtype name: 1-D array of the small ones}
+    self.big, self.buffers = tuple(big), dict(buffers)
+    # static: the tree, and per leaf ("big", index) or ("small", dtype name, offset, shape)
     self.treedef, self.layout = treedef, layout
 
   def tree_flatten(self):
@@ -495,9 +497,9 @@ class PackedParams:
       if entry[0] == "big":
         leaves.append(self.big[entry[1]])
       else:
-        _, b, off, shape = entry
-        n = int(np.prod(shape, dtype=np.int64))
-        leaves.append(jax.lax.slice_in_dim(self.buffers[b], off, off + n).reshape(shape))
+        _, name, off, shape = entry
+        leaves.append(jax.lax.slice_in_dim(self.buffers[name], off, off + math.prod(shape))
+                      .reshape(shape))
     return jax.tree.unflatten(self.treedef, leaves)
 
 
@@ -507,21 +509,17 @@ def pack_params(params, max_size: int = PACK_MAX_SIZE) -> PackedParams:
   if isinstance(params, PackedParams):
     return params
   leaves, treedef = jax.tree.flatten(params)
-  big, layout, groups = [], [], {}
+  big, layout, groups, sizes = [], [], {}, {}
   for x in leaves:
-    if x.size <= max_size:
-      groups.setdefault(jnp.dtype(x.dtype).name, []).append(x)
-  names = sorted(groups)
-  offsets = {n: 0 for n in names}
-  for x in leaves:
-    n = jnp.dtype(x.dtype).name
-    if x.size <= max_size:
-      layout.append(("small", names.index(n), offsets[n], tuple(x.shape)))
-      offsets[n] += int(x.size)
-    else:
+    if x.size > max_size:
       layout.append(("big", len(big)))
       big.append(x)
-  buffers = [jnp.concatenate([jnp.ravel(x) for x in groups[n]]) for n in names]
+      continue
+    name = jnp.dtype(x.dtype).name
+    layout.append(("small", name, sizes.get(name, 0), tuple(x.shape)))
+    sizes[name] = sizes.get(name, 0) + int(x.size)
+    groups.setdefault(name, []).append(jnp.ravel(x))
+  buffers = {name: jnp.concatenate(parts) for name, parts in groups.items()}
   return PackedParams(big, buffers, treedef, tuple(layout))
 
 

@@ -529,7 +529,7 @@ def test_pack_args_passes_small_leaves_as_one_buffer_and_acts_the_same(setup):
   assert n_small > 50  # biases, norm scales, layer scales ...
   dtypes = {x.dtype for x in leaves if x.size <= P.PACK_MAX_SIZE}
   assert len(jax.tree.leaves(packed.params)) == len(leaves) - n_small + len(dtypes)
-  assert [b.ndim for b in packed.params.buffers] == [1] * len(dtypes)
+  assert [b.ndim for b in packed.params.buffers.values()] == [1] * len(dtypes)
   # unpack() is the original tree, leaf for leaf (also as the jitted program sees it)
   back = jax.jit(packed._fn.model_params)(packed.params)
   assert jax.tree.structure(back) == jax.tree.structure(pol.params)
@@ -548,4 +548,4 @@ def test_pack_args_passes_small_leaves_as_one_buffer_and_acts_the_same(setup):
   np.testing.assert_array_equal(packed.router_weight(images[:1], toks, mask), want["router_weight"])
   # the bf16 inference layout keeps two dtypes (the router and heads stay fp32): two buffers
   bf16 = P.pack_params(P.cast_params(params, "bfloat16"))
-  assert sorted(b.dtype.name for b in bf16.buffers) == ["bfloat16", "float32"]
+  assert sorted(b.dtype.name for b in bf16.buffers.values()) == ["bfloat16", "float32"]

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from damvla_jax import sharding
-from damvla_jax.model.layers import Dense, Norm, Stack, _dtype, partitioned
+from damvla_jax.model.layers import FP8_MODES, Dense, Norm, Stack, _dtype, partitioned
 
 
 def multimodal_sequence(text_embeds, token_mask, vis_embeds, rea_embed, cog_embed):
@@ -106,7 +106,7 @@ def fuses_qkv(model_cfg) -> bool:
   kernels keep the separate projections' layout)."""
   l = model_cfg.llm
   return (bool(model_cfg.get("fused_qkv", False)) and int(l.kv_heads) == int(l.heads)
-          and not l.get("matmul", ""))
+          and l.get("matmul", "") not in FP8_MODES)
 
 
 def make_llm(model_cfg, lm_head: bool = False) -> Llama:
