@@ -6,6 +6,8 @@
 #  pack      Policy(pack_args=True): 470 program arguments instead of 1,098;
 #  fp8u_t46  the LLM's GEMMs in FP8 with the quantization kept out of the GEMM fusions
 #            (model.llm.matmul=fp8_unfused) and a 46-token text field (304 positions).
+# Before part 1, benchmarks/dispatch_overhead.py (~5 s): the host cost per program argument on
+# the GPU client, which is what pack_args saves (0.4-0.55 us on the dev machine's CPU client).
 # Part 2 (train step, 7B-shaped with 8 LLM layers, batch 32), with what is left of the call:
 #  jax_dots, jax_dots_cast_once (model.cast_kernels_once), jax_unrolled_cast_once.
 #   OUT=/tmp/out bash benchmarks/device_both.sh
@@ -14,6 +16,7 @@ OUT=${OUT:-/tmp/device_both}
 TOTAL=${TOTAL:-575}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null
+timeout 60 python3 benchmarks/dispatch_overhead.py --json "$OUT/dispatch.json" 2>&1 | tail -8
 timeout "${INF_LIMIT:-250}" python3 benchmarks/inference_latency.py --configs=bridge \
   --batch-sizes=1 --iters=20 --unroll=on --policy-only --out="$OUT/inf.json" \
   --variant "pack=--policy-only --pack-args" \
