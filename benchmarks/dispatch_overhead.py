@@ -20,7 +20,6 @@ import argparse
 import json
 import os
 import sys
-import time
 
 import numpy as np
 
@@ -28,6 +27,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from inference_latency import call_times  # noqa: E402  (benchmarks/)
 
 
 def nested_params(n: int, leaf_size: int = 16, group: int = 12) -> dict:
@@ -40,18 +42,6 @@ def nested_params(n: int, leaf_size: int = 16, group: int = 12) -> dict:
     tree[f"layers_{len(tree)}"] = layer
     i += len(layer)
   return tree
-
-
-def time_calls(fn, args, calls: int, warmup: int = 20) -> np.ndarray:
-  """Seconds per call of fn(*args), each call waited on (block_until_ready)."""
-  for _ in range(warmup):
-    jax.block_until_ready(fn(*args))
-  out = np.empty(calls)
-  for k in range(calls):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    out[k] = time.perf_counter() - t0
-  return out
 
 
 def first_leaf_plus_one(params, x):
@@ -67,7 +57,8 @@ def measure(counts, calls: int) -> list[dict]:
     got = float(fn(params, x))
     if got != 1.0:  # the program really reads the first leaf (0.0) and adds x
       raise AssertionError(f"{n} leaves: expected 1.0, got {got}")
-    t = time_calls(fn, (params, x), calls)
+    call_times(lambda i: fn(params, x), 20)  # warm-up
+    t = np.asarray(call_times(lambda i: fn(params, x), calls))
     rows.append(dict(args=n + 1, median_us=float(np.median(t) * 1e6),
                      p10_us=float(np.percentile(t, 10) * 1e6), calls=calls))
   return rows
