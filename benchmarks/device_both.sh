@@ -3,6 +3,8 @@
 # the rows of device_split.sh and train_split.sh that test the newest levers, each against a
 # same-call baseline. Part 1 (inference, batch 1, bridge 7B, unrolled, policy program only):
 #  base      fused q/k/v in the heads, towers and LLM (the unrolled default since session 11);
+#  staged_pack  Policy(staged=True, pack_args=True): four programs dispatched back to back,
+#            the host preparing each while the device runs the one before;
 #  pack      Policy(pack_args=True): 470 program arguments instead of 1,098;
 #  fp8u_t46  the LLM's GEMMs in FP8 with the quantization kept out of the GEMM fusions
 #            (model.llm.matmul=fp8_unfused) and a 46-token text field (304 positions).
@@ -19,6 +21,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null
 timeout 60 python3 benchmarks/dispatch_overhead.py --json "$OUT/dispatch.json" 2>&1 | tail -8
 timeout "${INF_LIMIT:-250}" python3 benchmarks/inference_latency.py --configs=bridge \
   --batch-sizes=1 --iters=20 --unroll=on --policy-only --out="$OUT/inf.json" \
+  --variant "staged_pack=--policy-only --staged --pack-args" \
   --variant "pack=--policy-only --pack-args" \
   --variant "fp8u_t46=--policy-only --config.model.llm.matmul=fp8_unfused --text-buckets=46" \
   2>&1 | grep -v '^{' | tail -12

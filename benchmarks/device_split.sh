@@ -9,6 +9,10 @@
 #           session 11), profiled, with the router program (towers + LLM layers 1-2) and the
 #           whole VLM (every LLM layer) timed and profiled. cuDNN attention (the default since
 #           session 10: 21.8 ms against XLA attention's 23.6);
+#  staged_pack  Policy(staged=True, pack_args=True): four programs dispatched back to back
+#           (DINOv2; SigLIP + projector; LLM + router; the routed head), so the host prepares
+#           each one's arguments while the device runs the one before, each packed;
+#  staged   the same unpacked (the first program takes 327 of the 1,098 arrays);
 #  pack     Policy(pack_args=True): the 630 small leaves (biases, norms, layer scales) as two
 #           buffers, 470 program arguments instead of 1,098 (the host prepares each one per
 #           call: ~2.5 ms before the graph launch in session 10);
@@ -30,6 +34,8 @@ mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null
 timeout "${LIMIT:-570}" python3 benchmarks/inference_latency.py --configs=bridge --batch-sizes=1 \
   --iters=20 --unroll=on --profile=/tmp/prof --out="$OUT/inf.json" \
+  --variant "staged_pack=--policy-only --staged --pack-args" \
+  --variant "staged=--policy-only --staged" \
   --variant "pack=--policy-only --pack-args" \
   --variant "fp8u_t46=--policy-only --config.model.llm.matmul=fp8_unfused --text-buckets=46" \
   --variant "fp8_t46=--policy-only --config.model.llm.matmul=fp8 --text-buckets=46" \

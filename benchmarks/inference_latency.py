@@ -95,7 +95,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
                  compiler_options: dict | None = None, vlm_only: bool = False,
                  on_row=None, text_buckets: tuple[int, ...] = (), stack_args: bool | str = False,
                  params=None, label: str = "", policy_only: bool = False,
-                 init_s: float = 0.0, pack_args: bool = False) -> list[dict]:
+                 init_s: float = 0.0, pack_args: bool = False, staged: bool = False) -> list[dict]:
   """Rows per batch size. `vlm_only`: the router and whole-VLM programs alone (the policy
   program is not compiled), timed and, with `profile_dir`, profiled. `on_row(row)` after each
   row. `params`: already initialised ones (a --variant run shares one init)."""
@@ -106,7 +106,8 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
   n_params = sum(int(x.size) for x in jax.tree.leaves(params))
   n_bytes = sum(int(x.size) * x.dtype.itemsize for x in jax.tree.leaves(params))
   pol = policy_lib.Policy(config, params, None, None, unroll=unroll, compiler_options=compiler_options,
-                          text_buckets=text_buckets, stack_args=stack_args, pack_args=pack_args)
+                          text_buckets=text_buckets, stack_args=stack_args, pack_args=pack_args,
+                          staged=staged)
   del params
   s = int(config.model.image_size)
   h, w = image_hw or (s, s)
@@ -120,12 +121,15 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
     images, tokens, mask = (jax.device_put(x, dev) for x in (images_host, tokens_host, mask_host))
     keys = [jax.device_put(jax.random.key_data(jax.random.split(jax.random.key(i), b)), dev)
             for i in range(warmup + iters)]  # raw key data: the same program act_tokens uses
-    run = lambda k: pol._infer(pol.params, images, tokens, mask, k, pol.q01, pol.q99, pol.identity)
+    run = lambda k: pol._infer(pol.program_params, images, tokens, mask, k, pol.q01, pol.q99,
+                               pol.identity)
     profiling = bool(profile_dir) and b == 1
     d = os.path.join(profile_dir, f"{name}_{label or 'base'}_b{b}_unroll{pol.unroll}")
     row = dict(config=name, label=label, overrides=list(overrides), batch=b, unroll=pol.unroll,
-               stack_args=pol.stack_args, pack_args=pol.pack_args,
-               n_args=len(jax.tree.leaves(pol.params)),
+               stack_args=pol.stack_args, pack_args=pol.pack_args, staged=pol.staged,
+               n_args=len(jax.tree.leaves(pol.program_params)),
+               first_program_args=len(jax.tree.leaves(pol.program_params[0] if pol.staged
+                                                      else pol.program_params)),
                text_buckets=list(pol.text_buckets), vlm_only=vlm_only, params=n_params,
                param_gb=n_bytes / 1e9, param_dtype=param_dtype or "float32", image=f"{h}x{w}",
                text_len=int(tokens_host.shape[1]), init_s=init_s, iters=iters)
@@ -227,6 +231,8 @@ def parser() -> argparse.ArgumentParser:
                  "unrolled program takes the stacked layer params and slices them inside")
   p.add_argument("--pack-args", action="store_true", help="Policy(pack_args=True): the small "
                  "leaves (biases, norms) passed as one buffer per dtype (fewer program arguments)")
+  p.add_argument("--staged", action="store_true", help="Policy(staged=True): four programs "
+                 "dispatched back to back, the host preparing each while the device runs the last")
   p.add_argument("--vlm-only", action="store_true",
                  help="time (and with --profile, profile) the router and whole-VLM programs "
                       "alone; the policy program is not compiled")
@@ -307,7 +313,7 @@ def main(argv=None) -> list[dict]:
                        compiler_options(va.compiler_option), vlm_only=va.vlm_only,
                        on_row=add, stack_args=va.stack_args, params=params, label=label,
                        policy_only=va.policy_only, init_s=0.0 if label else init_s,
-                       pack_args=va.pack_args,
+                       pack_args=va.pack_args, staged=va.staged,
                        text_buckets=tuple(int(k) for k in va.text_buckets.split(",") if k.strip()))
         except Exception as e:  # noqa: BLE001  (a failed variant must not lose the others)
           if not label:

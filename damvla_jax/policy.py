@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from damvla_jax import config as config_lib
-from damvla_jax.model import damvla, layers, llm as llm_lib
+from damvla_jax.model import damvla, layers, llm as llm_lib, vision as vision_lib
 
 HEAD_NAMES = {0: damvla.ARM_HEAD, 1: damvla.GRIPPER_HEAD}
 # Parameter subtrees kept in float32 when the rest is cast to bf16: the router (its fp32 logit
@@ -317,6 +317,8 @@ class InferenceFn:
     opts = self.compiler_options or None
     self.jitted = jax.jit(self.__call__, compiler_options=opts)
     self.router_jitted = jax.jit(self.router_weight, compiler_options=opts)
+    self.staged_jitted = tuple(jax.jit(f, compiler_options=opts) for f in (
+        self._stage_dino, self._stage_vision, self._stage_llm, self._stage_act))
 
   def model_params(self, params):
     """The params as the model reads them (inside the program: with stack_args, each layer
@@ -343,23 +345,75 @@ class InferenceFn:
 
     Returns dict(actions float32[B, H, A] un-normalised, normalized_actions [B, H, A] in [-1, 1],
     router_weight float32[B], head int32[B] (0 arm, 1 gripper)). At B = 1 damvla.predict's
-    lax.cond runs only the routed head; at B > 1 predict is vmapped over examples so each draws
-    its noise from its own key (batched == single) and takes its own routed head's output.
+    lax.cond runs only the routed head; at B > 1 the heads' part is vmapped over examples so
+    each draws its noise from its own key (batched == single) and takes its own routed head's
+    output.
     """
-    self.trace_count += 1  # Python side effect: runs once per trace, never per call
     params = self.model_params(params)
+    lat = self.model.apply({"params": params}, resize_images(images, self.image_size), tokens,
+                           token_mask, method=damvla.DAMVLA.encode)
+    return self._act(params, lat, keys, q01, q99, identity)
+
+  def _act(self, params, lat, keys, q01, q99, identity):
+    """The route, the routed head's DDIM loop and un-normalisation, from `encode`'s latents."""
+    self.trace_count += 1  # Python side effect: runs once per trace, never per call
     if not jnp.issubdtype(keys.dtype, jax.dtypes.prng_key):
       keys = jax.random.wrap_key_data(keys)
-    x = resize_images(images, self.image_size)
-    run = lambda img, tok, m, k, **kw: damvla.predict(self.model, params, img, tok, m, k, self.config, **kw)
-    if x.shape[0] == 1:
-      out = run(x, tokens, token_mask, keys[0])
+    run = lambda l, k, **kw: damvla.predict_from_latents(self.model, params, l, k, self.config, **kw)
+    if keys.shape[0] == 1:
+      out = run(lat, keys[0])
     else:  # vmapped: a cond over examples runs both heads (select would batch the weights)
-      out = jax.vmap(lambda *a: jax.tree.map(lambda v: v[0], run(*(v[None] for v in a[:3]), a[3],
-                                                                  routed_head="cond")))(
-          x, tokens, token_mask, keys)
+      one = lambda l, k: jax.tree.map(lambda v: v[0], run(jax.tree.map(lambda v: v[None], l), k,
+                                                          routed_head="cond"))
+      out = jax.vmap(one)(lat, keys)
     return dict(actions=postprocess_actions(out["actions"], q01, q99, identity),
                 normalized_actions=out["actions"], router_weight=out["router_weight"], head=out["head"])
+
+  # -- Policy(staged=True): the same path as four programs, dispatched back to back --------
+  # The host prepares each program's arguments (per array, before its launch) while the
+  # device still runs the previous program, so only the first program's preparation is not
+  # hidden: STAGES' first holds the DINOv2 tower alone (327 of `bridge`'s 1,098 unrolled
+  # arrays). docs/inference.md, "Staged dispatch".
+  def _stage_dino(self, params, images):
+    x = resize_images(images, self.image_size)
+    p = self.model_params(params)["vision"]["dino"]
+    return x, vision_lib.dino_features(self.config.model, p, x)
+
+  def _stage_vision(self, params, x, dino):
+    return self.model.apply({"params": self.model_params(params)}, x, dino, method=damvla.DAMVLA.see)
+
+  def _stage_llm(self, params, vis, tokens, token_mask):
+    return self.model.apply({"params": self.model_params(params)}, None, tokens, token_mask, vis,
+                            method=damvla.DAMVLA.encode)
+
+  def _stage_act(self, params, lat, keys, q01, q99, identity):
+    return self._act(self.model_params(params), lat, keys, q01, q99, identity)
+
+  def staged_call(self, stage_params, images, tokens, token_mask, keys, q01, q99, identity):
+    """`__call__` as four jitted programs; stage_params: `split_stages`' tuple (each optionally
+    packed). The same outputs; nothing waits on the device until the caller reads them."""
+    p_dino, p_vision, p_llm, p_act = stage_params
+    dino_fn, vision_fn, llm_fn, act_fn = self.staged_jitted
+    x, dino = dino_fn(p_dino, images)
+    vis = vision_fn(p_vision, x, dino)
+    lat = llm_fn(p_llm, vis, tokens, token_mask)
+    return act_fn(p_act, lat, keys, q01, q99, identity)
+
+
+STAGES = ("dino", "vision", "llm", "act")
+
+
+def split_stages(params) -> tuple[dict, dict, dict, dict]:
+  """Model params -> the param subtrees of STAGES' programs: the DINOv2 tower; the SigLIP tower
+  and the projector; the LLM and the router; the action heads (every other top-level subtree).
+  Each leaf lands in exactly one."""
+  if "vision" not in params or "dino" not in params["vision"]:
+    raise ValueError(f"staged inference: params lack vision/dino (top-level keys {sorted(params)})")
+  vis = dict(params["vision"])
+  dino = {"vision": {"dino": vis.pop("dino")}}
+  llm_keys = ("llm", "router")
+  return (dino, {"vision": vis}, {k: params[k] for k in llm_keys if k in params},
+          {k: v for k, v in params.items() if k not in llm_keys + ("vision",)})
 
 
 _FNS: dict[str, InferenceFn] = {}
@@ -559,6 +613,10 @@ class Policy:
     pack_args: pass the small leaves (<= PACK_MAX_SIZE elements: biases, norms, layer scales)
       as one buffer per dtype (PackedParams): `bridge` unrolled takes 470 arrays instead of
       1,098, each costing host time per call. The same program otherwise (default: off).
+    staged: run the path as four programs dispatched back to back (InferenceFn.staged_call:
+      DINOv2; SigLIP + projector; LLM + router; the routed head), so the host prepares each
+      program's arguments while the device runs the one before and only the first (327 of
+      `bridge`'s 1,098 arrays) is not hidden. The same chunks (default: off).
   """
 
   def __init__(self, config, params, stats: Mapping | None = None, tokenizer=None, *,
@@ -567,7 +625,7 @@ class Policy:
                device: jax.Device | None = None, unroll: bool | None = None,
                compiler_options: Mapping[str, Any] | None = None,
                text_buckets: Sequence[int] | None = None, stack_args: bool | str = False,
-               pack_args: bool = False):
+               pack_args: bool = False, staged: bool = False):
     self.config = as_config(config)
     m = self.config.model
     self.image_size, self.horizon, self.action_dim = int(m.image_size), int(m.horizon), int(m.action_dim)
@@ -592,8 +650,13 @@ class Policy:
     self.params = (unstack_layers(params) if self.unroll and m.scan_layers and not self.stack_args
                    else params)
     self.pack_args = bool(pack_args)
-    if self.pack_args:
-      self.params = pack_params(self.params)
+    self.staged = bool(staged)
+    # What the inference program(s) take: the params tree, or with `staged` one subtree per
+    # program (the same device arrays), each packed on its own with pack_args.
+    pack = pack_params if self.pack_args else (lambda t: t)
+    stages = tuple(pack(t) for t in split_stages(self.params)) if self.staged else None
+    self.params = pack(self.params)
+    self.program_params = self.params if stages is None else stages
     self.statistics = None if stats is None else dict(stats)
     self.unnorm_key, q01, q99, identity = resolve_stats(stats, unnorm_key, self.action_dim)
     self.q01, self.q99 = jnp.asarray(q01), jnp.asarray(q99)
@@ -604,7 +667,7 @@ class Policy:
     self._key_shape = tuple(jax.random.key_data(jax.random.key(0)).shape)
     self._calls = 0
     self._lock = threading.Lock()
-    self._infer = self._fn.jitted
+    self._infer = self._fn.staged_call if self.staged else self._fn.jitted
     if ensemble_horizon == "auto":
       ensemble_horizon = ENSEMBLE_HORIZON.get(self.unnorm_key or "", 7)
     self.ensemble_alpha = float(ensemble_alpha)
@@ -708,7 +771,7 @@ class Policy:
     if jnp.issubdtype(keys.dtype, jax.dtypes.prng_key):
       keys = jax.random.key_data(keys)  # one program for host-drawn and given keys
     tokens, token_mask = self.trim_tokens(tokens, token_mask)
-    out = self._infer(self.params, images, tokens.astype(np.int32), token_mask.astype(bool),
+    out = self._infer(self.program_params, images, tokens.astype(np.int32), token_mask.astype(bool),
                       keys, self.q01, self.q99, self.identity)
     return jax.tree.map(np.asarray, jax.device_get(out))
 

@@ -549,3 +549,37 @@ def test_pack_args_passes_small_leaves_as_one_buffer_and_acts_the_same(setup):
   # the bf16 inference layout keeps two dtypes (the router and heads stay fp32): two buffers
   bf16 = P.pack_params(P.cast_params(params, "bfloat16"))
   assert sorted(b.dtype.name for b in bf16.buffers.values()) == ["bfloat16", "float32"]
+
+
+def test_staged_policy_splits_the_params_and_acts_the_same(setup):
+  """Policy(staged=True) runs the path as four programs (DINOv2; SigLIP + projector; LLM +
+  router; the routed head) on disjoint param subtrees, with or without pack_args: the chunks,
+  routes and heads of the one-program policy, at batch 1 and batched, compiled once per batch
+  size."""
+  cfg, params, pol = setup
+  staged = P.Policy(cfg, params, STATS, pol.tokenizer, staged=True)
+  stages = staged.program_params
+  assert len(stages) == len(P.STAGES) == 4
+  assert list(stages[0]["vision"]) == ["dino"]
+  assert sorted(stages[1]["vision"]) == ["projector", "siglip"]
+  assert sorted(stages[2]) == ["llm", "router"] and sorted(stages[3]) == ["arm_head", "gripper_head"]
+  # every leaf in exactly one program, none copied
+  ids = sorted(id(x) for t in stages for x in jax.tree.leaves(t))
+  assert ids == sorted(id(x) for x in jax.tree.leaves(pol.params))
+  images = np.stack([_image(90 + i) for i in range(3)])
+  keys = jax.random.split(jax.random.key(9), 3)
+  both = P.Policy(cfg, params, STATS, pol.tokenizer, staged=True, pack_args=True)
+  assert all(isinstance(t, P.PackedParams) for t in both.program_params)
+  for n in (1, 3):
+    want = pol.act_batch(images[:n], list(INSTRUCTIONS[:n]), keys=keys[:n])
+    for p in (staged, both):
+      got = p.act_batch(images[:n], list(INSTRUCTIONS[:n]), keys=keys[:n])
+      np.testing.assert_allclose(got["normalized_actions"], want["normalized_actions"], atol=1e-5)
+      np.testing.assert_allclose(got["actions"], want["actions"], atol=1e-5)
+      np.testing.assert_allclose(got["router_weight"], want["router_weight"], atol=1e-6)
+      assert got["head"] == want["head"]
+  traces = staged.trace_count
+  staged.act(images[0], INSTRUCTIONS[0])
+  assert staged.trace_count == traces
+  with pytest.raises(ValueError, match="vision/dino"):
+    P.split_stages({"llm": {}})

@@ -51,13 +51,18 @@ class DAMVLA(nn.Module):
     self.heads = {h: dit.make_head(m, n_vis[h] if ab.vt else 0, name=f"{h}_head")
                   for h in head_names(ab)}
 
-  def encode(self, image, tokens, token_mask):
-    """One VLM forward -> dict(f_rea, f_cog [B, D], f_cls [B, 1, Dv], f_reg [B, R, Dv], router_logit [B])."""
-    v = self.vision(image)
+  def encode(self, image, tokens, token_mask, vis: dict | None = None):
+    """One VLM forward -> dict(f_rea, f_cog [B, D], f_cls [B, 1, Dv], f_reg [B, R, Dv], router_logit [B]).
+    vis: `see`'s output when another program computed it (the vision params are then not read)."""
+    v = self.vision(image) if vis is None else vis
     f_rea, f_cog = self.llm.latents(v["f_vis"], tokens, token_mask)
     logit = self.router(f_rea if self.ablation.dl else f_cog)
     return dict(f_rea=f_rea, f_cog=f_cog, f_cls=v["f_cls"].astype(jnp.float32),
                 f_reg=v["f_reg"].astype(jnp.float32), router_logit=logit)
+
+  def see(self, image, dino: dict | None = None):
+    """§1.1 alone: VisionBackbone's dict(f_vis, f_cls, f_reg); dino as VisionBackbone's."""
+    return self.vision(image, dino)
 
   def denoise(self, head: str, x_t, t, f_cog, vis, drop=None, key_mask=None):
     """eps prediction of one head: x_t [B, H, A], t int[B] -> [B, H, A]."""
@@ -145,8 +150,15 @@ def predict(model: DAMVLA, params, image, tokens, token_mask, key, config, *,
   cond does).
   """
   lat = model.apply({"params": params}, image, tokens, token_mask, method=DAMVLA.encode)
+  return predict_from_latents(model, params, lat, key, config, routed_head=routed_head)
+
+
+def predict_from_latents(model: DAMVLA, params, lat: dict, key, config, *,
+                         routed_head: str | None = None):
+  """`predict` after the VLM: the route and the routed head's DDIM loop from `encode`'s
+  latents (params: the heads' subtrees suffice)."""
   w = jax.nn.sigmoid(lat["router_logit"])
-  b = image.shape[0]
+  b = lat["f_cog"].shape[0]
   if not config.ablation.dam:
     actions = sample_head(model, params, SINGLE_HEAD, lat, key, config)
     return dict(actions=actions, router_weight=w, head=jnp.zeros((b,), jnp.int32))

@@ -123,15 +123,34 @@ class Projector(nn.Module):
                  name=f"fc{len(self.hidden) + 1}")(x)
 
 
+def tower_features(model_cfg, name: str, image_u8: jax.Array) -> dict:
+  """One tower ("dino" | "siglip") on the image with its own normalisation, inside the
+  calling module's scope (its params under `name`)."""
+  t = getattr(model_cfg, name)
+  return make_tower(t, model_cfg, name)(normalize(image_u8, t.mean, t.std))
+
+
+def dino_features(model_cfg, params, image_u8: jax.Array) -> dict:
+  """The DINOv2 tower as a program of its own: params = VisionBackbone's `dino` subtree.
+  VisionBackbone(image, dino=this) gives what VisionBackbone(image) does (Policy(staged=True)
+  runs the two as separate programs so the host prepares one while the device runs the other)."""
+  t = model_cfg.dino
+  return make_tower(t, model_cfg, "dino").apply({"params": params}, normalize(image_u8, t.mean, t.std))
+
+
 class VisionBackbone(nn.Module):
-  """Image uint8[B, S, S, 3] -> dict(f_vis=[B, 256, D_llm], f_cls=[B, 1, Dd], f_reg=[B, 4, Dd])."""
+  """Image uint8[B, S, S, 3] -> dict(f_vis=[B, 256, D_llm], f_cls=[B, 1, Dd], f_reg=[B, 4, Dd]).
+
+  dino: the DINOv2 tower's output for this image when another program computed it
+  (`dino_features`); its params are then not read here."""
   model_cfg: Any
 
   @nn.compact
-  def __call__(self, image):
+  def __call__(self, image, dino: dict | None = None):
     m = self.model_cfg
-    dino = make_tower(m.dino, m, "dino")(normalize(image, m.dino.mean, m.dino.std))
-    sig = make_tower(m.siglip, m, "siglip")(normalize(image, m.siglip.mean, m.siglip.std))
+    if dino is None:
+      dino = tower_features(m, "dino", image)
+    sig = tower_features(m, "siglip", image)
     fused = jnp.concatenate([dino["patches"], sig["patches"]], axis=-1)
     fused = sharding.constrain(fused, ("batch", "length", "act_embed"))
     f_vis = Projector(tuple(m.projector_hidden), m.llm.width, dtype=_dtype(m.dtype),
