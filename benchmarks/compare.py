@@ -104,24 +104,35 @@ def fmt(v, f):
 def table(results):
   peaks = [r["peak_tflops"] for r in results if r.get("peak_tflops")]
   jax_peak = max(peaks) if peaks else None  # the card's best measured bf16 matmul rate
-  lines = [f"{'variant':<22} {'status':<9} {'step ms':>8} {'samp/s':>7} {'tok/s':>8} {'TFLOP/s':>7} "
-           f"{'MFU%':>5} {'peak':>5} {'memGiB':>6} {'comp s':>6} {'wall s':>6}"]
+  lines = [f"{'variant':<22} {'status':<9} {'step ms':>8} {'pipe ms':>7} {'samp/s':>7} {'tok/s':>8} "
+           f"{'TFLOP/s':>7} {'MFU%':>5} {'pMFU%':>5} {'peak':>5} {'memGiB':>6} {'comp s':>6} {'wall s':>6}"]
   for r in results:
     mfu = (r["achieved_tflops"] / jax_peak * 100) if (jax_peak and r.get("achieved_tflops")) else None
+    pipe = r.get("step_s_pipelined")
+    pmfu = (r["model_tflops_per_step"] / pipe / jax_peak * 100
+            if (jax_peak and pipe and r.get("model_tflops_per_step")) else None)
     lines.append(
         f"{r['label'][:22]:<22} {str(r.get('status'))[:9]:<9} {fmt(r.get('step_s') and r['step_s'] * 1e3, '8.1f')} "
+        f"{fmt(pipe and pipe * 1e3, '7.1f')} "
         f"{fmt(r.get('samples_per_s'), '7.1f')} {fmt(r.get('tokens_per_s'), '8.0f')} "
-        f"{fmt(r.get('achieved_tflops'), '7.1f')} {fmt(mfu, '5.1f')} {fmt(r.get('peak_tflops'), '5.0f')} "
+        f"{fmt(r.get('achieved_tflops'), '7.1f')} {fmt(mfu, '5.1f')} {fmt(pmfu, '5.1f')} "
+        f"{fmt(r.get('peak_tflops'), '5.0f')} "
         f"{fmt(r.get('peak_bytes') and r['peak_bytes'] / 2 ** 30, '6.1f')} "
         f"{fmt(r.get('compile_s') or r.get('first_step_s'), '6.1f')} {fmt(r.get('wall_s'), '6.0f')}")
   lines.append(f"MFU% = model TFLOP/s over the best bf16 matmul rate measured in this call "
-               f"({fmt(jax_peak, '.1f')} TFLOP/s); 'peak' is each run's own measurement.")
+               f"({fmt(jax_peak, '.1f')} TFLOP/s); 'peak' is each run's own measurement. 'step ms' "
+               f"waits for every step; 'pipe ms' / pMFU% are the same steps issued back to back "
+               f"(one wait at the end), as a training loop runs.")
   ok = [r for r in results if r.get("status") == "ok" and r.get("samples_per_s")]
   for j in (r for r in ok if r["kind"] == "jax"):
     refs = [t for t in ok if t["kind"] == "torch" and shape_key(t) == shape_key(j)]
     if refs:
       lines.append(f"ours/ref {j['label']}: " + ", ".join(
           f"{j['samples_per_s'] / t['samples_per_s']:.2f}x {t['label']}" for t in refs))
+      piped = [t for t in refs if t.get("step_s_pipelined")]
+      if j.get("step_s_pipelined") and piped:
+        lines.append(f"ours/ref {j['label']}, pipelined: " + ", ".join(
+            f"{t['step_s_pipelined'] / j['step_s_pipelined']:.2f}x {t['label']}" for t in piped))
   return "\n".join(lines)
 
 

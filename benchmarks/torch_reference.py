@@ -332,11 +332,19 @@ def run(name, overrides, args) -> dict:
     loss = train_step(batches[i % 2])
     sync()
     times.append(time.perf_counter() - t0)
+  # Pipelined: the same steps issued back to back, one wait at the end (as a training loop
+  # runs; train_throughput.py measures the JAX step the same way).
+  t0 = time.perf_counter()
+  for i in range(args.steps):
+    loss = train_step(batches[i % 2])
+  sync()
+  pipelined = (time.perf_counter() - t0) / args.steps
   last = float(loss)
   med = statistics.median(times)
   step_flops = flops_lib.train_step_flops(config)
   result.update(status="ok" if math.isfinite(last) else "nonfinite", step_s=med,
-                step_s_min=min(times), step_s_max=max(times), samples_per_s=b / med,
+                step_s_min=min(times), step_s_max=max(times), step_s_pipelined=pipelined,
+                samples_per_s_pipelined=b / pipelined, samples_per_s=b / med,
                 tokens_per_s=flops_lib.llm_tokens_per_step(config) / med,
                 achieved_tflops=step_flops / med / 1e12, model_tflops_per_step=step_flops / 1e12,
                 peak_bytes=torch.cuda.max_memory_allocated() if dev.type == "cuda" else None,
@@ -344,7 +352,7 @@ def run(name, overrides, args) -> dict:
   if "peak_tflops" in result:
     result["mfu"] = result["achieved_tflops"] / result["peak_tflops"]
   print(f"step {med * 1e3:.1f} ms (median of {args.steps}; min {min(times) * 1e3:.1f}, max "
-        f"{max(times) * 1e3:.1f}) | {b / med:.1f} samples/s | {result['achieved_tflops']:.1f} TFLOP/s"
+        f"{max(times) * 1e3:.1f}; pipelined {pipelined * 1e3:.1f}) | {b / med:.1f} samples/s | {result['achieved_tflops']:.1f} TFLOP/s"
         + (f" = {100 * result['mfu']:.1f}% MFU" if "mfu" in result else "")
         + f" | peak mem {(result['peak_bytes'] or 0) / GIB:.2f} GiB | loss {first:.4f} -> {last:.4f}",
         flush=True)
