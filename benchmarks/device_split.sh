@@ -6,8 +6,9 @@
 # Rows, in the order of the --variant lines below (docs/benchmarks.md, sessions 10-11, for
 # what each earlier row measured):
 #  base     the policy at batch 1, unrolled (q/k/v fused in the heads, towers and LLM since
-#           session 11), profiled, with the router program (towers + LLM layers 1-2) and the
-#           whole VLM (every LLM layer) timed and profiled. cuDNN attention (the default since
+#           session 11), profiled (every row is). With BASE_ARGS= (empty) the router program
+#           (towers + LLM layers 1-2) and the whole VLM (every LLM layer) are timed and
+#           profiled too (~60-80 s more; session 10 has that split). cuDNN attention (the default since
 #           session 10: 21.8 ms against XLA attention's 23.6);
 #  staged_pack  Policy(staged=True, pack_args=True): four programs dispatched back to back
 #           (DINOv2; SigLIP + projector; LLM + router; the routed head), so the host prepares
@@ -33,7 +34,7 @@ OUT=${OUT:-/tmp/device_split}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null
 timeout "${LIMIT:-570}" python3 benchmarks/inference_latency.py --configs=bridge --batch-sizes=1 \
-  --iters=20 --unroll=on --profile=/tmp/prof --out="$OUT/inf.json" \
+  --iters=20 --unroll=on --profile=/tmp/prof --out="$OUT/inf.json" ${BASE_ARGS---policy-only} \
   --variant "staged_pack=--policy-only --staged --pack-args" \
   --variant "staged=--policy-only --staged" \
   --variant "pack=--policy-only --pack-args" \
