@@ -22,6 +22,8 @@
 #           instead of Triton fusions: session 10's ran no faster than bf16, while q/k/v and o
 #           on cuBLASLt ran 1.5-1.7x) and a 46-token text field (304 LLM positions, a multiple
 #           of 16: cuBLASLt's FP8 GEMM needs no pad of its input and slice of its output);
+#  cublaslt GEMMs through cuBLASLt (xla_gpu_enable_cublaslt, off by default), whose epilogues
+#           take a bias and tanh-GELU: one elementwise kernel fewer per DiT and SigLIP MLP;
 #  fp8_t46  the same with model.llm.matmul=fp8 (the quantization fused into Triton GEMMs);
 #  fp8      fp8 with the 48-token field (session 10: GEMMs -1.7 ms, quantization +1.8 ms);
 #  xla      XLA attention (the old default), for the same-process difference;
@@ -39,6 +41,7 @@ timeout "${LIMIT:-570}" python3 benchmarks/inference_latency.py --configs=bridge
   --variant "staged=--policy-only --staged" \
   --variant "pack=--policy-only --pack-args" \
   --variant "fp8u_t46=--policy-only --config.model.llm.matmul=fp8_unfused --text-buckets=46" \
+  --variant "cublaslt=--policy-only --compiler-option=xla_gpu_enable_cublaslt=true" \
   --variant "fp8_t46=--policy-only --config.model.llm.matmul=fp8 --text-buckets=46" \
   --variant "fp8=--policy-only --config.model.llm.matmul=fp8" \
   --variant "xla=--policy-only --config.model.attention=xla" \
