@@ -8,6 +8,7 @@
 #  torch_compile_regional_ckpt  the torch.compile reference that fits an 80 GB card;
 #  jax_unrolled_cast_once       model.scan_layers=false: no scan update-slices, zero-filled
 #                      gradient stacks or loop copies (~30 ms of the profile), a longer compile.
+#  jax_dots_cast_once_lt        cast_once with GEMMs through cuBLASLt (bias / GELU epilogues).
 # On an H200 (TORCH_NOCKPT=1) the torch.compile reference without checkpointing runs first.
 #   OUT=/tmp/out bash benchmarks/train_split.sh
 set -u
@@ -23,4 +24,5 @@ python3 benchmarks/compare.py --env-check --log "$OUT/log.txt" --json "$OUT/resu
   --run "jax_dots=jax:--config.model.remat=dots" \
   --run "jax_dots_cast_once=jax:--config.model.remat=dots --config.model.cast_kernels_once=true --profile=/tmp/tp" \
   --run "torch_compile_regional_ckpt=torch:--mode compile_regional_ckpt" \
-  --run "jax_unrolled_cast_once=jax:--config.model.remat=dots --config.model.scan_layers=false --config.model.cast_kernels_once=true"
+  --run "jax_unrolled_cast_once=jax:--config.model.remat=dots --config.model.scan_layers=false --config.model.cast_kernels_once=true" \
+  --run "jax_dots_cast_once_lt=jax:--config.model.remat=dots --config.model.cast_kernels_once=true XLA_FLAGS+=--xla_gpu_enable_cublaslt=true"
