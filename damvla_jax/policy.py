@@ -373,7 +373,7 @@ class InferenceFn:
   # The host prepares each program's arguments (per array, before its launch) while the
   # device still runs the previous program, so only the first program's preparation is not
   # hidden: STAGES' first holds the DINOv2 tower alone (327 of `bridge`'s 1,098 unrolled
-  # arrays). docs/inference.md, "Staged dispatch".
+  # arrays). docs/inference.md, "Unrolled program on accelerators".
   def _stage_dino(self, params, images):
     x = resize_images(images, self.image_size)
     p = self.model_params(params)["vision"]["dino"]

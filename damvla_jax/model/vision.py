@@ -123,19 +123,24 @@ class Projector(nn.Module):
                  name=f"fc{len(self.hidden) + 1}")(x)
 
 
-def tower_features(model_cfg, name: str, image_u8: jax.Array) -> dict:
-  """One tower ("dino" | "siglip") on the image with its own normalisation, inside the
-  calling module's scope (its params under `name`)."""
+def _tower_and_input(model_cfg, name: str, image_u8: jax.Array):
+  """Tower `name` ("dino" | "siglip") and the image in that tower's normalisation."""
   t = getattr(model_cfg, name)
-  return make_tower(t, model_cfg, name)(normalize(image_u8, t.mean, t.std))
+  return make_tower(t, model_cfg, name), normalize(image_u8, t.mean, t.std)
+
+
+def tower_features(model_cfg, name: str, image_u8: jax.Array) -> dict:
+  """One tower on the image, inside the calling module's scope (its params under `name`)."""
+  tower, x = _tower_and_input(model_cfg, name, image_u8)
+  return tower(x)
 
 
 def dino_features(model_cfg, params, image_u8: jax.Array) -> dict:
   """The DINOv2 tower as a program of its own: params = VisionBackbone's `dino` subtree.
   VisionBackbone(image, dino=this) gives what VisionBackbone(image) does (Policy(staged=True)
   runs the two as separate programs so the host prepares one while the device runs the other)."""
-  t = model_cfg.dino
-  return make_tower(t, model_cfg, "dino").apply({"params": params}, normalize(image_u8, t.mean, t.std))
+  tower, x = _tower_and_input(model_cfg, "dino", image_u8)
+  return tower.apply({"params": params}, x)
 
 
 class VisionBackbone(nn.Module):
