@@ -217,7 +217,8 @@ def run(name: str, overrides: list[str], args) -> dict:
   med = statistics.median(times)
   result.update(
       status="ok", step_s=med, step_s_min=min(times), step_s_max=max(times),
-      step_s_pipelined=pipelined, samples_per_s_pipelined=b / pipelined, samples_per_s=b / med, tokens_per_s=tokens / med,
+      step_s_pipelined=pipelined, samples_per_s_pipelined=b / pipelined, samples_per_s=b / med,
+      tokens_per_s=tokens / med,
       achieved_tflops=step_flops / med / 1e12, mfu=step_flops / med / (peak * 1e12),
       peak_bytes=peak_bytes, first_loss=first_loss, last_loss=last_loss,
       loss_finite=bool(np.isfinite(last_loss)))

@@ -563,9 +563,9 @@ def test_staged_policy_splits_the_params_and_acts_the_same(setup):
   assert list(stages[0]["vision"]) == ["dino"]
   assert sorted(stages[1]["vision"]) == ["projector", "siglip"]
   assert sorted(stages[2]) == ["llm", "router"] and sorted(stages[3]) == ["arm_head", "gripper_head"]
-  # every leaf in exactly one program, none copied
+  # every leaf of the policy's params in exactly one program, none copied
   ids = sorted(id(x) for t in stages for x in jax.tree.leaves(t))
-  assert ids == sorted(id(x) for x in jax.tree.leaves(pol.params))
+  assert ids == sorted(id(x) for x in jax.tree.leaves(staged.params))
   images = np.stack([_image(90 + i) for i in range(3)])
   keys = jax.random.split(jax.random.key(9), 3)
   both = P.Policy(cfg, params, STATS, pol.tokenizer, staged=True, pack_args=True)
