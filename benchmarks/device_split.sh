@@ -27,6 +27,11 @@
 #  fp8_t46  the same with model.llm.matmul=fp8 (the quantization fused into Triton GEMMs);
 #  fp8      fp8 with the 48-token field (session 10: GEMMs -1.7 ms, quantization +1.8 ms);
 #  xla      XLA attention (the old default), for the same-process difference;
+#  exhaustive  xla_gpu_exhaustive_tiling_search: the Triton GEMM autotuner tries every tile
+#           and split-K config instead of its short list. At batch 1 the LLM's GEMMs have M = 306
+#           rows, which 128-row tiles cover as 3 (20% of the last wasted) and N = 4096 as 32,
+#           96 tiles for 132 SMs: under one wave, ~55% of peak as measured in session 7. A
+#           64-row tile or a split-K config may fill the card better (a longer compile);
 #  stacked  Policy(stack_args=True): 115 program arguments instead of 1,454. Last: its GPU compile
 #           took over 85 s in session 9; stack_args="dynamic" compiled in 62 s in session 10 but
 #           ran 6.5 ms slower (the slices copied).
@@ -45,5 +50,6 @@ timeout "${LIMIT:-570}" python3 benchmarks/inference_latency.py --configs=bridge
   --variant "fp8_t46=--policy-only --config.model.llm.matmul=fp8 --text-buckets=46" \
   --variant "fp8=--policy-only --config.model.llm.matmul=fp8" \
   --variant "xla=--policy-only --config.model.attention=xla" \
+  --variant "exhaustive=--policy-only --compiler-option=xla_gpu_exhaustive_tiling_search=true" \
   --variant "stacked=--policy-only --stack-args" \
   2>&1 | grep -v '^{' | tail -40
