@@ -28,11 +28,11 @@
 #  fp8      fp8 with the 48-token field (session 10: GEMMs -1.7 ms, quantization +1.8 ms);
 #  xla      XLA attention (the old default), for the same-process difference;
 #  exhaustive  xla_gpu_exhaustive_tiling_search: the Triton GEMM autotuner tries every tile
-#           and split-K config instead of its short list. At batch 1 the LLM's GEMMs have M = 306
-#           rows, which 128-row tiles cover as 3 (384 rows, 20% of them padding) and N = 4096 as 32,
-#           96 tiles for 132 SMs: under one wave, ~55% of peak as measured in session 7. A
-#           64-row tile or a split-K config may fill the card better (a longer compile). Only
-#           Triton GEMMs (the down projection, 62 us a layer against gate's 42.8 on cuBLAS);
+#           and split-K config instead of its short list (a longer compile). It changes only
+#           the GEMMs XLA gives Triton: in the LLM, the down projection (62 us a layer against
+#           42.8 for gate, the same FLOPs, on cuBLAS). At batch 1 its M = 306 rows take three
+#           128-row tiles (384 rows, 20% of them padding) and its N = 4096 columns 32: 96 tiles
+#           for 132 SMs, under one wave. A 64-row tile or split-K may fill the card better;
 #  stacked  Policy(stack_args=True): 115 program arguments instead of 1,454. Last: its GPU compile
 #           took over 85 s in session 9; stack_args="dynamic" compiled in 62 s in session 10 but
 #           ran 6.5 ms slower (the slices copied).
