@@ -2,6 +2,8 @@
 compilation cache for the session (a fresh temporary directory, in the environment, so the
 training subprocesses inherit it), so a program that several tests build (the debug
 config's inference or train step) compiles once: 22% less time on the inference tests.
+The xdist workers (pyproject's addopts) inherit the controller's environment, so they share
+that one cache too.
 
 Must run before JAX initialises its backend.
 """
