@@ -6,9 +6,13 @@
 #  jax_dots_cast_once  the same with model.cast_kernels_once (predicted -7 to -10 ms: the 14.4
 #                      ms of in-loop fp32 -> bf16 weight casts replaced by one pass), profiled;
 #  torch_compile_regional_ckpt  the torch.compile reference that fits an 80 GB card;
+#  torch_eager_ckpt    CogACT's setting, the 1.5x target's reference (same call, same card);
 #  jax_unrolled_cast_once       model.scan_layers=false: no scan update-slices, zero-filled
-#                      gradient stacks or loop copies (~30 ms of the profile), a longer compile.
+#                      gradient stacks or loop copies (~23 ms of session 10's profile), a longer
+#                      compile, so it comes after the references it is compared with;
 #  jax_dots_cast_once_lt        cast_once with GEMMs through cuBLASLt (bias / GELU epilogues).
+# If cast_once and the unrolled layers save what is predicted (~9 and ~20 ms), the pipelined
+# step is ~300 ms: 60% MFU and ~1.6x eager + checkpointing on an H100.
 # On an H200 (TORCH_NOCKPT=1) the torch.compile reference without checkpointing runs first.
 #   OUT=/tmp/out bash benchmarks/train_split.sh
 set -u
@@ -24,5 +28,6 @@ python3 benchmarks/compare.py --env-check --log "$OUT/log.txt" --json "$OUT/resu
   --run "jax_dots=jax:--config.model.remat=dots" \
   --run "jax_dots_cast_once=jax:--config.model.remat=dots --config.model.cast_kernels_once=true --profile=/tmp/tp" \
   --run "torch_compile_regional_ckpt=torch:--mode compile_regional_ckpt" \
+  --run "torch_eager_ckpt=torch:--mode eager_ckpt" \
   --run "jax_unrolled_cast_once=jax:--config.model.remat=dots --config.model.scan_layers=false --config.model.cast_kernels_once=true" \
   --run "jax_dots_cast_once_lt=jax:--config.model.remat=dots --config.model.cast_kernels_once=true XLA_FLAGS+=--xla_gpu_enable_cublaslt=true"
