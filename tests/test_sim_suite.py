@@ -7,6 +7,9 @@ once per session and shared; everything else uses C MuJoCo or the small renderer
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -57,6 +60,17 @@ def test_scene_matches_spec_kinematics():
   assert set(int(t) for t in m.geom_type) <= set(int(a) for a in allowed)
   assert m.npair > 0 and np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)
   assert m.cam("third_person").id >= 0
+
+
+def test_mjx_import_prints_no_warp_notice():
+  """Importing the suite does not print mujoco-mjx's "Failed to import warp" lines (Warp is an
+  optional backend we do not use); the module still gets the real MJX."""
+  code = ("import damvla_jax.sim.rollout as r, mujoco.mjx as m; "
+          "assert r.mjx is m and hasattr(m, 'step'); print('imported')")
+  p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+  assert p.returncode == 0, p.stderr[-2000:]
+  assert p.stdout.strip() == "imported", p.stdout
+  assert "warp" not in p.stderr.lower(), p.stderr[-2000:]
 
 
 def test_fk_matches_mujoco():

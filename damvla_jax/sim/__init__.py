@@ -8,3 +8,23 @@ records the expert demonstrations as an RLDS dataset.
 The XLA:CPU scheduler flag MJX needs (ENV-NOTES: batched Cholesky hang) is set by the
 package root, `damvla_jax/__init__.py`, before any JAX backend starts.
 """
+
+import contextlib
+import io
+
+_WARP_NOTICES = ("Failed to import warp:", "Failed to import mujoco_warp:")
+
+
+def import_mjx():
+  """`mujoco.mjx`, imported without its notices about the optional Warp backend.
+
+  mujoco-mjx prints "Failed to import warp: ..." to stdout when NVIDIA Warp is absent (it is
+  not a dependency: the suite runs MJX's JAX backend), which reads like an error at the top of
+  every training run. Any other output of the import is printed as it came."""
+  buf = io.StringIO()
+  with contextlib.redirect_stdout(buf):
+    from mujoco import mjx
+  rest = [l for l in buf.getvalue().splitlines() if not l.startswith(_WARP_NOTICES)]
+  if rest:
+    print("\n".join(rest))
+  return mjx

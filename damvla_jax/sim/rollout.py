@@ -31,11 +31,13 @@ import numpy as np
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
 
+from damvla_jax.sim import import_mjx
 from damvla_jax.sim import render as render_lib
 from damvla_jax.sim import scene
 from damvla_jax.sim import tasks as tasks_lib
+
+mjx = import_mjx()
 
 MAX_STEPS = 120  # SIMPLER WidowX episode length (SPEC §3)
 

@@ -256,8 +256,8 @@ def mj_model():
 @functools.lru_cache(maxsize=None)
 def mjx_model():
   """The MJX model (JAX backend), cached."""
-  from mujoco import mjx
-  return mjx.put_model(mj_model())
+  from damvla_jax.sim import import_mjx
+  return import_mjx().put_model(mj_model())
 
 
 @dataclasses.dataclass(frozen=True)
