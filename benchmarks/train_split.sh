@@ -12,7 +12,7 @@
 #                      compile, so it comes after the references it is compared with;
 #  jax_dots_cast_once_lt        cast_once with GEMMs through cuBLASLt (bias / GELU epilogues).
 # If cast_once and the unrolled layers save what is predicted (~9 and ~20 ms), the pipelined
-# step is ~300 ms: 60% MFU and ~1.6x eager + checkpointing on an H100.
+# step is ~324 ms on an H100: 56% MFU and 1.51x eager + checkpointing (60% needs ~303 ms).
 # On an H200 (TORCH_NOCKPT=1) the torch.compile reference without checkpointing runs first.
 #   OUT=/tmp/out bash benchmarks/train_split.sh
 set -u
