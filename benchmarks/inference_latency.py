@@ -281,7 +281,7 @@ def main(argv=None) -> list[dict]:
   print(f"# jax {jax.__version__} on {dev.platform}: {getattr(dev, 'device_kind', dev)}; "
         f"{time.strftime('%Y-%m-%d %H:%M:%S')}", flush=True)
   rows: list[dict] = []
-  if a.out:  # fail now, not after the first row's compile, on an unwritable --out
+  if a.out:  # make --out's folder now: writing the first row must not fail after its compile
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
 
   def add(row: dict) -> None:  # rewrite --out after every row: a cut-off run keeps its rows

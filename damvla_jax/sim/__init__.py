@@ -22,9 +22,11 @@ def import_mjx():
   not a dependency: the suite runs MJX's JAX backend), which reads like an error at the top of
   every training run. Any other output of the import is printed as it came."""
   buf = io.StringIO()
-  with contextlib.redirect_stdout(buf):
-    from mujoco import mjx
-  rest = [l for l in buf.getvalue().splitlines() if not l.startswith(_WARP_NOTICES)]
-  if rest:
-    print("\n".join(rest))
+  try:
+    with contextlib.redirect_stdout(buf):
+      from mujoco import mjx
+  finally:  # an import that fails still shows what it printed
+    rest = [l for l in buf.getvalue().splitlines() if not l.startswith(_WARP_NOTICES)]
+    if rest:
+      print("\n".join(rest))
   return mjx
