@@ -39,6 +39,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from damvla_jax import config as config_lib  # noqa: E402
+from damvla_jax import fileio  # noqa: E402
 from damvla_jax import policy as policy_lib  # noqa: E402
 from damvla_jax.model import damvla  # noqa: E402
 
@@ -288,11 +289,9 @@ def main(argv=None) -> list[dict]:
     if not any(r is row for r in rows):  # a row is added when timed, rewritten when complete
       rows.append(row)
     if a.out:
-      tmp = a.out + ".tmp"
-      with open(tmp, "w") as f:
-        json.dump(dict(device=str(getattr(dev, "device_kind", dev)), jax=jax.__version__,
-                       date=time.strftime("%Y-%m-%d"), rows=rows), f, indent=2)
-      os.replace(tmp, a.out)
+      fileio.atomic_write_json(a.out, dict(device=str(getattr(dev, "device_kind", dev)),
+                                           jax=jax.__version__, date=time.strftime("%Y-%m-%d"),
+                                           rows=rows), indent=2)
 
   unrolls = {"auto": [None], "on": [True], "off": [False], "both": [False, True]}
   for name in [c.strip() for c in a.configs.split(",") if c.strip()]:

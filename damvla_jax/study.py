@@ -32,6 +32,7 @@ import damvla_jax.sim  # noqa: F401  (sets the XLA:CPU flag against the MJX Chol
 import jax
 
 from damvla_jax import config as config_lib
+from damvla_jax import fileio
 
 VARIANTS: dict[str, dict[str, Any]] = {
     "full": {},
@@ -303,13 +304,6 @@ def markdown_table(summary: dict[str, Any]) -> str:
   return "\n".join(lines)
 
 
-def _write_json(path: Path, data: dict) -> None:
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_suffix(path.suffix + ".tmp")
-  tmp.write_text(json.dumps(data, indent=1, default=float))
-  os.replace(tmp, path)
-
-
 # ----------------------------------------------------------------------------------------
 # The study.
 # ----------------------------------------------------------------------------------------
@@ -417,7 +411,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
     results["runs"].append(run)
     results["summary"] = summarize(results["runs"])
     results["timing"]["elapsed_s"] = time.time() - t_start
-    _write_json(out_path, results)
+    fileio.atomic_write_json(out_path, results, indent=1, default=float)
     per_task = ", ".join(f"{k} {r['success']:.2f}" for k, r in ev["tasks"].items())
     log(f"{v} seed {seed}: success {ev['average']:.3f} ({per_task}); "
         f"router acc {run.get('router', {}).get('accuracy', float('nan')):.3f}; "
@@ -432,7 +426,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
   plain = [dict(r, eval=r["eval_no_ensemble"]) for r in results["runs"] if "eval_no_ensemble" in r]
   if plain:
     results["summary_no_ensemble"] = summarize(plain)
-  _write_json(out_path, results)
+  fileio.atomic_write_json(out_path, results, indent=1, default=float)
   table = markdown_table(results["summary"])
   if plain:
     table += ("\n\nWithout the action ensemble (chunk[0] executed, a new chunk every step; "

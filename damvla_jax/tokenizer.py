@@ -14,13 +14,14 @@ import hashlib
 import io
 import os
 import re
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
 import sentencepiece as spm
+
+from damvla_jax.fileio import atomic_write
 
 PROMPT = "In: What action should the robot take to {instruction}?\nOut: "
 
@@ -85,12 +86,7 @@ class Tokenizer:
         size = new
     else:
       raise RuntimeError(f"SentencePiece training did not converge on a vocab size (last {size})")
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
-    with os.fdopen(fd, "wb") as f:
-      f.write(buf.getvalue())
-    os.replace(tmp, out)
+    out = atomic_write(out_path, buf.getvalue())
     return cls(buf.getvalue(), str(out))
 
   @classmethod

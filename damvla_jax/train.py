@@ -24,7 +24,7 @@ from jax.experimental import multihost_utils
 
 from damvla_jax import checkpoints as ckpt_lib
 from damvla_jax import config as config_lib
-from damvla_jax import distributed, logging_utils, sharding
+from damvla_jax import distributed, fileio, logging_utils, sharding
 from damvla_jax import step as step_lib
 
 # Fields that may change between runs in one workdir (loop length, logging, the mesh layout:
@@ -216,10 +216,7 @@ def prepare_workdir(workdir: str, config, *, overwrite: bool, is_main: bool) -> 
         if os.path.exists(os.path.join(workdir, name)):
           os.remove(os.path.join(workdir, name))
   if is_main:
-    os.makedirs(workdir, exist_ok=True)
-    with open(path + ".tmp", "w") as f:
-      json.dump(new, f, indent=2, sort_keys=True)
-    os.replace(path + ".tmp", path)
+    fileio.atomic_write_json(path, new, indent=2, sort_keys=True)
 
 
 def local_rows(batch_sharding, batch_size: int) -> np.ndarray:

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 
@@ -30,6 +29,9 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 import optax
+
+from damvla_jax import fileio
+
 
 def render_layouts(n: int, image_size: int, seed: int, batch: int = 64) -> dict[str, np.ndarray]:
   """n episode-start frames (tasks cycled) -> image uint8[n, S, S, 3], obj_pos [n, 3],
@@ -152,10 +154,7 @@ def main(argv=None) -> dict:
     res["runs"].append(r)
     print(json.dumps(r), flush=True)
   if a.out:
-    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-    with open(a.out + ".tmp", "w") as f:
-      json.dump(res, f, indent=1)
-    os.replace(a.out + ".tmp", a.out)
+    fileio.atomic_write_json(a.out, res, indent=1)
   return res
 
 

@@ -18,12 +18,12 @@ import io
 import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from damvla_jax.data import rlds, transforms
+from damvla_jax.fileio import atomic_write
 
 
 def default_cache_dir() -> Path:
@@ -84,14 +84,6 @@ def compute_stats(ds: rlds.RLDSDataset, spec: transforms.DatasetSpec) -> tuple[d
   return stats, lengths, sorted(instructions)
 
 
-def _atomic_write(path: Path, text: str | bytes) -> None:
-  path.parent.mkdir(parents=True, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-  with os.fdopen(fd, "wb") as f:
-    f.write(text.encode() if isinstance(text, str) else text)
-  os.replace(tmp, path)
-
-
 def cache_paths(ds: rlds.RLDSDataset, spec: transforms.DatasetSpec, cache_dir=None) -> tuple[Path, Path, Path]:
   key = dataset_hash(ds, spec)
   base = f"{spec.name}-{ds.version}-{ds.split}-{key}"
@@ -107,11 +99,11 @@ def load_or_compute(ds: rlds.RLDSDataset, spec: transforms.DatasetSpec, cache_di
     if lengths.shape == (ds.num_episodes,):
       return json.loads(stats_path.read_text()), lengths, json.loads(text_path.read_text())
   stats, lengths, texts = compute_stats(ds, spec)
-  _atomic_write(stats_path, json.dumps(stats, indent=2))
-  _atomic_write(text_path, json.dumps(texts))
+  atomic_write(stats_path, json.dumps(stats, indent=2))
+  atomic_write(text_path, json.dumps(texts))
   buf = io.BytesIO()
   np.save(buf, lengths)
-  _atomic_write(len_path, buf.getvalue())
+  atomic_write(len_path, buf.getvalue())
   return stats, lengths, texts
 
 
@@ -140,7 +132,7 @@ def main(argv=None) -> int:
   ds = rlds.open_rlds(a.data_dir, spec.name, a.split, version=spec.version,
                       aliases=(a.dataset, *spec.aliases))
   stats, _, _ = load_or_compute(ds, spec, a.cache_dir)
-  _atomic_write(Path(a.out), json.dumps(stats, indent=2))
+  atomic_write(Path(a.out), json.dumps(stats, indent=2))
   print(f"{spec.name} {ds.version} {a.split}: {stats['num_trajectories']} trajectories, "
         f"{stats['num_transitions']} transitions -> {a.out}")
   return 0
