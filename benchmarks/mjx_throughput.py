@@ -64,7 +64,7 @@ def make_policy(name: str, image_size: int):
 
 def bench(n: int, image_size: int, steps: int, episode_steps: int, repeats: int,
           skip_episodes: bool = False, policy: str = "scripted") -> dict:
-  from damvla_jax.sim import experts, render, rollout, scene
+  from damvla_jax.sim import render, rollout, scene
   model = scene.mjx_model()
   tid = jnp.arange(n, dtype=jnp.int32) % 4
   keys = jax.random.split(jax.random.key(0), n)

@@ -38,7 +38,6 @@ writes with a bounded number of bytes in flight.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import os
@@ -460,7 +459,6 @@ def put_linear(w: ParamWriter, src, name: str, path: str, layer: int | None = No
   src.require(wname, kpath)
   have = tuple(src.shape(wname))
   if rows is not None:
-    n = have[0] // 3
     want = (3 * src_shape[0], src_shape[1])
   else:
     want = src_shape

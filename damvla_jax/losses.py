@@ -52,7 +52,7 @@ LOSS_TERM = {damvla.ARM_HEAD: "move", damvla.GRIPPER_HEAD: "mani", damvla.SINGLE
 
 def compute_loss(model, params, batch, rng, config):
   """Returns (L, metrics). rng drives timesteps, noise and the CFG null-condition dropout."""
-  m, d = config.model, config.model.diffusion
+  d = config.model.diffusion
   sched = diffusion.make_schedule(d.train_steps, d.schedule)
   lat = model.apply({"params": params}, batch["image"], batch["tokens"], batch["token_mask"],
                     method=damvla.DAMVLA.encode)

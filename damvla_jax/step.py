@@ -15,7 +15,6 @@ import jax.numpy as jnp
 import flax
 import flax.linen as nn
 import optax
-from jax.sharding import NamedSharding, PartitionSpec as P
 
 from damvla_jax import batch as batch_lib
 from damvla_jax import losses, sharding

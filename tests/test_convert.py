@@ -19,7 +19,7 @@ import jax.numpy as jnp  # noqa: E402
 import flax.linen as nn  # noqa: E402
 
 from damvla_jax import config as C, convert  # noqa: E402
-from damvla_jax.model import damvla, dit, llm, vision  # noqa: E402
+from damvla_jax.model import damvla, llm, vision  # noqa: E402
 
 TOL = 1e-4
 IMG = 42  # 3x3 patches of 14 px

@@ -1,13 +1,10 @@
 """The analytic FLOP counter (damvla_jax/flops.py, issue 8) against a hand count and the
 dot_general FLOPs of the traced debug-config train forward / backward."""
 
-import functools
-
 import jax
-import jax.numpy as jnp
 import flax.linen as nn
 
-from damvla_jax import batch as B, config as C, flops, losses, step
+from damvla_jax import batch as B, config as C, flops, losses
 from damvla_jax.model import damvla
 
 

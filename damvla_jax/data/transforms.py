@@ -19,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import inspect
 import types
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np

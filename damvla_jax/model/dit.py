@@ -56,7 +56,6 @@ class DiT(nn.Module):
 
   @nn.compact
   def __call__(self, x_t, t, f_cog, vis=None, drop=None, key_mask=None):
-    b = x_t.shape[0]
     dense = lambda f, name, **kw: Dense(f, kernel_axes=("act_in", "act_out"), dtype=self.dtype,
                                         name=name, **kw)
     null = self.param("null_cond", partitioned(nn.initializers.normal(0.02), (None,)), (f_cog.shape[-1],))

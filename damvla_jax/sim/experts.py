@@ -65,7 +65,7 @@ class ScriptedExpert:
     # grasp across the object: ee yaw = object yaw modulo its symmetry, nearest to 0
     g_yaw = yaw - period * jnp.round(yaw / period)
     grasp_z = jnp.maximum(obj[2] + 0.004, scene.PAD_HALF[0] + 0.003)
-    ee, rpy, grip = st[:3], st[3:6], st[6]
+    ee, rpy = st[:3], st[3:6]
     wp = jnp.stack([
         jnp.stack([obj[0], obj[1], grasp_z + self.hover]),
         jnp.stack([obj[0], obj[1], grasp_z]),
