@@ -1,18 +1,22 @@
 #!/usr/bin/env bash
 # Issue 8, one device call (up to 10 min): the 7B-shaped train step (8 LLM layers, batch 32)
 # in JAX variants and the PyTorch references, one process each, same card (compare.py).
-# Rows, in order (docs/benchmarks.md, sessions 10-11, for what each earlier row measured):
+# Rows, in order (docs/benchmarks.md, sessions 10-11 and 18, for what each row measures):
 #  jax_dots            remat `dots`, cuDNN attention (the best row so far: 375.8 ms on an H100);
 #  jax_dots_cast_once  the same with model.cast_kernels_once (predicted -7 to -10 ms: the 14.4
-#                      ms of in-loop fp32 -> bf16 weight casts replaced by one pass), profiled;
+#                      ms of in-loop fp32 -> bf16 weight casts replaced by one pass);
+#  jax_dan_cast_once   remat `dots_attention_norms` on top (predicted -5 to -8 ms: under `dots`
+#                      the backward reruns every cuDNN attention forward, ~5 ms of session 10's
+#                      23.8 ms of attention, and every norm's reduction, ~2-3 ms), profiled;
 #  torch_compile_regional_ckpt  the torch.compile reference that fits an 80 GB card;
 #  torch_eager_ckpt    CogACT's setting, the 1.5x target's reference (same call, same card);
-#  jax_unrolled_cast_once       model.scan_layers=false: no scan update-slices, zero-filled
+#  jax_unrolled_dan_cast_once   model.scan_layers=false: no scan update-slices, zero-filled
 #                      gradient stacks or loop copies (~23 ms of session 10's profile), a longer
 #                      compile, so it comes after the references it is compared with;
-#  jax_dots_cast_once_lt        cast_once with GEMMs through cuBLASLt (bias / GELU epilogues).
-# If cast_once and the unrolled layers save what is predicted (~9 and ~20 ms), the pipelined
-# step is ~324 ms on an H100: 56% MFU and 1.51x eager + checkpointing (60% needs ~303 ms).
+#  jax_dan_cast_once_lt         the scanned best with GEMMs through cuBLASLt (bias / GELU
+#                      epilogues); the first row cut if time runs short.
+# If the three levers save what is predicted (~9, ~6 and ~20 ms), the pipelined step is ~318
+# ms on an H100: 57% MFU and 1.54x eager + checkpointing (60% needs ~303 ms).
 # On an H200 (TORCH_NOCKPT=1) the torch.compile reference without checkpointing runs first.
 #   OUT=/tmp/out bash benchmarks/train_split.sh
 set -u
@@ -26,8 +30,9 @@ fi
 python3 benchmarks/compare.py --env-check --log "$OUT/log.txt" --json "$OUT/results.json" \
   --deadline "${DEADLINE:-560}" --timeout 300 --common "$C" "${EXTRA[@]}" \
   --run "jax_dots=jax:--config.model.remat=dots" \
-  --run "jax_dots_cast_once=jax:--config.model.remat=dots --config.model.cast_kernels_once=true --profile=/tmp/tp" \
+  --run "jax_dots_cast_once=jax:--config.model.remat=dots --config.model.cast_kernels_once=true" \
+  --run "jax_dan_cast_once=jax:--config.model.remat=dots_attention_norms --config.model.cast_kernels_once=true --profile=/tmp/tp" \
   --run "torch_compile_regional_ckpt=torch:--mode compile_regional_ckpt" \
   --run "torch_eager_ckpt=torch:--mode eager_ckpt" \
-  --run "jax_unrolled_cast_once=jax:--config.model.remat=dots --config.model.scan_layers=false --config.model.cast_kernels_once=true" \
-  --run "jax_dots_cast_once_lt=jax:--config.model.remat=dots --config.model.cast_kernels_once=true XLA_FLAGS+=--xla_gpu_enable_cublaslt=true"
+  --run "jax_unrolled_dan_cast_once=jax:--config.model.remat=dots_attention_norms --config.model.scan_layers=false --config.model.cast_kernels_once=true" \
+  --run "jax_dan_cast_once_lt=jax:--config.model.remat=dots_attention_norms --config.model.cast_kernels_once=true XLA_FLAGS+=--xla_gpu_enable_cublaslt=true"

@@ -120,7 +120,10 @@ def base_config() -> ConfigDict:
   # (llm.fuses_qkv). The unrolled inference program turns it on and Policy fuses the trained
   # params at load; training keeps separate projections (the checkpoint layout).
   m.fused_qkv = False
-  m.remat = "nothing_saveable"  # none | nothing_saveable | dots | qkv_proj_out
+  # none | nothing_saveable | dots | dots_attention | dots_attention_norms | qkv_proj_out |
+  # everything_saveable (layers.REMAT_POLICIES: dots_attention also keeps cuDNN attention's
+  # forward outputs, dots_attention_norms the pre-norm outputs too)
+  m.remat = "nothing_saveable"
   # xla | cudnn | reduce. cudnn: cuDNN flash attention where it takes the call (bf16 on a GPU;
   # anything else, CPU included, runs the XLA path bit for bit). On an H100 it made the 7B-width
   # train step 12% faster and batch-1 inference 1.7 ms faster (docs/benchmarks.md, session 10).

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import flax
 import flax.linen as nn
@@ -430,3 +431,59 @@ def test_cast_kernels_once_gives_the_same_loss_and_gradients_with_bf16_layer_sta
                 if getattr(v.aval, "ndim", 0) == 3]
   assert any(a.dtype == jnp.bfloat16 for a in stacked_in)
   assert not any(a.dtype == jnp.float32 and a.shape[0] == cfg.model.llm.depth for a in stacked_in)
+
+
+def _count_eqns(jaxpr, pred) -> int:
+  """Equations satisfying `pred` in a closed jaxpr and every jaxpr nested in it."""
+  n = 0
+  for e in jaxpr.eqns:
+    n += bool(pred(e))
+    for sub in jax.extend.core.jaxprs_in_params(e.params):
+      n += _count_eqns(sub, pred)
+  return n
+
+
+def test_remat_dots_attention_norms_saves_norm_statistics_and_keeps_values():
+  """model.remat=dots_attention_norms: the same loss and gradients as `dots` bit for bit, and
+  the backward no longer recomputes each norm's reduction over the width: as many such
+  reductions as with no remat at all, fewer than under `dots`."""
+  tok = jax.random.randint(jax.random.key(1), (2, 12), 0, 1000)
+  out, reductions = {}, {}
+  for pol in ("none", "dots", "dots_attention_norms"):
+    cfg = C.load_config("debug", ["--config.model.dtype=bfloat16", f"--config.model.remat={pol}"])
+    lm = llm.make_llm(cfg.model)
+    p = nn.meta.unbox(lm.init(jax.random.key(0), tok)["params"])
+    f = lambda q: jnp.sum(jnp.square(lm.apply({"params": q}, tok)[0].astype(jnp.float32)))
+    width = cfg.model.llm.width
+    reductions[pol] = _count_eqns(jax.make_jaxpr(jax.grad(f))(p).jaxpr, lambda e: (
+        e.primitive.name == "reduce_sum" and e.invars[0].aval.shape[-1] == width
+        and tuple(e.params["axes"]) == (e.invars[0].aval.ndim - 1,)))
+    out[pol] = jax.jit(jax.value_and_grad(f))(p)
+  assert reductions["dots_attention_norms"] == reductions["none"] < reductions["dots"]
+  (la, ga), (lb, gb) = out["dots"], out["dots_attention_norms"]
+  assert float(la) == float(lb)
+  jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), ga, gb)
+
+
+def test_remat_dots_attention_runs_the_cudnn_attention_forward_once(monkeypatch):
+  """Under `dots` a training step runs cuDNN's flash-attention forward twice (again in the
+  rematerialised backward, for the output and softmax statistics); `dots_attention` keeps them.
+  Traced with jax's real cuDNN primitives; only the cuDNN version probe, which needs a GPU, is
+  answered, and nothing is compiled or run."""
+  from jax._src.cudnn import fused_attention_stablehlo as fa
+  from damvla_jax.model import layers
+  monkeypatch.setattr(fa, "check_cudnn_version", lambda: 91000)
+  q = k = v = jnp.ones((2, 16, 4, 64), jnp.bfloat16)
+
+  def f(q, k, v):
+    return jnp.sum(jnp.tanh(jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
+                            .astype(jnp.float32)))
+  counts = {}
+  for pol in ("dots", "dots_attention", "dots_attention_norms"):
+    g = jax.grad(jax.checkpoint(f, policy=layers.REMAT_POLICIES[pol]), argnums=(0, 1, 2))
+    jaxpr = jax.make_jaxpr(g)(q, k, v).jaxpr
+    counts[pol] = tuple(_count_eqns(jaxpr, lambda e, s=s: e.primitive.name.startswith(
+        f"dot_product_attention_{s}")) for s in ("fwd", "bwd"))
+  assert counts == {"dots": (2, 1), "dots_attention": (1, 1), "dots_attention_norms": (1, 1)}
+  assert {fa._dot_product_attention_fwd_p.name,
+          fa._dot_product_attention_fwd_p_wrapper.name} <= layers.ATTENTION_FWD_PRIMITIVES

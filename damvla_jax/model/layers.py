@@ -194,7 +194,10 @@ class _Fp8Params(nn.Module):
 
 
 class Norm(nn.Module):
-  """LayerNorm (affine or not) or RMSNorm, computed in float32."""
+  """LayerNorm (affine or not) or RMSNorm, computed in float32. The per-token statistics (mean
+  square + eps; mean and variance + eps) are named "norm_stat" for remat policies: they are what
+  the norm's backward needs besides its input, so a policy that keeps them
+  (dots_attention_norms: [..., 1] floats each) saves the backward one reduction per norm."""
   kind: str = "layernorm"  # layernorm | layernorm_noaffine | rmsnorm
   eps: float = 1e-6
   dtype: Dtype = jnp.float32
@@ -204,12 +207,14 @@ class Norm(nn.Module):
     d = x.shape[-1]
     xf = x.astype(jnp.float32)
     if self.kind == "rmsnorm":
-      y = xf * jax.lax.rsqrt(jnp.mean(xf * xf, axis=-1, keepdims=True) + self.eps)
+      ms = checkpoint_name(jnp.mean(xf * xf, axis=-1, keepdims=True) + self.eps, "norm_stat")
+      y = xf * jax.lax.rsqrt(ms)
       scale = self.param("scale", partitioned(nn.initializers.ones_init(), ("norm",)), (d,))
       return (y * scale).astype(self.dtype)
-    mean = jnp.mean(xf, axis=-1, keepdims=True)
-    var = jnp.mean(jnp.square(xf - mean), axis=-1, keepdims=True)
-    y = (xf - mean) * jax.lax.rsqrt(var + self.eps)
+    mean = checkpoint_name(jnp.mean(xf, axis=-1, keepdims=True), "norm_stat")
+    var = checkpoint_name(jnp.mean(jnp.square(xf - mean), axis=-1, keepdims=True) + self.eps,
+                          "norm_stat")
+    y = (xf - mean) * jax.lax.rsqrt(var)
     if self.kind == "layernorm":
       scale = self.param("scale", partitioned(nn.initializers.ones_init(), ("norm",)), (d,))
       bias = self.param("bias", partitioned(nn.initializers.zeros_init(), ("norm",)), (d,))
@@ -417,13 +422,13 @@ class Block(nn.Module):
     h = Attention(num_heads=self.num_heads, num_kv_heads=self.num_kv_heads or self.num_heads,
                   head_dim=d // self.num_heads, use_bias=self.use_bias, use_rope=self.use_rope,
                   rope_theta=self.rope_theta, causal=self.causal, implementation=self.attention,
-                  fused_qkv=self.fused_qkv, matmul=self.matmul, dtype=self.dtype, name="attn")(norm(name="norm1")(x), positions,
-                                                                           key_mask)
+                  fused_qkv=self.fused_qkv, matmul=self.matmul, dtype=self.dtype, name="attn")(
+                      checkpoint_name(norm(name="norm1")(x), "norm_out"), positions, key_mask)
     if self.layerscale:
       h = h * self.param("ls1", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
     x = x + h
     h = Mlp(self.mlp_dim, kind=self.mlp, use_bias=self.use_bias, matmul=self.matmul,
-            dtype=self.dtype, name="mlp")(norm(name="norm2")(x))
+            dtype=self.dtype, name="mlp")(checkpoint_name(norm(name="norm2")(x), "norm_out"))
     if self.layerscale:
       h = h * self.param("ls2", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
     return x + h
@@ -466,9 +471,45 @@ def cast_stacked_kernels(params, dtype):
   return jax.tree_util.tree_map_with_path(cast, params)
 
 
+def _attention_fwd_primitives() -> frozenset[str]:
+  """Names of the primitives that run cuDNN's fused attention forward in a training graph
+  (their outputs: the attention output and the softmax statistics the backward reads)."""
+  names = {"dot_product_attention_fwd", "dot_product_attention_fwd_wrapper"}  # jax 0.10-0.11
+  try:  # the installed jax's own names, should they change
+    from jax._src.cudnn import fused_attention_stablehlo as fa
+    names |= {fa._dot_product_attention_fwd_p.name, fa._dot_product_attention_fwd_p_wrapper.name}
+  except (ImportError, AttributeError):
+    pass
+  return frozenset(names)
+
+
+ATTENTION_FWD_PRIMITIVES = _attention_fwd_primitives()
+_save_norms = jax.checkpoint_policies.save_only_these_names("norm_out", "norm_stat")
+
+
+def dots_attention_saveable(prim, *args, **params) -> bool:
+  """`dots` (matmuls without batch dimensions) plus cuDNN attention's forward outputs.
+
+  Under `dots` alone a custom-VJP attention is a primitive the policy does not save, so the
+  rematerialised backward runs the flash-attention forward kernel a second time only to get the
+  output and softmax statistics its backward kernel reads. Saving them costs one activation of
+  the attention output (bf16) and one float32 [batch, heads, length] per layer."""
+  return (prim.name in ATTENTION_FWD_PRIMITIVES
+          or jax.checkpoint_policies.dots_with_no_batch_dims_saveable(prim, *args, **params))
+
+
+def dots_attention_norms_saveable(prim, *args, **params) -> bool:
+  """`dots_attention` plus the blocks' two pre-norm outputs (named "norm_out", bf16): the
+  backward's weight gradients of q/k/v and of the MLP's input projections read them, and under
+  `dots` each norm (a float32 reduction over the residual stream) is recomputed for that."""
+  return dots_attention_saveable(prim, *args, **params) or _save_norms(prim, *args, **params)
+
+
 REMAT_POLICIES = {
     "nothing_saveable": jax.checkpoint_policies.nothing_saveable,
     "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
+    "dots_attention": dots_attention_saveable,
+    "dots_attention_norms": dots_attention_norms_saveable,
     "qkv_proj_out": jax.checkpoint_policies.save_only_these_names("qkv", "attn_out", "mlp_out"),
     "everything_saveable": jax.checkpoint_policies.everything_saveable,
 }
