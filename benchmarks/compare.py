@@ -27,6 +27,8 @@ import sys
 import threading
 import time
 
+from damvla_jax import fileio
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCRIPTS = {"jax": os.path.join(HERE, "train_throughput.py"), "torch": os.path.join(HERE, "torch_reference.py")}
 NOT_SHAPE = ("--config.model.remat=", "--config.model.attention=", "--config.model.dtype=",
@@ -151,6 +153,8 @@ def main():
   runs = [parse_run(s, common) for s in a.run]
   t0 = time.time()
   results = []
+  for path in (a.log, a.json):  # now, not after the first run's minutes
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   with open(a.log, "a") as log:
     if a.env_check:
       for c in ("nvidia-smi --query-gpu=name,memory.total,clocks.sm,clocks.max.sm,power.limit,driver_version --format=csv",
@@ -166,12 +170,10 @@ def main():
         results.append(dict(label=label, kind=kind, status="skipped", args=args, env=env))
         continue
       results.append(run_one(label, kind, args, env, min(a.timeout, left), log))
-      with open(a.json, "w") as f:
-        json.dump(results, f, indent=1)
+      fileio.atomic_write_json(a.json, results, indent=1)  # a cut-off call keeps its rows
     text = table(results)
     log.write("\n" + text + "\n")
-  with open(a.json, "w") as f:
-    json.dump(results, f, indent=1)
+  fileio.atomic_write_json(a.json, results, indent=1)
   print("\n" + text, flush=True)
 
 
