@@ -124,7 +124,7 @@ class Trainer:
       metrics, grads = self.loss_and_grads(state.params, batch, rng)
       updates, opt_state = self.tx.update(grads, state.opt_state, state.params)
       params = optax.apply_updates(state.params, updates)
-      metrics["grad_norm"] = optax.global_norm(grads)
+      metrics["grad_norm"] = optax.tree.norm(grads)
       metrics["lr"] = learning_rate(self.config)(state.step)
       return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
 

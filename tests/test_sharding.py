@@ -44,8 +44,8 @@ def test_same_loss_and_grads_on_every_mesh(reference, shape):
   for k in ("loss", "loss_move", "loss_mani", "loss_class", "router_acc"):
     np.testing.assert_allclose(metrics[k], ref_metrics[k], rtol=2e-5, atol=1e-6, err_msg=k)
   # Gradients: relative error of the whole tree and of each leaf.
-  diff = optax.global_norm(jax.tree.map(lambda a, b: a - b, grads, ref_grads))
-  assert float(diff) <= 1e-4 * float(optax.global_norm(ref_grads))
+  diff = optax.tree.norm(jax.tree.map(lambda a, b: a - b, grads, ref_grads))
+  assert float(diff) <= 1e-4 * float(optax.tree.norm(ref_grads))
   for path, g, r in zip(jax.tree_util.tree_leaves_with_path(grads), jax.tree.leaves(grads), jax.tree.leaves(ref_grads)):
     np.testing.assert_allclose(g, r, rtol=1e-3, atol=1e-5, err_msg=jax.tree_util.keystr(path[0]))
 
