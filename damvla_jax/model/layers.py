@@ -499,9 +499,10 @@ def dots_attention_saveable(prim, *args, **params) -> bool:
 
 
 def dots_attention_norms_saveable(prim, *args, **params) -> bool:
-  """`dots_attention` plus the blocks' two pre-norm outputs (named "norm_out", bf16): the
-  backward's weight gradients of q/k/v and of the MLP's input projections read them, and under
-  `dots` each norm (a float32 reduction over the residual stream) is recomputed for that."""
+  """`dots_attention` plus the blocks' two pre-norm outputs ("norm_out", bf16) and every norm's
+  per-token statistics ("norm_stat", [..., 1] float32). The weight gradients of q/k/v and of the
+  MLP's input projections read the outputs, the norm's own backward reads the statistics; under
+  `dots` each norm's float32 reduction over the residual stream is recomputed for them."""
   return dots_attention_saveable(prim, *args, **params) or _save_norms(prim, *args, **params)
 
 
