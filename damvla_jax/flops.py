@@ -143,16 +143,6 @@ def _dot_flops(eqn) -> float:
   return 2.0 * size * k
 
 
-def _sub_jaxprs(value):
-  if isinstance(value, jcore.ClosedJaxpr):
-    yield value.jaxpr
-  elif isinstance(value, jcore.Jaxpr):
-    yield value
-  elif isinstance(value, (tuple, list)):
-    for v in value:
-      yield from _sub_jaxprs(v)
-
-
 def _jaxpr_flops(jaxpr) -> float:
   total = 0.0
   for eqn in jaxpr.eqns:
@@ -162,7 +152,7 @@ def _jaxpr_flops(jaxpr) -> float:
       continue
     if name == "while":
       raise ValueError("jaxpr_matmul_flops: a while loop has no static trip count")
-    subs = [_jaxpr_flops(j) for v in eqn.params.values() for j in _sub_jaxprs(v)]
+    subs = [_jaxpr_flops(j) for j in jcore.jaxprs_in_params(eqn.params)]
     if not subs:
       continue
     if name == "cond":
