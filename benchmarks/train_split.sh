@@ -13,6 +13,8 @@
 #  jax_unrolled_dan_cast_once   model.scan_layers=false: no scan update-slices, zero-filled
 #                      gradient stacks or loop copies (~23 ms of session 10's profile), a longer
 #                      compile, so it comes after the references it is compared with;
+#  jax_dan_shadow      the scanned best with model.kernel_shadow: the bf16 kernels cast in the
+#                      optimizer update, not in a pass of their own (predicted -2 to -4 ms);
 #  jax_dan_cast_once_lt         the scanned best with GEMMs through cuBLASLt (bias / GELU
 #                      epilogues); the first row cut if time runs short.
 # If the three levers save what is predicted (~9, ~6 and ~20 ms), the pipelined step is ~318
@@ -35,4 +37,5 @@ python3 benchmarks/compare.py --env-check --log "$OUT/log.txt" --json "$OUT/resu
   --run "torch_compile_regional_ckpt=torch:--mode compile_regional_ckpt" \
   --run "torch_eager_ckpt=torch:--mode eager_ckpt" \
   --run "jax_unrolled_dan_cast_once=jax:--config.model.remat=dots_attention_norms --config.model.scan_layers=false --config.model.cast_kernels_once=true" \
+  --run "jax_dan_shadow=jax:--config.model.remat=dots_attention_norms --config.model.kernel_shadow=true" \
   --run "jax_dan_cast_once_lt=jax:--config.model.remat=dots_attention_norms --config.model.cast_kernels_once=true XLA_FLAGS+=--xla_gpu_enable_cublaslt=true"

@@ -115,6 +115,11 @@ def base_config() -> ConfigDict:
   # backward (the same values and gradients; one bf16 copy of those kernels lives during the
   # step). Issue 8's profile: 1,150 such casts, 14 ms of a 376 ms step (docs/benchmarks.md).
   m.cast_kernels_once = False
+  # Train step: keep that bf16 copy in the optimizer state instead, cast from the new params in
+  # the optimizer update (step.kernel_shadow), so no pass reads the float32 stacks only to cast
+  # them. Same loss, gradients and params as cast_kernels_once, bit for bit; the copy persists
+  # between steps and is checkpointed with the state (+2 bytes per stacked kernel parameter).
+  m.kernel_shadow = False
   # The towers' and the LLM's q/k/v as one [D, 3, N, H] projection per layer (layers.fuse_qkv's
   # layout); the LLM's only where it has as many kv heads as heads and no fp8 GEMMs
   # (llm.fuses_qkv). The unrolled inference program turns it on and Policy fuses the trained
@@ -152,7 +157,8 @@ def base_config() -> ConfigDict:
   # Optimiser (SPEC §1.8).
   c.optim = ConfigDict(dict(lr=2e-5, weight_decay=0.0, b1=0.9, b2=0.999, eps=1e-8,
                             grad_clip=1.0, warmup_steps=0, freeze="",
-                            decay="constant", final_lr_ratio=0.1))
+                            decay="constant", final_lr_ratio=0.1,
+                            mu_dtype=""))  # "" = the params' dtype; "bfloat16": big_vision's option
 
   # Data (SPEC §2).
   d = c.data = ConfigDict()

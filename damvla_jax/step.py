@@ -8,7 +8,7 @@ the state donated. train.py and the benchmarks call exactly these functions.
 from __future__ import annotations
 
 import re
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -58,16 +58,57 @@ def trainable_mask(params, freeze: str):
   return jax.tree_util.tree_map_with_path(lambda p, _: pat.search(path_str(p)) is None, params)
 
 
+class KernelShadowState(NamedTuple):
+  inner: Any  # the wrapped optimizer's state
+  kernels: Any  # the current params' stacked kernels in model.dtype (layers.stacked_kernel_shadow)
+
+
+def kernel_shadow(inner: optax.GradientTransformation, dtype) -> optax.GradientTransformation:
+  """`inner`, whose state also carries the bf16 copy of the params' stacked layer kernels that
+  the next forward reads (model.kernel_shadow).
+
+  The copy is cast from the updated params inside the update, where the new values are already
+  being written, so the train step has no separate pass that reads the float32 stacks only to
+  cast them (model.cast_kernels_once's pass). The values the forward sees are the same, so loss,
+  gradients and params are bit for bit cast_kernels_once's. The copy is part of the checkpointed
+  state: a restored run continues exactly."""
+  def init(params):
+    return KernelShadowState(inner.init(params), layers.stacked_kernel_shadow(params, dtype))
+
+  def update(updates, state, params=None):
+    if params is None:
+      raise ValueError("kernel_shadow needs the params in update() (to cast the updated ones)")
+    updates, inner_state = inner.update(updates, state.inner, params)
+    new = layers.stacked_kernel_shadow(optax.apply_updates(params, updates), dtype)
+    return updates, KernelShadowState(inner_state, new)
+  return optax.GradientTransformation(init, update)
+
+
+def uses_kernel_shadow(config) -> bool:
+  if not config.model.get("kernel_shadow", False):
+    return False
+  if jnp.dtype(config.model.dtype) == jnp.float32:
+    raise ValueError("config.model.kernel_shadow keeps a copy of the layer kernels in "
+                     f"model.dtype; it needs a low-precision model.dtype, got {config.model.dtype!r}")
+  return True
+
+
 def make_optimizer(config) -> optax.GradientTransformation:
-  """AdamW (constant lr 2e-5, wd 0) after global-norm clipping at 1.0; frozen params get 0."""
+  """AdamW (constant lr 2e-5, wd 0) after global-norm clipping at 1.0; frozen params get 0.
+  optim.mu_dtype stores the first moment in that dtype (big_vision's bf16 option); with
+  model.kernel_shadow the state also holds the bf16 layer kernels (kernel_shadow)."""
   o = config.optim
+  mu_dtype = o.get("mu_dtype", "") or None
   tx = optax.chain(
       optax.clip_by_global_norm(o.grad_clip),
-      optax.adamw(learning_rate(config), b1=o.b1, b2=o.b2, eps=o.eps, weight_decay=o.weight_decay))
+      optax.adamw(learning_rate(config), b1=o.b1, b2=o.b2, eps=o.eps, weight_decay=o.weight_decay,
+                  mu_dtype=mu_dtype))
   if o.freeze:
     tx = optax.chain(optax.masked(optax.set_to_zero(),
                                   lambda p: jax.tree.map(lambda m: not m, trainable_mask(p, o.freeze))),
                      optax.masked(tx, lambda p: trainable_mask(p, o.freeze)))
+  if uses_kernel_shadow(config):
+    tx = kernel_shadow(tx, config.model.dtype)
   return tx
 
 
@@ -106,13 +147,18 @@ class Trainer:
                    out_shardings=self.state_shardings)(params)
 
   # -- step -------------------------------------------------------------------------------
-  def loss_and_grads(self, params, batch, rng):
+  def loss_and_grads(self, params, batch, rng, kernels=None):
+    """(metrics, float32 grads of params). `kernels`: the optimizer state's bf16 stacked
+    kernels (model.kernel_shadow), read by the forward in place of params' own."""
     def loss(p, *args):
-      if self.config.model.get("cast_kernels_once", False):  # bf16 layer kernels, cast once
-        p = layers.cast_stacked_kernels(p, self.config.model.dtype)
+      if kernels is None and self.config.model.get("cast_kernels_once", False):
+        p = layers.cast_stacked_kernels(p, self.config.model.dtype)  # bf16 layer kernels, cast once
       return losses.compute_loss(self.model, p, *args)
     grad_fn = jax.value_and_grad(loss, has_aux=True)
-    (_, metrics), grads = grad_fn(params, batch, rng, self.config)
+    p = params if kernels is None else layers.with_stacked_kernels(params, kernels)
+    (_, metrics), grads = grad_fn(p, batch, rng, self.config)
+    if kernels is not None:  # d/d(bf16 kernel), exactly as cast_kernels_once's transpose gives it
+      grads = jax.tree.map(lambda g, q: g.astype(q.dtype), grads, params)
     return metrics, grads
 
   def _train_step(self, state: TrainState, batch):
@@ -121,7 +167,8 @@ class Trainer:
       if self.config.data.shift_pad:
         batch = dict(batch, image=batch_lib.random_shift(
             batch["image"], jax.random.fold_in(rng, SHIFT_STREAM), self.config.data.shift_pad))
-      metrics, grads = self.loss_and_grads(state.params, batch, rng)
+      kernels = state.opt_state.kernels if isinstance(state.opt_state, KernelShadowState) else None
+      metrics, grads = self.loss_and_grads(state.params, batch, rng, kernels)
       updates, opt_state = self.tx.update(grads, state.opt_state, state.params)
       params = optax.apply_updates(state.params, updates)
       metrics["grad_norm"] = optax.tree.norm(grads)

@@ -15,6 +15,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
+import optax
 from jax.ad_checkpoint import checkpoint_name
 
 from damvla_jax import sharding
@@ -451,9 +452,19 @@ def fuse_qkv(tree):
   return out
 
 
+def _is_stacked_kernel(path) -> bool:
+  """A `kernel` inside a layer stack: a `layers` subtree (scanned) or `layers_<i>` (unrolled).
+  A trailing `.value` (flax's boxed Partitioned leaves, before unboxing) is skipped."""
+  keys = [str(getattr(k, "key", getattr(k, "name", k))) for k in path]
+  if keys and keys[-1] == "value" and not hasattr(path[-1], "key"):
+    keys = keys[:-1]
+  return bool(keys) and keys[-1] == "kernel" and any(
+      k == "layers" or k.startswith("layers_") for k in keys[:-1])
+
+
 def cast_stacked_kernels(params, dtype):
-  """Every `kernel` inside a layer stack (a `layers` subtree, scanned, or `layers_<i>` with
-  model.scan_layers=False) -> `dtype`; all else as is.
+  """Every float32 `kernel` inside a layer stack (a `layers` subtree, scanned, or `layers_<i>`
+  with model.scan_layers=False) -> `dtype`; all else as is.
 
   The train step applies this to the float32 params once, outside the scans
   (model.cast_kernels_once), so the scanned forward and its rematerialised backward read bf16
@@ -463,12 +474,33 @@ def cast_stacked_kernels(params, dtype):
   dt = jnp.dtype(dtype)
 
   def cast(path, x):
-    keys = [str(getattr(k, "key", k)) for k in path]
-    in_stack = any(k == "layers" or k.startswith("layers_") for k in keys[:-1])
-    if keys and keys[-1] == "kernel" and in_stack and x.dtype == jnp.float32 and dt != jnp.float32:
+    if _is_stacked_kernel(path) and x.dtype == jnp.float32 and dt != jnp.float32:
       return x.astype(dt)
     return x
   return jax.tree_util.tree_map_with_path(cast, params)
+
+
+def stacked_kernel_shadow(params, dtype):
+  """The float32 stacked kernels of `params` (as in cast_stacked_kernels) cast to `dtype`, in
+  a tree of params' structure with `optax.MaskedNode()` at every other leaf (an empty pytree:
+  it holds no memory and checkpoints as nothing). Boxed (nn.Partitioned) leaves stay boxed, so
+  the shadow's logical sharding is its kernels'. model.kernel_shadow keeps this in the
+  optimizer state (step.kernel_shadow)."""
+  dt = jnp.dtype(dtype)
+  is_box = lambda x: isinstance(x, nn.meta.AxisMetadata)
+
+  def pick(path, x):
+    value = x.unbox() if is_box(x) else x
+    if not (_is_stacked_kernel(path) and value.dtype == jnp.float32):
+      return optax.MaskedNode()
+    return x.replace_boxed(value.astype(dt)) if is_box(x) else value.astype(dt)
+  return jax.tree_util.tree_map_with_path(pick, params, is_leaf=is_box)
+
+
+def with_stacked_kernels(params, shadow):
+  """`params` with each stacked kernel replaced by the shadow's (stacked_kernel_shadow)."""
+  return jax.tree.map(lambda s, p: p if isinstance(s, optax.MaskedNode) else s, shadow, params,
+                      is_leaf=lambda x: isinstance(x, optax.MaskedNode))
 
 
 def _attention_fwd_primitives() -> frozenset[str]:
