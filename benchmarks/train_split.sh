@@ -10,15 +10,15 @@
 #                      23.8 ms of attention, and every norm's reduction, ~2-3 ms), profiled;
 #  torch_compile_regional_ckpt  the torch.compile reference that fits an 80 GB card;
 #  torch_eager_ckpt    CogACT's setting, the 1.5x target's reference (same call, same card);
-#  jax_unrolled_dan_cast_once   model.scan_layers=false: no scan update-slices, zero-filled
-#                      gradient stacks or loop copies (~23 ms of session 10's profile), a longer
-#                      compile, so it comes after the references it is compared with;
-#  jax_dan_shadow      the scanned best with model.kernel_shadow: the bf16 kernels cast in the
+#  jax_dan_shadow      jax_dan_cast_once with model.kernel_shadow: the bf16 kernels cast in the
 #                      optimizer update, not in a pass of their own (predicted -2 to -4 ms);
+#  jax_unrolled_dan_shadow      the same with model.scan_layers=false: no scan update-slices,
+#                      zero-filled gradient stacks or loop copies (~23 ms of session 10's
+#                      profile), a longer compile, so it comes after the references;
 #  jax_dan_cast_once_lt         the scanned best with GEMMs through cuBLASLt (bias / GELU
 #                      epilogues); the first row cut if time runs short.
-# If the three levers save what is predicted (~9, ~6 and ~20 ms), the pipelined step is ~318
-# ms on an H100: 57% MFU and 1.54x eager + checkpointing (60% needs ~303 ms).
+# If the four levers save what is predicted (~9, ~6, ~3 and ~20 ms), the pipelined step is
+# ~315 ms on an H100: 58% MFU and 1.55x eager + checkpointing (60% needs ~303 ms).
 # On an H200 (TORCH_NOCKPT=1) the torch.compile reference without checkpointing runs first.
 #   OUT=/tmp/out bash benchmarks/train_split.sh
 set -u
@@ -36,6 +36,6 @@ python3 benchmarks/compare.py --env-check --log "$OUT/log.txt" --json "$OUT/resu
   --run "jax_dan_cast_once=jax:--config.model.remat=dots_attention_norms --config.model.cast_kernels_once=true --profile=/tmp/tp" \
   --run "torch_compile_regional_ckpt=torch:--mode compile_regional_ckpt" \
   --run "torch_eager_ckpt=torch:--mode eager_ckpt" \
-  --run "jax_unrolled_dan_cast_once=jax:--config.model.remat=dots_attention_norms --config.model.scan_layers=false --config.model.cast_kernels_once=true" \
   --run "jax_dan_shadow=jax:--config.model.remat=dots_attention_norms --config.model.kernel_shadow=true" \
+  --run "jax_unrolled_dan_shadow=jax:--config.model.remat=dots_attention_norms --config.model.scan_layers=false --config.model.kernel_shadow=true" \
   --run "jax_dan_cast_once_lt=jax:--config.model.remat=dots_attention_norms --config.model.cast_kernels_once=true XLA_FLAGS+=--xla_gpu_enable_cublaslt=true"
