@@ -99,6 +99,12 @@ def make_optimizer(config) -> optax.GradientTransformation:
   model.kernel_shadow the state also holds the bf16 layer kernels (kernel_shadow)."""
   o = config.optim
   mu_dtype = o.get("mu_dtype", "") or None
+  if mu_dtype is not None:
+    try:
+      mu_dtype = jnp.dtype(mu_dtype)
+    except TypeError:
+      raise ValueError(f"config.optim.mu_dtype must be '' (the params' dtype) or a dtype name "
+                       f"such as 'bfloat16', got {o.mu_dtype!r}") from None
   tx = optax.chain(
       optax.clip_by_global_norm(o.grad_clip),
       optax.adamw(learning_rate(config), b1=o.b1, b2=o.b2, eps=o.eps, weight_decay=o.weight_decay,

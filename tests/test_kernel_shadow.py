@@ -108,3 +108,9 @@ def test_mu_dtype_keeps_the_first_moment_in_bf16():
   assert lr > 0
   np.testing.assert_allclose(np.asarray(updates["w"]), -lr * np.ones((4, 3)), rtol=1e-3)
   np.testing.assert_allclose(np.asarray(updates["b"]), lr * np.ones(3), rtol=1e-3)
+
+
+def test_mu_dtype_rejects_what_is_not_a_dtype():
+  config = config_lib.load_config("debug", ["--config.optim.mu_dtype=bf17"])
+  with pytest.raises(ValueError, match="config.optim.mu_dtype .*'bf17'"):
+    step_lib.make_optimizer(config)
