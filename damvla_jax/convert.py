@@ -52,6 +52,8 @@ from typing import Any, Callable, Iterable
 import numpy as np
 import ml_dtypes
 
+from damvla_jax.tree_paths import path_str
+
 CONVERT_JSON = "convert.json"
 PARAMS_SUBDIR = "params"
 MEMMAP_MIN_BYTES = 64 << 20
@@ -325,10 +327,6 @@ class Prefixed:
 # ========================================================================================
 # The target: our params tree, flat 'a/b/c' -> ShapeDtypeStruct, and a writer that checks.
 # ========================================================================================
-def path_str(path) -> str:
-  return "/".join(str(getattr(k, "key", getattr(k, "name", k))) for k in path)
-
-
 def flatten_tree(tree) -> dict[str, Any]:
   import jax
   return {path_str(p): x for p, x in jax.tree_util.tree_leaves_with_path(tree)}

@@ -18,6 +18,7 @@ import optax
 
 from damvla_jax import batch as batch_lib
 from damvla_jax import losses, sharding
+from damvla_jax.tree_paths import path_str
 from damvla_jax.model import damvla, layers
 
 SHIFT_STREAM = 1000  # fold_in index of the augmentation's key (the loss folds in 0, 1 per head)
@@ -44,10 +45,6 @@ def learning_rate(config):
   if o.warmup_steps > 0:
     return optax.linear_schedule(0.0, o.lr, o.warmup_steps)
   return optax.constant_schedule(o.lr)
-
-
-def path_str(path) -> str:
-  return "/".join(str(getattr(k, "key", getattr(k, "name", k))) for k in path)
 
 
 def trainable_mask(params, freeze: str):

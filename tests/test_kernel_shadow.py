@@ -3,6 +3,9 @@ forward reads, so the step has no separate cast pass. Trained for real on the de
 same losses and params as model.cast_kernels_once bit for bit, a real orbax checkpoint of the
 state, and the errors for a float32 model. Also optim.mu_dtype (bf16 first moments)."""
 
+import collections
+import re
+
 import numpy as np
 import optax
 import pytest
@@ -83,6 +86,39 @@ def test_kernel_shadow_state_checkpoints_and_resumes_exactly(runs, tmp_path):
   b, mb = _train(shadow, jax.tree.map(jnp.copy, s_shadow), 1, seed=10)
   assert ma == mb
   _equal(a, b)
+
+
+def _stacked_kernel_readers(trainer, state) -> dict[str, int]:
+  """For each float32 stacked kernel of the params: how many instructions of the compiled step's
+  entry computation read it (its HLO parameter, found by the op_name jax gives it)."""
+  batch = trainer.put_batch(batch_lib.fake_batch(trainer.config, seed=0))
+  text = trainer.train_step.lower(state, batch).compile().as_text()  # the cached executable
+  lines = text[text.index("\nENTRY "):].splitlines()[1:]
+  params = {}
+  for line in lines:
+    m = re.match(r"\s*(%[\w.\-]+) = f32\[[^\]]*\]\S* parameter\(\d+\).*op_name=\"(state\.params[^\"]*)\"", line)
+    if m and "layers" in m.group(2) and m.group(2).endswith("[\\'kernel\\']"):
+      params[m.group(1)] = m.group(2)
+  readers = collections.Counter()
+  for line in lines:
+    if " = " in line:
+      operands = set(re.findall(r"%[\w.\-]+", line.split(" = ", 1)[1]))
+      readers.update(params[p] for p in params if p in operands)
+  return {name: readers[name] for name in params.values()}
+
+
+def test_kernel_shadow_reads_each_float32_kernel_once(runs):
+  """The point of the shadow, checked in the optimized HLO: cast_kernels_once reads each float32
+  stacked kernel twice (the cast pass, then the update); with the shadow only the update reads
+  it, and the shadow's apply_updates and the step's are one computation (XLA's CSE), not two."""
+  once, shadow, s_once, _, s_shadow, _ = runs
+  n_kernels = sum(x.dtype == jnp.bfloat16 for x in jax.tree.leaves(
+      layers.cast_stacked_kernels(s_once.params, "bfloat16")))
+  r_once = _stacked_kernel_readers(once, s_once)
+  r_shadow = _stacked_kernel_readers(shadow, s_shadow)
+  assert len(r_once) == len(r_shadow) == n_kernels > 0
+  assert set(r_once.values()) == {2}, r_once
+  assert set(r_shadow.values()) == {1}, r_shadow
 
 
 def test_kernel_shadow_needs_a_low_precision_model_dtype():

@@ -18,7 +18,7 @@ import flax.linen as nn
 import optax
 from jax.ad_checkpoint import checkpoint_name
 
-from damvla_jax import sharding
+from damvla_jax import sharding, tree_paths
 
 Dtype = Any
 
@@ -455,7 +455,7 @@ def fuse_qkv(tree):
 def _is_stacked_kernel(path) -> bool:
   """A `kernel` inside a layer stack: a `layers` subtree (scanned) or `layers_<i>` (unrolled).
   A trailing `.value` (flax's boxed Partitioned leaves, before unboxing) is skipped."""
-  keys = [str(getattr(k, "key", getattr(k, "name", k))) for k in path]
+  keys = tree_paths.path_keys(path)
   if keys and keys[-1] == "value" and not hasattr(path[-1], "key"):
     keys = keys[:-1]
   return bool(keys) and keys[-1] == "kernel" and any(
@@ -471,13 +471,9 @@ def cast_stacked_kernels(params, dtype):
   slices instead of casting each layer's weights on every pass. The values are the ones the
   layers' Dense would cast to, and each slice is used once per forward, so the gradients are
   the same too (the cast's transpose converts each layer's cotangent back to float32)."""
-  dt = jnp.dtype(dtype)
-
-  def cast(path, x):
-    if _is_stacked_kernel(path) and x.dtype == jnp.float32 and dt != jnp.float32:
-      return x.astype(dt)
-    return x
-  return jax.tree_util.tree_map_with_path(cast, params)
+  if jnp.dtype(dtype) == jnp.float32:
+    return params
+  return with_stacked_kernels(params, stacked_kernel_shadow(params, dtype))
 
 
 def stacked_kernel_shadow(params, dtype):
