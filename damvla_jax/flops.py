@@ -7,7 +7,9 @@ reported (PaLM appendix B; MaxText `calculate_tflops_training_per_device`):
   projector                   fused GELU MLP on the 256 fused patch tokens
   llm                         q/k/v/o + SwiGLU per layer, plus attention's quadratic term
                               (QK^T and AV: 4 * T * T * heads * head_dim; causal counts half,
-                              the part a flash kernel computes), over [BOS, f_vis, text, rea, cog]
+                              the part a flash kernel computes), over [BOS, f_vis, text, rea, cog];
+                              with llm.prune_last_layer the last layer's q/o, attention and MLP
+                              run on the 2 latent rows only (its k/v on all T)
   router                      Linear(D -> 1)
   head/<name>                 each DiT head on B * repeated_steps noisy chunks (tokens:
                               condition + visual tokens + horizon), condition / time / input /
@@ -30,18 +32,23 @@ from damvla_jax.model.vision import tower_blocks
 
 
 def block_flops(tokens: int, width: int, heads: int, kv_heads: int, mlp_dim: int, mlp: str,
-                causal: bool, causal_full: bool = False) -> dict[str, float]:
+                causal: bool, causal_full: bool = False,
+                query_rows: int | None = None) -> dict[str, float]:
   """Forward FLOPs of one transformer block on one sequence of `tokens` tokens.
 
   Returns dict(proj=q/k/v/o, mlp=MLP, attn=QK^T + AV). `causal_full` counts the masked half
   too (what an unfused XLA attention computes; used to match a traced jaxpr exactly).
+  query_rows: a block that computes only that many rows past its keys and values (Stack's
+  out_rows): q/o, the MLP and attention's queries on those rows, k/v on all `tokens`. Those
+  rows attend to (almost) every key, so nothing is halved for causal.
   """
   hd = width // heads
-  proj = 2 * tokens * width * hd * (2 * heads + 2 * kv_heads)
+  rows = tokens if query_rows is None else query_rows
+  proj = 2 * width * hd * (2 * heads * rows + 2 * kv_heads * tokens)
   n_mlp = 3 if mlp == "swiglu" else 2
-  mlp_f = 2 * tokens * width * mlp_dim * n_mlp
-  attn = 4 * tokens * tokens * heads * hd
-  if causal and not causal_full:
+  mlp_f = 2 * rows * width * mlp_dim * n_mlp
+  attn = 4 * rows * tokens * heads * hd
+  if causal and not causal_full and query_rows is None:
     attn = attn / 2
   return dict(proj=float(proj), mlp=float(mlp_f), attn=float(attn))
 
@@ -78,9 +85,13 @@ def projector_flops(model_cfg, batch: int) -> float:
 
 def llm_flops(config, batch: int, causal_full: bool = False) -> float:
   l = config.model.llm
-  return batch * _sum_block(llm_sequence_length(config), l.depth, width=l.width, heads=l.heads,
-                            kv_heads=l.kv_heads, mlp_dim=l.mlp_dim, mlp="swiglu", causal=True,
-                            causal_full=causal_full)
+  t = llm_sequence_length(config)
+  kw = dict(width=l.width, heads=l.heads, kv_heads=l.kv_heads, mlp_dim=l.mlp_dim, mlp="swiglu",
+            causal=True, causal_full=causal_full)
+  if not l.get("prune_last_layer", True):
+    return batch * _sum_block(t, l.depth, **kw)
+  # The last layer computes the latents' two rows only (f_rea's and f_cog's: model/llm.py).
+  return batch * (_sum_block(t, l.depth - 1, **kw) + sum(block_flops(t, query_rows=2, **kw).values()))
 
 
 def dit_flops(model_cfg, num_vis_tokens: int, rows: int) -> float:

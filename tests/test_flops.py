@@ -81,3 +81,27 @@ def test_remat_does_not_change_the_model_flops_but_adds_hardware_flops():
   traced = flops.jaxpr_matmul_flops(grad, params, batch)
   fwd = flops.forward_flops(cfg, bsz, causal_full=True)["total"]
   assert traced > 3.0 * fwd  # the towers and the LLM run their forward twice
+
+
+def test_a_pruned_block_counts_its_rows_queries_and_every_key():
+  # llm.prune_last_layer: q/o and the MLP on 2 rows, k/v on all 10 tokens, 2 x 10 logits.
+  got = flops.block_flops(10, width=64, heads=4, kv_heads=2, mlp_dim=160, mlp="swiglu",
+                          causal=True, query_rows=2)
+  assert got["proj"] == 2 * 64 * 16 * (4 * 2 + 2 * 10 + 2 * 10 + 4 * 2)
+  assert got["mlp"] == 2 * 2 * 64 * 160 * 3
+  assert got["attn"] == 4 * 2 * 10 * 4 * 16
+
+
+def test_pruning_the_last_llm_layer_saves_what_the_counter_says():
+  """The traced forward with and without llm.prune_last_layer matches the analytic count to
+  the FLOP both ways; at the benchmark's 7B width and 8 layers the pruned step is ~7% lighter."""
+  bsz = 2
+  for prune in (True, False):
+    cfg = C.load_config("debug", ["--config.model.attention=xla", f"--config.model.llm.prune_last_layer={prune}"])
+    model, params, batch = _abstract_inputs(cfg, bsz)
+    loss = lambda p, b: losses.compute_loss(model, p, b, jax.random.key(1), cfg)[0]
+    assert flops.jaxpr_matmul_flops(loss, params, batch) == flops.forward_flops(cfg, bsz, causal_full=True)["total"]
+  bench = lambda prune: C.load_config("bridge", ["--config.model.llm.depth=8",
+                                                 f"--config.model.llm.prune_last_layer={prune}"])
+  saved = 1 - flops.train_step_flops(bench(True), 32) / flops.train_step_flops(bench(False), 32)
+  assert 0.06 < saved < 0.08, saved

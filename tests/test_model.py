@@ -487,3 +487,40 @@ def test_remat_dots_attention_runs_the_cudnn_attention_forward_once(monkeypatch)
   assert counts == {"dots": (2, 1), "dots_attention": (1, 1), "dots_attention_norms": (1, 1)}
   assert {fa._dot_product_attention_fwd_p.name,
           fa._dot_product_attention_fwd_p_wrapper.name} <= layers.ATTENTION_FWD_PRIMITIVES
+
+
+@pytest.mark.parametrize("overrides", [
+    # scanned and rematerialised, f_rea from the pruned layer itself
+    ["--config.model.llm.reasoning_layer=3", "--config.model.remat=dots"],
+    ["--config.model.scan_layers=false"],  # unrolled, f_rea from layer 2
+    ["--config.model.scan_unroll=true", "--config.model.remat=dots_attention_norms",
+     "--config.model.fused_qkv=true", "--config.model.llm.kv_heads=4"],
+])
+def test_pruned_last_llm_layer_gives_the_same_latents_and_gradients(overrides):
+  """llm.prune_last_layer (the default): the last decoder layer computes only f_rea's and f_cog's
+  rows past its keys and values. Examples of different text lengths (so different latent rows),
+  scanned and unrolled layers, remat on and off, fused q/k/v: the latents and every gradient
+  are those of the full last layer (to float32 reassociation), with fewer dot FLOPs."""
+  from damvla_jax import flops
+  cfg = C.load_config("debug", overrides)
+  pruned = llm.make_llm(cfg.model)
+  full = llm.make_llm(C.load_config("debug", overrides + ["--config.model.llm.prune_last_layer=false"]).model)
+  b, n, d = 3, 7, cfg.model.llm.width
+  vis = jax.random.normal(jax.random.key(1), (b, 5, d))
+  tokens = jax.random.randint(jax.random.key(2), (b, n), 0, 1000)
+  mask = jnp.arange(n)[None] < jnp.array([[7], [4], [2]])  # latents at rows 12/13, 9/10, 7/8
+  params = jax.jit(lambda k: pruned.init(k, vis, tokens, mask, method=llm.Llama.latents))(
+      jax.random.key(0))["params"]
+
+  def run(m):
+    f = lambda p: m.apply({"params": p}, vis, tokens, mask, method=llm.Llama.latents)
+    loss = lambda p: (sum(jnp.sum(jnp.sin(3 * x)) for x in f(p)), f(p))
+    (_, lat), grads = jax.jit(jax.value_and_grad(loss, has_aux=True))(params)
+    return lat, grads, flops.jaxpr_matmul_flops(f, params)
+  (lat_a, ga, fa), (lat_b, gb, fb) = run(pruned), run(full)
+  for name, a, c in zip(("f_rea", "f_cog"), lat_a, lat_b):
+    np.testing.assert_allclose(a, c, rtol=1e-5, atol=1e-6, err_msg=name)
+  rel = jax.tree.map(lambda a, c: float(jnp.max(jnp.abs(a - c)) / (jnp.max(jnp.abs(c)) + 1e-12)), ga, gb)
+  assert max(jax.tree.leaves(rel)) < 1e-5, rel
+  assert fa < fb
+

@@ -293,7 +293,7 @@ def reduce_attention(q, k, v, *, causal: bool, key_mask=None):
   if causal:
     mask = (jnp.arange(t)[:, None] >= jnp.arange(s)[None, :])[None, :, :, None]
   if key_mask is not None:
-    km = key_mask[:, None, :, None]
+    km = key_mask[:, None, :, None] if key_mask.ndim == 2 else key_mask[..., None]
     mask = km if mask is None else mask & km
   if mask is not None:
     logits = jnp.where(mask, logits, jnp.finfo(f32).min)
@@ -304,7 +304,8 @@ def reduce_attention(q, k, v, *, causal: bool, key_mask=None):
 
 def attention_op(q, k, v, *, causal: bool, implementation: str | None, key_mask=None):
   """[B, T, N, H] x [B, S, K, H] -> [B, T, N, H]; GQA when K < N. key_mask: bool [B, S], the
-  keys every query may attend to (None: all); a masked call runs XLA's attention (or "reduce").
+  keys every query may attend to, or [B, T, S], per query (None: all); a masked call runs XLA's
+  attention (or "reduce").
 
   implementation "reduce" is `reduce_attention` (no GEMMs: short sequences). "cudnn" runs cuDNN
   flash attention where it supports the call (bf16/fp16 on
@@ -315,8 +316,8 @@ def attention_op(q, k, v, *, causal: bool, implementation: str | None, key_mask=
   if implementation == "reduce":
     return reduce_attention(q, k, v, causal=causal, key_mask=key_mask)
   if key_mask is not None:
-    return jax.nn.dot_product_attention(q, k, v, mask=key_mask[:, None, None, :], is_causal=causal,
-                                        implementation="xla")
+    mask = key_mask[:, None, None, :] if key_mask.ndim == 2 else key_mask[:, None]
+    return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=causal, implementation="xla")
   if implementation == "cudnn":
     reason = cudnn_unsupported(q, k, causal)
     if reason is None:
@@ -351,25 +352,36 @@ class Attention(nn.Module):
   dtype: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x, positions=None, key_mask=None):
+  def __call__(self, x, positions=None, key_mask=None, rows=None):
+    """x [B, S, D] -> [B, S, D], or [B, R, D] with `rows` (int [B, R]): only those rows' queries
+    (keys and values still cover all S positions; causal means key j <= row)."""
     d = x.shape[-1]
     dense = functools.partial(Dense, use_bias=self.use_bias, dtype=self.dtype, matmul=self.matmul)
+    take = lambda t: t if rows is None else jnp.take_along_axis(
+        t, rows.reshape(rows.shape + (1,) * (t.ndim - 2)), axis=1)
     if self.fused_qkv:
       if self.num_kv_heads != self.num_heads:
         raise ValueError(f"fused_qkv needs as many kv heads as heads, got {self.num_kv_heads} "
                          f"and {self.num_heads}")
       qkv = dense((3, self.num_heads, self.head_dim), kernel_axes=("embed", None, "heads", "head_dim"),
                   name="qkv")(x)
-      q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
+      q, k, v = take(qkv[..., 0, :, :]), qkv[..., 1, :, :], qkv[..., 2, :, :]
     else:
-      q = dense((self.num_heads, self.head_dim), kernel_axes=("embed", "heads", "head_dim"), name="q")(x)
+      q = dense((self.num_heads, self.head_dim), kernel_axes=("embed", "heads", "head_dim"), name="q")(take(x))
       k = dense((self.num_kv_heads, self.head_dim), kernel_axes=("embed", "kv_heads", "head_dim"), name="k")(x)
       v = dense((self.num_kv_heads, self.head_dim), kernel_axes=("embed", "kv_heads", "head_dim"), name="v")(x)
     q, k, v = (checkpoint_name(t, "qkv") for t in (q, k, v))
     if self.use_rope:
-      q, k = rope(q, positions, self.rope_theta), rope(k, positions, self.rope_theta)
+      q, k = rope(q, take(positions), self.rope_theta), rope(k, positions, self.rope_theta)
     q = sharding.constrain(q, ("batch", "length", "act_heads", None))
-    out = attention_op(q, k, v, causal=self.causal, implementation=self.implementation,
+    causal = self.causal
+    if rows is not None:  # the row queries' mask, written out: causal by row index, per example
+      mask = jnp.ones(rows.shape + (x.shape[1],), bool) if key_mask is None else (
+          key_mask[:, None, :] if key_mask.ndim == 2 else key_mask)
+      if causal:
+        mask = mask & (jnp.arange(x.shape[1])[None, None, :] <= rows[:, :, None])
+      key_mask, causal = mask, False
+    out = attention_op(q, k, v, causal=causal, implementation=self.implementation,
                        key_mask=key_mask)
     out = dense(d, axis=(-2, -1), kernel_axes=("heads", "head_dim", "embed"), name="o")(out)
     return checkpoint_name(out, "attn_out")
@@ -416,7 +428,9 @@ class Block(nn.Module):
   dtype: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x, positions=None, key_mask=None):
+  def __call__(self, x, positions=None, key_mask=None, rows=None):
+    """x [B, S, D] -> [B, S, D]; with `rows` (int [B, R]) only those rows are computed past the
+    keys and values (Attention), and [B, R, D] comes back."""
     d = x.shape[-1]
     x = sharding.constrain(x, ("batch", "length", "act_embed"))
     norm = functools.partial(Norm, kind=self.norm, eps=self.norm_eps, dtype=self.dtype)
@@ -424,7 +438,9 @@ class Block(nn.Module):
                   head_dim=d // self.num_heads, use_bias=self.use_bias, use_rope=self.use_rope,
                   rope_theta=self.rope_theta, causal=self.causal, implementation=self.attention,
                   fused_qkv=self.fused_qkv, matmul=self.matmul, dtype=self.dtype, name="attn")(
-                      checkpoint_name(norm(name="norm1")(x), "norm_out"), positions, key_mask)
+                      checkpoint_name(norm(name="norm1")(x), "norm_out"), positions, key_mask, rows)
+    if rows is not None:
+      x = jnp.take_along_axis(x, rows[:, :, None], axis=1)
     if self.layerscale:
       h = h * self.param("ls1", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
     x = x + h
@@ -544,17 +560,21 @@ REMAT_POLICIES = {
 }
 
 
+def _gather_at(x, at, rows=None):
+  """x [B, S, D] (or [B, R, D], the rows `rows` [B, R] of it) at positions `at` [B] -> [B, D]."""
+  if rows is not None:
+    at = jnp.argmax(rows == at[:, None], axis=1)
+  return jnp.take_along_axis(x, at[:, None, None], axis=1)[:, 0]
+
+
 class _ScanBody(nn.Module):
   """One scanned layer: applies the block and gathers its output at `collect_at`."""
   block: dict
 
   @nn.compact
-  def __call__(self, x, positions, collect_at, key_mask=None):
-    x = Block(**self.block, name="block")(x, positions, key_mask)
-    gathered = None
-    if collect_at is not None:
-      gathered = jnp.take_along_axis(x, collect_at[:, None, None], axis=1)[:, 0]
-    return x, gathered
+  def __call__(self, x, positions, collect_at, key_mask=None, rows=None):
+    x = Block(**self.block, name="block")(x, positions, key_mask, rows)
+    return x, (None if collect_at is None else _gather_at(x, collect_at, rows))
 
 
 class Stack(nn.Module):
@@ -563,6 +583,10 @@ class Stack(nn.Module):
   Returns (x, per_layer) where per_layer[l] = output of layer l gathered at `collect_at`
   ([depth, B, D]) when `collect_at` ([B] positions) is given, else None. key_mask: bool [B, S],
   the keys attention may read (attention_op).
+
+  out_rows (int [B, R]): the last layer computes only these rows past its keys and values, and
+  x comes back as [B, R, D] (the LLM's latents read two rows of its last layer: the rest of that
+  layer is work nothing reads). collect_at must then be one of each example's out_rows.
   """
   depth: int
   block: dict
@@ -573,12 +597,16 @@ class Stack(nn.Module):
   scan_unroll: bool = False
 
   @nn.compact
-  def __call__(self, x, positions=None, collect_at=None, key_mask=None):
+  def __call__(self, x, positions=None, collect_at=None, key_mask=None, out_rows=None):
     body = _ScanBody
+    policy = None
     if self.remat != "none":
       if self.remat not in REMAT_POLICIES:
         raise ValueError(f"model.remat={self.remat!r}; expected one of none, {', '.join(REMAT_POLICIES)}")
-      body = nn.remat(body, policy=REMAT_POLICIES[self.remat], prevent_cse=not self.scan)
+      policy = REMAT_POLICIES[self.remat]
+      body = nn.remat(body, policy=policy, prevent_cse=not self.scan)
+    if self.scan and out_rows is not None and not self.is_initializing():
+      return self._scan_with_row_tail(x, positions, collect_at, key_mask, out_rows, policy)
     if self.scan:
       def step(module, carry, _):
         y, g = module(carry, positions, collect_at, key_mask)
@@ -587,9 +615,38 @@ class Stack(nn.Module):
                         length=self.depth, unroll=self.depth if self.scan_unroll else 1,
                         metadata_params={nn.PARTITION_NAME: "layers"})
       x, per_layer = scanned(body(self.block, name="layers"), x, None)
+      if out_rows is not None:  # init: every row was computed; the same rows come back
+        x = jnp.take_along_axis(x, out_rows[:, :, None], axis=1)
       return x, per_layer
     outs = []
     for i in range(self.depth):
-      x, g = body(self.block, name=f"layers_{i}")(x, positions, collect_at, key_mask)
+      rows = out_rows if i == self.depth - 1 else None
+      x, g = body(self.block, name=f"layers_{i}")(x, positions, collect_at, key_mask, rows)
       outs.append(g)
     return x, (jnp.stack(outs) if collect_at is not None else None)
+
+  def _scan_with_row_tail(self, x, positions, collect_at, key_mask, out_rows, policy):
+    """The scanned stack with out_rows: layers 0..depth-2 scanned over the first depth-1 slices
+    of the stacked params, then the last layer on its own slice. The params keep the layout
+    nn.scan made at init (`layers/block/...`, stacked), so nothing else sees a difference; the
+    layers run as pure functions of their slices."""
+    stacked = self.variables["params"]["layers"]
+
+    def layer(p, h, rows):
+      return _ScanBody(self.block, parent=None).apply({"params": p}, h, positions, collect_at,
+                                                      key_mask, rows)
+
+    if policy is not None:
+      layer = jax.checkpoint(layer, policy=policy, prevent_cse=False)
+    n = self.depth - 1
+    per_layer = []
+    if n:
+      trunk = jax.tree.map(lambda a: a[:n], stacked)
+      x, g = jax.lax.scan(lambda h, p: layer(p, h, None), x, trunk,
+                          unroll=n if self.scan_unroll else 1)
+      per_layer.append(g)
+    x, g = layer(jax.tree.map(lambda a: a[n], stacked), x, out_rows)
+    if collect_at is None:
+      return x, None
+    per_layer.append(g[None])
+    return x, jnp.concatenate(per_layer, axis=0)

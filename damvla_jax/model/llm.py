@@ -3,6 +3,10 @@
   f_rea: hidden state at the reasoning token after layer `reasoning_layer` (default 2).
   f_cog: hidden state at the cognition token after the last layer and the final RMSNorm.
 
+Only those two rows of the last layer are read, so (llm.prune_last_layer, the default) that
+layer computes only them past its keys and values: its q/o projections and MLP on 2 rows
+instead of ~300 (layers.Stack out_rows). The latents are the same numbers either way.
+
 Batches are right padded; each example's latents are gathered at its own positions, so
 padding never reaches them (attention is causal and padding sits after the latents).
 """
@@ -57,6 +61,7 @@ class Llama(nn.Module):
   attention: str = "xla"
   matmul: str = ""  # the decoder layers' projections: "" (dtype) | "fp8" (inference: layers.Dense)
   fused_qkv: bool = False  # one q/k/v projection per layer (needs kv_heads == heads)
+  prune_last_layer: bool = True  # latents(): the last layer computes only the latent rows
 
   def setup(self):
     self.embed = nn.Embed(self.vocab_size, self.width, dtype=self.dtype, param_dtype=jnp.float32,
@@ -74,12 +79,14 @@ class Llama(nn.Module):
     self.reasoning_token = self.param("reasoning_token", init, (self.width,))
     self.cognition_token = self.param("cognition_token", init, (self.width,))
 
-  def decode(self, embeds, collect_at=None):
-    """embeds [B, S, D] -> (final-normed hidden [B, S, D], per-layer hidden at collect_at [L, B, D])."""
+  def decode(self, embeds, collect_at=None, out_rows=None):
+    """embeds [B, S, D] -> (final-normed hidden [B, S, D], per-layer hidden at collect_at [L, B, D]).
+
+    out_rows (int [B, R]): the last layer computes only these rows; hidden is [B, R, D]."""
     b, s, _ = embeds.shape
     positions = jnp.broadcast_to(jnp.arange(s)[None], (b, s))
     x = sharding.constrain(embeds, ("batch", "length", "act_embed"))
-    x, per_layer = self.layers(x, positions, collect_at)
+    x, per_layer = self.layers(x, positions, collect_at, out_rows=out_rows)
     return self.final_norm(x), per_layer
 
   def __call__(self, tokens):
@@ -93,9 +100,13 @@ class Llama(nn.Module):
       raise ValueError(f"llm.reasoning_layer={self.reasoning_layer} is outside 1..{self.depth}")
     seq, p_rea, p_cog = multimodal_sequence(self.embed(tokens), token_mask, vis_embeds,
                                             self.reasoning_token, self.cognition_token)
-    h, per_layer = self.decode(seq, collect_at=p_rea)
+    if self.prune_last_layer:
+      h, per_layer = self.decode(seq, collect_at=p_rea, out_rows=jnp.stack([p_rea, p_cog], axis=1))
+      f_cog = h[:, 1]
+    else:
+      h, per_layer = self.decode(seq, collect_at=p_rea)
+      f_cog = jnp.take_along_axis(h, p_cog[:, None, None], axis=1)[:, 0]
     f_rea = per_layer[self.reasoning_layer - 1]
-    f_cog = jnp.take_along_axis(h, p_cog[:, None, None], axis=1)[:, 0]
     return f_rea.astype(jnp.float32), f_cog.astype(jnp.float32)
 
 
@@ -115,4 +126,5 @@ def make_llm(model_cfg, lm_head: bool = False) -> Llama:
                norm_eps=l.norm_eps, reasoning_layer=l.reasoning_layer, lm_head=lm_head,
                dtype=_dtype(m.dtype), scan=m.scan_layers, remat=m.remat, attention=m.attention,
                scan_unroll=bool(m.get("scan_unroll", False)), matmul=l.get("matmul", ""),
-               fused_qkv=fuses_qkv(m), name="llm")
+               fused_qkv=fuses_qkv(m), prune_last_layer=bool(l.get("prune_last_layer", True)),
+               name="llm")
