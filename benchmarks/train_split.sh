@@ -12,30 +12,37 @@
 #  torch_eager_ckpt    CogACT's setting, the 1.5x target's reference (same call, same card);
 #  jax_dan_shadow      jax_dan_cast_once with model.kernel_shadow: the bf16 kernels cast in the
 #                      optimizer update, not in a pass of their own (predicted -2 to -4 ms);
-#  jax_unrolled_dan_shadow      the same with model.scan_layers=false: no scan update-slices,
+#  jax_dan_shadow_prune the same with llm.prune_last_layer (now the default; every row before
+#                      turns it off, to compare with sessions 10-20): the last LLM layer's q/o
+#                      and MLP on the 2 latent rows only, 7.2% fewer step FLOPs (predicted -20
+#                      to -25 ms);
+#  jax_unrolled_dan_shadow      jax_dan_shadow_prune with model.scan_layers=false: no scan update-slices,
 #                      zero-filled gradient stacks or loop copies (~23 ms of session 10's
 #                      profile), a longer compile, so it comes after the references;
 #  jax_dan_cast_once_lt         the scanned best with GEMMs through cuBLASLt (bias / GELU
 #                      epilogues); the first row cut if time runs short.
 # If the four levers save what is predicted (~9, ~6, ~3 and ~20 ms), the pipelined step is
-# ~315 ms on an H100: 58% MFU and 1.55x eager + checkpointing (60% needs ~303 ms).
+# ~315 ms on an H100: 58% MFU and 1.55x eager + checkpointing (60% needs ~303 ms); pruning
+# takes it to ~292 ms and ~1.67x (MFU unchanged: the FLOPs it skips are no longer counted).
 # On an H200 (TORCH_NOCKPT=1) the torch.compile reference without checkpointing runs first.
 #   OUT=/tmp/out bash benchmarks/train_split.sh
 set -u
 OUT=${OUT:-/tmp/train_split}
 mkdir -p "$OUT"
 C="--config=bridge --config.model.llm.depth=8 --batch 32 --steps 20 --warmup 2"
+P="--config.model.llm.prune_last_layer=false"
 EXTRA=()
 if [ "${TORCH_NOCKPT:-0}" = 1 ]; then
   EXTRA=(--run "torch_compile_regional=torch:--mode compile_regional")
 fi
 python3 benchmarks/compare.py --env-check --log "$OUT/log.txt" --json "$OUT/results.json" \
   --deadline "${DEADLINE:-560}" --timeout 300 --common "$C" "${EXTRA[@]}" \
-  --run "jax_dots=jax:--config.model.remat=dots" \
-  --run "jax_dots_cast_once=jax:--config.model.remat=dots --config.model.cast_kernels_once=true" \
-  --run "jax_dan_cast_once=jax:--config.model.remat=dots_attention_norms --config.model.cast_kernels_once=true --profile=/tmp/tp" \
+  --run "jax_dots=jax:--config.model.remat=dots $P" \
+  --run "jax_dots_cast_once=jax:--config.model.remat=dots --config.model.cast_kernels_once=true $P" \
+  --run "jax_dan_cast_once=jax:--config.model.remat=dots_attention_norms --config.model.cast_kernels_once=true --profile=/tmp/tp $P" \
   --run "torch_compile_regional_ckpt=torch:--mode compile_regional_ckpt" \
   --run "torch_eager_ckpt=torch:--mode eager_ckpt" \
-  --run "jax_dan_shadow=jax:--config.model.remat=dots_attention_norms --config.model.kernel_shadow=true" \
+  --run "jax_dan_shadow=jax:--config.model.remat=dots_attention_norms --config.model.kernel_shadow=true $P" \
+  --run "jax_dan_shadow_prune=jax:--config.model.remat=dots_attention_norms --config.model.kernel_shadow=true" \
   --run "jax_unrolled_dan_shadow=jax:--config.model.remat=dots_attention_norms --config.model.scan_layers=false --config.model.kernel_shadow=true" \
   --run "jax_dan_cast_once_lt=jax:--config.model.remat=dots_attention_norms --config.model.cast_kernels_once=true XLA_FLAGS+=--xla_gpu_enable_cublaslt=true"
