@@ -13,24 +13,23 @@
 #  staged_pack  Policy(staged=True, pack_args=True): four programs dispatched back to back
 #           (DINOv2; SigLIP + projector; LLM + router; the routed head), so the host prepares
 #           each one's arguments while the device runs the one before, each packed;
-#  fp8u_t46_nomerge  fp8_unfused, 46-token field, with XLA's dot-merger pass off: the deviceless
-#           H100 compile (session 23) shows the merger concatenating the fp8 gate/up (and the
-#           separate q/k/v) weights into one matrix on every call, ~8.9 GB of copies per call
-#           (bf16 escapes it: its merged size is over the merger's limit, and q/k/v are fused at
-#           load), likely most of session 10's "+1.8 ms of quantization"; predicted -1.5 to -3
-#           ms against the fp8u_t46 row;
-#  staged   the same unpacked (the first program takes 327 of the 1,098 arrays);
-#  pack     Policy(pack_args=True): the 630 small leaves (biases, norms, layer scales) as two
-#           buffers, 470 program arguments instead of 1,098 (the host prepares each one per
-#           call: ~2.5 ms before the graph launch in session 10);
 #  fp8u_t46 the LLM's projections as FP8 GEMMs with model.llm.matmul=fp8_unfused (the quantized
 #           activation materialised before each GEMM, so the MLP's FP8 GEMMs stay on cuBLASLt
 #           instead of Triton fusions: session 10's ran no faster than bf16, while q/k/v and o
 #           on cuBLASLt ran 1.5-1.7x) and a 46-token text field (304 LLM positions, a multiple
-#           of 16: cuBLASLt's FP8 GEMM needs no pad of its input and slice of its output);
+#           of 16: cuBLASLt's FP8 GEMM needs no pad of its input and slice of its output).
+#           Since session 24 fp8 fuses gate/up and q/k/v at load (llm.fused_gate_up): the
+#           deviceless compile (session 23) showed XLA's dot merger concatenating those fp8
+#           weights on every call, ~8.9 GB of copies (~3 ms), likely most of session 10's
+#           "+1.8 ms of quantization"; fused, the program moves 16.6 GB (bf16: 22.8). Predicted
+#           1.5-2.5 ms under the bf16 base row;
+#  fp8_t46  the same with model.llm.matmul=fp8 (the quantization fused into Triton GEMMs);
+#  staged   staged_pack unpacked (the first program takes 327 of the 1,098 arrays);
+#  pack     Policy(pack_args=True): the 630 small leaves (biases, norms, layer scales) as two
+#           buffers, 470 program arguments instead of 1,098 (the host prepares each one per
+#           call: ~2.5 ms before the graph launch in session 10);
 #  cublaslt GEMMs through cuBLASLt (xla_gpu_enable_cublaslt, off by default), whose epilogues
 #           take a bias and tanh-GELU: one elementwise kernel fewer per DiT and SigLIP MLP;
-#  fp8_t46  the same with model.llm.matmul=fp8 (the quantization fused into Triton GEMMs);
 #  fp8      fp8 with the 48-token field (session 10: GEMMs -1.7 ms, quantization +1.8 ms);
 #  xla      XLA attention (the old default), for the same-process difference;
 #  exhaustive  xla_gpu_exhaustive_tiling_search: the Triton GEMM autotuner tries every tile
@@ -50,12 +49,11 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null
 timeout "${LIMIT:-570}" python3 benchmarks/inference_latency.py --configs=bridge --batch-sizes=1 \
   --iters=20 --unroll=on --profile=/tmp/prof --out="$OUT/inf.json" ${BASE_ARGS---policy-only} \
   --variant "staged_pack=--policy-only --staged --pack-args" \
-  --variant "fp8u_t46_nomerge=--policy-only --config.model.llm.matmul=fp8_unfused --text-buckets=46 --compiler-option=xla_disable_hlo_passes=dot-merger" \
+  --variant "fp8u_t46=--policy-only --config.model.llm.matmul=fp8_unfused --text-buckets=46" \
+  --variant "fp8_t46=--policy-only --config.model.llm.matmul=fp8 --text-buckets=46" \
   --variant "staged=--policy-only --staged" \
   --variant "pack=--policy-only --pack-args" \
-  --variant "fp8u_t46=--policy-only --config.model.llm.matmul=fp8_unfused --text-buckets=46" \
   --variant "cublaslt=--policy-only --compiler-option=xla_gpu_enable_cublaslt=true" \
-  --variant "fp8_t46=--policy-only --config.model.llm.matmul=fp8 --text-buckets=46" \
   --variant "fp8=--policy-only --config.model.llm.matmul=fp8" \
   --variant "xla=--policy-only --config.model.attention=xla" \
   --variant "exhaustive=--policy-only --compiler-option=xla_gpu_exhaustive_tiling_search=true" \

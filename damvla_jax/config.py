@@ -64,7 +64,13 @@ def llama(size: str = "7B") -> dict:
   scan_unroll: unroll the LLM's layer scan alone into a straight-line program over the same
   stacked params (model.scan_unroll does it for every stack): no per-layer loop, slicing or
   zero-filled residual stacks in the train step, at the price of a longer compile
-  (docs/benchmarks.md, session 23)."""
+  (docs/benchmarks.md, session 23).
+
+  fused_gate_up: the SwiGLU gate and up projections as one [D, 2, F] projection per layer
+  (layers.fuse_gate_up's layout). Inference with fp8 GEMMs turns it on (with model.fused_qkv)
+  and Policy fuses the trained params at load: otherwise XLA's dot merger joins the two fp8
+  GEMMs by concatenating their weights on every call (docs/benchmarks.md, session 24).
+  Training keeps separate projections (the checkpoint layout)."""
   width, depth, heads, kv_heads, mlp = {
       "7B": (4096, 32, 32, 32, 11008),
       "13B": (5120, 40, 40, 40, 13824),
@@ -72,7 +78,7 @@ def llama(size: str = "7B") -> dict:
   }[size]
   return dict(vocab_size=32064, width=width, depth=depth, heads=heads, kv_heads=kv_heads,
               mlp_dim=mlp, rope_theta=10000.0, norm_eps=1e-5, reasoning_layer=2, matmul="",
-              prune_last_layer=True, prune_tail="slice", scan_unroll=False)
+              prune_last_layer=True, prune_tail="slice", scan_unroll=False, fused_gate_up=False)
 
 
 def dit(size: str = "B") -> dict:
@@ -134,8 +140,8 @@ def base_config() -> ConfigDict:
   # between steps and is checkpointed with the state (+2 bytes per stacked kernel parameter).
   m.kernel_shadow = False
   # The towers' and the LLM's q/k/v as one [D, 3, N, H] projection per layer (layers.fuse_qkv's
-  # layout); the LLM's only where it has as many kv heads as heads and no fp8 GEMMs
-  # (llm.fuses_qkv). The unrolled inference program turns it on and Policy fuses the trained
+  # layout); the LLM's only where it has as many kv heads as heads (llm.fuses_qkv). The
+  # unrolled inference program and fp8 inference turn it on and Policy fuses the trained
   # params at load; training keeps separate projections (the checkpoint layout).
   m.fused_qkv = False
   # none | nothing_saveable | dots | dots_attention | dots_attention_norms | qkv_proj_out |

@@ -175,8 +175,11 @@ def quantize_params(config, params):
   if llm is not None and any(getattr(p[-1], "key", None) == "kernel_fp8"
                              for p, _ in jax.tree_util.tree_flatten_with_path(llm)[0]):
     return params
-  # the fp8 LLM's param shapes: an abstract init of the LLM alone (not the towers and heads)
-  lm = llm_lib.make_llm(config.model)
+  # the fp8 LLM's param shapes in the checkpoint layout (separate projections: program_params
+  # fuses them after quantizing): an abstract init of the LLM alone (not the towers and heads)
+  m = as_config(config.model.to_dict())
+  m.fused_qkv, m.llm.fused_gate_up = False, False
+  lm = llm_lib.make_llm(m)
   target = jax.eval_shape(lambda r: nn.meta.unbox(lm.init(r, jnp.zeros((1, 2), jnp.int32))["params"]),
                           jax.random.key(0))
   out = dict(params)
@@ -414,6 +417,8 @@ def program_params(config, fn_config, params, param_dtype: str | None, *, unstac
                            fp32_subtrees(config, param_dtype)))
   fused = fused_subtrees(fn_config)  # separate q / k / v -> one projection per layer
   params = {k: layers.fuse_qkv(v) if k in fused else v for k, v in params.items()}
+  if fn_config.model.llm.get("fused_gate_up", False) and "llm" in params:
+    params["llm"] = layers.fuse_gate_up(params["llm"])
   return unstack_layers(params) if unstack else params
 
 
@@ -456,19 +461,29 @@ def inference_config(config, unroll: bool):
   a while loop (a host round trip per iteration and no fusion across layers): at batch 1 the
   ~150 loop iterations of towers + LLM + 10 DDIM steps x DiT layers dominate the latency.
   The unrolled program and model.head.kernel=pallas also imply head.fused_qkv, and the
-  unrolled program model.fused_qkv (the towers' and, without GQA or fp8, the LLM's): one q/k/v
+  unrolled program model.fused_qkv (the towers' and, without GQA, the LLM's): one q/k/v
   projection per layer, whose params Policy fuses at load (fused_subtrees). XLA merges the
   three GEMMs anyway; what goes is one slicing fusion per layer (-0.3 ms for the heads' 120
-  on an H100, docs/benchmarks.md session 6) and 2-4 program arguments per layer."""
+  on an H100, docs/benchmarks.md session 6) and 2-4 program arguments per layer.
+  model.llm.matmul=fp8 implies model.fused_qkv and llm.fused_gate_up, scanned or not: XLA's
+  merge of fp8 GEMMs concatenates their weights on every call."""
   pallas = config.model.head.get("kernel", "xla") == "pallas"
-  if not unroll and not (pallas and not config.model.head.fused_qkv):
+  fp8 = config.model.llm.get("matmul", "") in layers.FP8_MODES
+  if not unroll and not fp8 and not (pallas and not config.model.head.fused_qkv):
     return config
   c = as_config(config.to_dict())
   if unroll:
     c.model.scan_layers = False
     c.model.diffusion.ddim_unroll = True
     c.model.fused_qkv = True
-  c.model.head.fused_qkv = True  # one [D, 3, N, H] q/k/v matrix: Policy fuses the heads' params
+  if fp8:
+    # Fused fp8 projections (q/k/v, gate/up), joined at load: else XLA's dot merger, which
+    # joins GEMMs that share an input, concatenates their fp8 weights on every call (~8.9 GB
+    # per call at 7B, docs/benchmarks.md session 23). Same values: one column scale each.
+    c.model.fused_qkv = True
+    c.model.llm.fused_gate_up = True
+  if unroll or pallas:
+    c.model.head.fused_qkv = True  # one [D, 3, N, H] q/k/v matrix: Policy fuses the heads' params
   return c
 
 

@@ -220,15 +220,15 @@ def test_fused_qkv_dit_equals_separate_projections():
 def test_fused_qkv_llm_and_towers_equal_separate_projections():
   """model.fused_qkv (the unrolled inference layout): the LLM without grouped-query attention
   and the vision towers read one q/k/v projection per layer; fuse_qkv maps the trained
-  params onto it and the whole VLM's latents are the same. GQA and fp8 LLMs keep theirs."""
+  params onto it and the whole VLM's latents are the same. GQA LLMs keep theirs."""
   from damvla_jax.model import layers
   over = ["--config.model.llm.kv_heads=4", "--config.model.scan_layers=false"]
   cfg = C.load_config("debug", over)
   fcfg = C.load_config("debug", over + ["--config.model.fused_qkv=true"])
   assert llm.fuses_qkv(fcfg.model) and not llm.fuses_qkv(cfg.model)
   assert not llm.fuses_qkv(C.load_config("debug", ["--config.model.fused_qkv=true"]).model)  # GQA
-  assert not llm.fuses_qkv(C.load_config("debug", over + ["--config.model.fused_qkv=true",
-                                                          "--config.model.llm.matmul=fp8"]).model)
+  assert llm.fuses_qkv(C.load_config("debug", over + ["--config.model.fused_qkv=true",
+                                                      "--config.model.llm.matmul=fp8"]).model)
   sep, fused = damvla.build_model(cfg), damvla.build_model(fcfg)
   inputs = damvla.init_inputs(cfg, 2)
   params = nn.meta.unbox(sep.init(jax.random.key(0), *inputs)["params"])
@@ -387,6 +387,50 @@ def test_fp8_llm_runs_fp8_products_on_converted_params_and_fails_clearly_otherwi
   del broken["layers"]["layers"]["block"]["mlp"]["up"]["dense"]["kernel"]
   with pytest.raises(ValueError, match="layers/layers/block/mlp/up/dense has no 'kernel'"):
     layers.quantize_fp8(broken, target)
+
+
+def test_fused_projections_equal_separate_ones_float_and_fp8():
+  """llm.fused_gate_up and fused q/k/v, in float and fp8: layers.fuse_gate_up / fuse_qkv map
+  separate projections (fp8: quantized kernels and their column scales, joined without
+  requantizing) onto one projection each, and the LLM's output is the same. The fp8 layer body
+  then holds 4 fp8 products (qkv, o, gate_up, down), not 7: nothing left for XLA's dot merger
+  to concatenate on every call. Projections of different shapes (GQA) do not fuse."""
+  from damvla_jax.model import layers
+  mha = ["--config.model.llm.kv_heads=4"]
+  fuse = ["--config.model.fused_qkv=true", "--config.model.llm.fused_gate_up=true"]
+  fp8 = ["--config.model.llm.matmul=fp8"]
+  make = lambda over: llm.make_llm(C.load_config("debug", mha + over).model)
+  m, mf, m8, m8f = make([]), make(fuse), make(fp8), make(fp8 + fuse)
+  tok = jax.random.randint(jax.random.key(1), (2, 12), 0, 1000)
+  shapes = lambda mod: nn.meta.unbox(jax.eval_shape(lambda: mod.init(jax.random.key(0), tok)["params"]))
+  p = nn.meta.unbox(m.init(jax.random.key(0), tok)["params"])
+  fuse_all = lambda t: layers.fuse_gate_up(layers.fuse_qkv(t))
+  pf = fuse_all(p)
+  block = pf["layers"]["layers"]["block"]
+  assert sorted(block["mlp"]) == ["down", "gate_up"] and sorted(block["attn"]) == ["o", "qkv"]
+  assert block["mlp"]["gate_up"]["dense"]["kernel"].shape == (3, 64, 2, 160)  # [L, E, 2, F]
+  np.testing.assert_array_equal(block["mlp"]["gate_up"]["dense"]["kernel"][:, :, 1],
+                                p["layers"]["layers"]["block"]["mlp"]["up"]["dense"]["kernel"])
+  assert jax.tree.map(jnp.shape, pf) == jax.tree.map(jnp.shape, shapes(mf))
+  h = np.asarray(m.apply({"params": p}, tok)[0])
+  np.testing.assert_allclose(np.asarray(mf.apply({"params": pf}, tok)[0]), h, atol=2e-5, rtol=1e-5)
+  p8 = layers.quantize_fp8(p, shapes(m8))
+  p8f = fuse_all(p8)
+  g8 = p8f["layers"]["layers"]["block"]["mlp"]["gate_up"]["dense"]
+  assert g8["kernel_fp8"].dtype == jnp.float8_e4m3fn and g8["kernel_fp8"].shape == (3, 320, 64)
+  sep = p8["layers"]["layers"]["block"]["mlp"]
+  np.testing.assert_array_equal(g8["kernel_scale"][:, 160:], sep["up"]["dense"]["kernel_scale"])
+  assert jax.tree.map(lambda x: (x.shape, x.dtype), p8f) == jax.tree.map(
+      lambda x: (x.shape, x.dtype), shapes(m8f))
+  h8 = np.asarray(m8.apply({"params": p8}, tok)[0])
+  assert float(np.abs(h8 - h).max()) > 1e-3  # fp8 is not the float model...
+  np.testing.assert_allclose(np.asarray(m8f.apply({"params": p8f}, tok)[0]), h8, atol=2e-5, rtol=1e-5)
+  text = jax.jit(lambda p_, t: m8f.apply({"params": p_}, t)).lower(p8f, tok).as_text()
+  f8_dots = [l for l in text.splitlines() if "dot_general" in l and "xf8E4M3FN>, tensor" in l]
+  assert len(f8_dots) == 4, f8_dots  # qkv o gate_up down, once in the scanned layer body
+  gqa = nn.meta.unbox(llm.make_llm(C.load_config("debug").model).init(jax.random.key(0), tok)["params"])
+  with pytest.raises(ValueError, match="grouped-query attention"):
+    layers.fuse_qkv(gqa)
 
 
 def test_cast_kernels_once_gives_the_same_loss_and_gradients_with_bf16_layer_stacks():

@@ -304,9 +304,15 @@ def test_from_checkpoint_round_trip(setup, tokenizer_path, tmp_path):
   # FP8 LLM GEMMs for inference: the checkpoint's (float) params restored, quantized at load
   fp8 = P.Policy.from_checkpoint(str(tmp_path), param_dtype="bfloat16",
                                  overrides=["--config.model.llm.matmul=fp8"])
-  dense = fp8.params["llm"]["layers"]["layers"]["block"]["mlp"]["down"]["dense"]
+  mlp = fp8.params["llm"]["layers"]["layers"]["block"]["mlp"]
+  dense = mlp["down"]["dense"]
   assert dense["kernel_fp8"].dtype == jnp.float8_e4m3fn and dense["kernel_scale"].dtype == jnp.float32
   assert "kernel" not in dense and fp8.params["llm"]["embed"]["embedding"].dtype == jnp.bfloat16
+  # gate and up joined at load (inference_config: fp8 implies llm.fused_gate_up), so XLA's dot
+  # merger has no fp8 weights to concatenate per call; the debug LLM's GQA keeps q / k / v apart
+  assert sorted(mlp) == ["down", "gate_up"] and fp8._fn.config.model.llm.fused_gate_up
+  assert mlp["gate_up"]["dense"]["kernel_fp8"].shape[1] == 2 * cfg.model.llm.mlp_dim
+  assert "q" in fp8.params["llm"]["layers"]["layers"]["block"]["attn"]
   a8 = fp8.act(_image(6), INSTRUCTIONS[1], key=key)
   ab = bf16.act(_image(6), INSTRUCTIONS[1], key=key)
   assert a8["actions"].shape == (16, 7) and np.all(np.isfinite(a8["actions"]))

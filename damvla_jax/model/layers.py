@@ -160,7 +160,9 @@ class Dense(nn.Module):
     k = math.prod(x.shape[x.ndim - n_in:])
     f = math.prod(features)
     ax = tuple(self.kernel_axes)
-    w_axes = (ax[n_in], ax[0]) if ax else ()  # [F, K] named by the first out and in axes
+    # [F, K] named by the first named output axis (a fused projection's stacking axis is
+    # unnamed) and the first input axis
+    w_axes = (next((a for a in ax[n_in:] if a), None), ax[0]) if ax else ()
     # A trained kernel under this name means the params were not converted: fail clearly
     # rather than read zeros.
     if self.has_variable("params", "dense") and "kernel" in self.variables["params"]["dense"]:
@@ -410,6 +412,7 @@ class Mlp(nn.Module):
   kind: str = "gelu"  # gelu | gelu_tanh | swiglu
   use_bias: bool = True
   matmul: str = ""  # Dense.matmul of the projections
+  fused_gate_up: bool = False  # swiglu: one [embed, 2, hidden] projection (fuse_gate_up's layout)
   dtype: Dtype = jnp.float32
 
   @nn.compact
@@ -417,8 +420,13 @@ class Mlp(nn.Module):
     d = x.shape[-1]
     dense = functools.partial(Dense, use_bias=self.use_bias, dtype=self.dtype, matmul=self.matmul)
     if self.kind == "swiglu":
-      h = nn.silu(dense(self.hidden, kernel_axes=("embed", "mlp"), name="gate")(x))
-      h = h * dense(self.hidden, kernel_axes=("embed", "mlp"), name="up")(x)
+      if self.fused_gate_up:
+        gu = dense((2, self.hidden), kernel_axes=("embed", None, "mlp"), name="gate_up")(x)
+        gate, up = gu[..., 0, :], gu[..., 1, :]
+      else:
+        gate = dense(self.hidden, kernel_axes=("embed", "mlp"), name="gate")(x)
+        up = dense(self.hidden, kernel_axes=("embed", "mlp"), name="up")(x)
+      h = nn.silu(gate) * up
     else:
       h = dense(self.hidden, kernel_axes=("embed", "mlp"), name="up")(x)
       h = nn.gelu(h, approximate=(self.kind == "gelu_tanh"))
@@ -442,6 +450,7 @@ class Block(nn.Module):
   causal: bool = False
   attention: str = "xla"
   fused_qkv: bool = False
+  fused_gate_up: bool = False  # Mlp.fused_gate_up
   matmul: str = ""  # Dense.matmul of every projection ("fp8": inference only)
   dtype: Dtype = jnp.float32
 
@@ -462,27 +471,56 @@ class Block(nn.Module):
       h = h * self.param("ls1", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
     x = x + h
     h = Mlp(self.mlp_dim, kind=self.mlp, use_bias=self.use_bias, matmul=self.matmul,
-            dtype=self.dtype, name="mlp")(checkpoint_name(norm(name="norm2")(x), "norm_out"))
+            fused_gate_up=self.fused_gate_up, dtype=self.dtype, name="mlp")(checkpoint_name(norm(name="norm2")(x), "norm_out"))
     if self.layerscale:
       h = h * self.param("ls2", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
     return x + h
 
 
-def fuse_qkv(tree):
-  """Params of separate q / k / v projections -> the fused_qkv layout, wherever an attention
-  subtree holds all three (scanned stacks too: leading axes are kept). kernel [..., E, N, H] x3
-  -> [..., E, 3, N, H]; bias [..., N, H] x3 -> [..., 3, N, H]. Anything else is unchanged."""
+def fuse_projections(tree, names: tuple[str, ...], fused: str, n_out: int):
+  """Params of Dense layers `names` that read the same input -> one Dense `fused` whose output
+  has a new axis of len(names) before the n_out feature axes, wherever a subtree holds all of
+  them (scanned stacks too: leading axes are kept). Float params: kernel [..., E, *out] ->
+  [..., E, n, *out], bias [..., *out] -> [..., n, *out]. fp8 params (quantize_fp8's layout):
+  kernel_fp8 [..., F, K] and kernel_scale [..., F] concatenated along F, which is what the
+  fused fp8 Dense reads (its columns in the same order, each with its own scale), so nothing
+  is requantized. Anything else is unchanged. Raises ValueError naming the subtree if the
+  parts differ in shape."""
   if not isinstance(tree, dict):
     return tree
-  if not all(isinstance(tree.get(n), dict) for n in ("q", "k", "v")):
-    return {k: fuse_qkv(v) for k, v in tree.items()}
-  parts = [tree[n]["dense"] for n in ("q", "k", "v")]
-  if len({p["kernel"].shape for p in parts}) != 1:
-    raise ValueError(f"fuse_qkv: q / k / v kernels differ in shape "
-                     f"({[tuple(p['kernel'].shape) for p in parts]}): grouped-query attention")
-  out = {k: fuse_qkv(v) for k, v in tree.items() if k not in ("q", "k", "v")}
-  out["qkv"] = {"dense": {name: jnp.stack([p[name] for p in parts], axis=-3) for name in parts[0]}}
+  if not all(isinstance(tree.get(n), dict) and "dense" in tree[n] for n in names):
+    return {k: fuse_projections(v, names, fused, n_out) for k, v in tree.items()}
+  parts = [tree[n]["dense"] for n in names]
+  shapes = [{k: tuple(v.shape) for k, v in p.items()} for p in parts]
+  if any(s != shapes[0] for s in shapes):
+    raise ValueError(f"fuse_projections: {'/'.join(names)} differ in shape ({shapes}); "
+                     f"only equal projections fuse into '{fused}'")
+  def join(name):
+    leaves = [p[name] for p in parts]
+    if name == "kernel_fp8":
+      return jnp.concatenate(leaves, axis=-2)
+    if name == "kernel_scale":
+      return jnp.concatenate(leaves, axis=-1)
+    return jnp.stack(leaves, axis=-(n_out + 1))  # kernel / bias
+  out = {k: fuse_projections(v, names, fused, n_out) for k, v in tree.items() if k not in names}
+  out[fused] = {"dense": {name: join(name) for name in parts[0]}}
   return out
+
+
+def fuse_qkv(tree):
+  """Separate q / k / v projections -> the fused_qkv layout (Attention.fused_qkv: one
+  [..., E, 3, N, H] kernel, float or fp8; fuse_projections). Grouped-query attention (k / v
+  narrower than q) raises ValueError."""
+  try:
+    return fuse_projections(tree, ("q", "k", "v"), "qkv", 2)
+  except ValueError as e:
+    raise ValueError(f"fuse_qkv: q / k / v differ in shape: grouped-query attention ({e})") from None
+
+
+def fuse_gate_up(tree):
+  """A SwiGLU MLP's gate and up projections -> Mlp.fused_gate_up's layout (one [..., E, 2, F]
+  kernel, float or fp8; fuse_projections)."""
+  return fuse_projections(tree, ("gate", "up"), "gate_up", 1)
 
 
 def _is_stacked_kernel(path) -> bool:

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from damvla_jax import sharding
-from damvla_jax.model.layers import FP8_MODES, Dense, Norm, Stack, _dtype, partitioned
+from damvla_jax.model.layers import Dense, Norm, Stack, _dtype, partitioned
 
 
 def multimodal_sequence(text_embeds, token_mask, vis_embeds, rea_embed, cog_embed):
@@ -61,6 +61,7 @@ class Llama(nn.Module):
   attention: str = "xla"
   matmul: str = ""  # the decoder layers' projections: "" (dtype) | "fp8" (inference: layers.Dense)
   fused_qkv: bool = False  # one q/k/v projection per layer (needs kv_heads == heads)
+  fused_gate_up: bool = False  # one gate/up projection per layer (layers.Mlp.fused_gate_up)
   prune_last_layer: bool = True  # latents(): the last layer computes only the latent rows
   prune_tail: str = "slice"  # how a scanned stack runs that layer: layers.Stack.row_tail
 
@@ -71,7 +72,7 @@ class Llama(nn.Module):
                  norm="rmsnorm", norm_eps=self.norm_eps, mlp="swiglu", use_bias=False,
                  use_rope=True, rope_theta=self.rope_theta, causal=True,
                  attention=self.attention, matmul=self.matmul, fused_qkv=self.fused_qkv,
-                 dtype=self.dtype)
+                 fused_gate_up=self.fused_gate_up, dtype=self.dtype)
     self.layers = Stack(self.depth, block, scan=self.scan, remat=self.remat, scan_unroll=self.scan_unroll,
                         row_tail=self.prune_tail)
     self.final_norm = Norm("rmsnorm", eps=self.norm_eps, dtype=self.dtype)
@@ -114,11 +115,10 @@ class Llama(nn.Module):
 
 def fuses_qkv(model_cfg) -> bool:
   """Whether the LLM runs one q/k/v projection per layer: model.fused_qkv, where the LLM has as
-  many kv heads as heads (no grouped-query attention) and no fp8 GEMMs (whose quantized
-  kernels keep the separate projections' layout)."""
+  many kv heads as heads (no grouped-query attention). fp8 too: layers.fuse_qkv joins the
+  quantized kernels and their column scales."""
   l = model_cfg.llm
-  return (bool(model_cfg.get("fused_qkv", False)) and int(l.kv_heads) == int(l.heads)
-          and l.get("matmul", "") not in FP8_MODES)
+  return bool(model_cfg.get("fused_qkv", False)) and int(l.kv_heads) == int(l.heads)
 
 
 def make_llm(model_cfg, lm_head: bool = False) -> Llama:
@@ -129,6 +129,7 @@ def make_llm(model_cfg, lm_head: bool = False) -> Llama:
                dtype=_dtype(m.dtype), scan=m.scan_layers, remat=m.remat, attention=m.attention,
                scan_unroll=bool(m.get("scan_unroll", False) or l.get("scan_unroll", False)),
                matmul=l.get("matmul", ""),
-               fused_qkv=fuses_qkv(m), prune_last_layer=bool(l.get("prune_last_layer", True)),
+               fused_qkv=fuses_qkv(m), fused_gate_up=bool(l.get("fused_gate_up", False)),
+               prune_last_layer=bool(l.get("prune_last_layer", True)),
                prune_tail=l.get("prune_tail", "slice"),
                name="llm")
