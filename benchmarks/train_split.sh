@@ -11,6 +11,9 @@
 #  torch_eager_ckpt    CogACT's setting, the 1.5x target's reference (same call, same card);
 #  jax_dan_shadow_prune the same as the first row with the LLM scanned: est 318.0 ms;
 #  torch_compile_regional_ckpt  the torch.compile reference that fits an 80 GB card;
+#  jax_llm_unroll_mubf16  the first row with Adam's first moment in bf16 (optim.mu_dtype,
+#                      big_vision's option): 10.7 GB less optimizer traffic, est 295.3 ms
+#                      (session 24);
 #  jax_dots            remat `dots`, no pruning: session 10's best (375.8 ms synced, 349.4
 #                      busy on an H100), to tie this call to it; est 341.9 ms;
 #  jax_dan_shadow_prune_cond   llm.prune_tail=cond (one scan, a lax.cond in its last
@@ -40,6 +43,7 @@ python3 benchmarks/compare.py --env-check --log "$OUT/log.txt" --json "$OUT/resu
   --run "torch_eager_ckpt=torch:--mode eager_ckpt" \
   --run "jax_dan_shadow_prune=jax:$S" \
   --run "torch_compile_regional_ckpt=torch:--mode compile_regional_ckpt" \
+  --run "jax_llm_unroll_mubf16=jax:$S --config.model.llm.scan_unroll=true --config.optim.mu_dtype=bfloat16" \
   --run "jax_dots=jax:--config.model.remat=dots $P" \
   --run "jax_dan_shadow_prune_cond=jax:$S --config.model.llm.prune_tail=cond" \
   --run "jax_dan_shadow=jax:$S $P" \
