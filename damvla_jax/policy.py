@@ -864,7 +864,8 @@ class Policy:
                 action_dim=self.action_dim, unnorm_key=self.unnorm_key,
                 heads=list(damvla.head_names(self.config.ablation)),
                 has_tokenizer=self.tokenizer is not None, max_text_len=self.max_text_len,
-                text_buckets=list(self.text_buckets),
+                text_buckets=list(self.text_buckets), staged=self.staged, pack_args=self.pack_args,
+                llm_matmul=str(self.config.model.llm.get("matmul", "")),
                 checkpoint_step=getattr(self, "checkpoint_step", None))
 
 

@@ -259,7 +259,8 @@ def start_in_thread(policy, **kwargs) -> tuple[PolicyServer, Any]:
 def make_policy(args, overrides: Sequence[str]):
   from damvla_jax import policy as policy_lib
   kw = dict(unnorm_key=args.unnorm_key, param_dtype=args.param_dtype,
-            text_buckets=tuple(int(k) for k in args.text_buckets.split(",") if k.strip()))
+            text_buckets=tuple(int(k) for k in args.text_buckets.split(",") if k.strip()),
+            staged=args.staged, pack_args=args.pack_args)
   if args.checkpoint:
     # --config.* overrides change the checkpoint's config for inference, e.g.
     # --config.model.llm.matmul=fp8 (FP8 LLM GEMMs, the weights quantized at load)
@@ -268,7 +269,9 @@ def make_policy(args, overrides: Sequence[str]):
   import jax
   from damvla_jax import config as config_lib
   config = config_lib.load_config(args.config, overrides)
-  params = policy_lib.init_params(config, jax.random.key(args.seed), param_dtype=args.param_dtype)
+  # random weights in the layout training writes (fp8 overrides are quantized from them at load)
+  params = policy_lib.init_params(policy_lib.trained_config(config), jax.random.key(args.seed),
+                                  param_dtype=args.param_dtype)
   tokenizer = args.tokenizer
   if tokenizer is None:  # a random model: any tokenizer will do; train one on the sim's strings
     import tempfile
@@ -311,6 +314,10 @@ def main(argv: Sequence[str] | None = None) -> None:
   p.add_argument("--warmup", default="", help="HxW to compile every batch bucket for at start, e.g. 224x224")
   p.add_argument("--text-buckets", default="", help="text-field sizes, e.g. 16,32: the LLM skips "
                  "the padding of shorter prompts (Policy(text_buckets=); one program per size)")
+  p.add_argument("--staged", action="store_true", help="four programs dispatched back to back "
+                 "(Policy(staged=)); with --pack-args the fastest 7B path measured (docs/inference.md)")
+  p.add_argument("--pack-args", action="store_true", help="small params packed into one buffer per "
+                 "dtype (Policy(pack_args=)): fewer program arguments per call")
   args = p.parse_args(rest)
   args.config = name
   if bool(args.checkpoint) == bool(args.random_init):

@@ -160,9 +160,12 @@ def _free_port():
 
 
 def test_cli_serves_random_init_debug_model():
+  """The CLI with the fastest 7B settings measured (docs/inference.md): staged and packed
+  programs, fp8 LLM GEMMs, a text bucket."""
   port = _free_port()
   cmd = [sys.executable, "-m", "damvla_jax.serve", "--config=debug", "--random-init", "--host=127.0.0.1",
-         f"--port={port}", "--buckets=1", "--text-buckets=24", "--config.model.head.depth=1"]
+         f"--port={port}", "--buckets=1", "--text-buckets=24", "--config.model.head.depth=1",
+         "--staged", "--pack-args", "--config.model.llm.matmul=fp8"]
   proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
   try:
     deadline = time.time() + 240
@@ -177,6 +180,7 @@ def test_cli_serves_random_init_debug_model():
     with client_lib.PolicyClient("127.0.0.1", port, timeout=240) as c:
       assert c.metadata["config"] == "debug" and c.metadata["unnorm_key"] is None
       assert c.metadata["text_buckets"] == [24]
+      assert c.metadata["staged"] and c.metadata["pack_args"] and c.metadata["llm_matmul"] == "fp8"
       out = c.act(_image(5, 64, 64), "put eggplant into yellow basket")
       assert out["actions"].shape == (16, 7) and np.all(np.abs(out["actions"]) <= 1.0)
   finally:
