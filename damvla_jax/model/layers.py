@@ -471,7 +471,8 @@ class Block(nn.Module):
       h = h * self.param("ls1", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
     x = x + h
     h = Mlp(self.mlp_dim, kind=self.mlp, use_bias=self.use_bias, matmul=self.matmul,
-            fused_gate_up=self.fused_gate_up, dtype=self.dtype, name="mlp")(checkpoint_name(norm(name="norm2")(x), "norm_out"))
+            fused_gate_up=self.fused_gate_up, dtype=self.dtype, name="mlp")(
+                checkpoint_name(norm(name="norm2")(x), "norm_out"))
     if self.layerscale:
       h = h * self.param("ls2", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
     return x + h
