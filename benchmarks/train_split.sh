@@ -1,45 +1,48 @@
 #!/usr/bin/env bash
-# Issue 8, one device call (up to 10 min): the 7B-shaped train step (8 LLM layers, batch 32)
-# in JAX variants and the PyTorch references, one process each, same card (compare.py).
-# Rows, in order of value: ~6 fit in one call. Session 24 (H200, docs/benchmarks.md) measured
-# the first one at 291.9 ms pipelined (56.0% MFU, 1.03x torch.compile, 1.51x eager + ckpt) and
-# 335.4 ms waiting on every step: the host's per-step Thunks::Initialize (48 ms, CUDA-graph
-# updates) is exposed then.
-#  jax_llm_unroll_mubf16  remat `dots_attention_norms`, kernel shadow, pruned last layer
-#                      (slice), the LLM's scan unrolled (model.llm.scan_unroll), Adam's first
-#                      moment in bf16 (optim.mu_dtype): profiled;
+# Issue 8, one device call (up to 10 min): the 7B-shaped train step (8 LLM layers, batch
+# $BATCH, default 32) in JAX variants and the PyTorch references, one process each, same card
+# (compare.py). Rows, in order of value: ~6 fit in one call. Session 24 (H200,
+# docs/benchmarks.md) measured jax_llm_unroll_mubf16 at 291.9 ms pipelined (56.0% MFU, 1.03x
+# torch.compile, 1.51x eager + ckpt) and 335.4 ms waiting on every step: the host's per-step
+# Thunks::Initialize (48 ms, CUDA-graph updates) is exposed then.
+#  jax_unroll_mubf16   remat `dots_attention_norms`, kernel shadow, pruned last layer (slice),
+#                      every scan unrolled (model.scan_unroll: towers, LLM, heads), Adam's first
+#                      moment in bf16 (optim.mu_dtype): profiled. Deviceless H100 estimate
+#                      275.5 ms (against 295.3 for jax_llm_unroll_mubf16); its compile is
+#                      ~2.5 min since Trainer.init runs the rolled model (session 25);
 #  torch_compile_regional  (H200 only, TORCH_NOCKPT=1) torch.compile without checkpointing;
 #  torch_eager_ckpt    CogACT's setting, the 1.5x target's reference (same call, same card);
-#  jax_llm_unroll_mubf16_nocmdbuf  the first row with no CUDA graphs (command buffers off):
-#                      no per-step graph update on the host, each kernel launched instead.
-#                      Predicted: synced within ~10 ms of pipelined; pipelined +0-10 ms;
+#  jax_unroll_mubf16_nocmdbuf  the first row with no CUDA graphs (command buffers off): no
+#                      per-step graph update on the host, each kernel launched instead.
+#                      Predicted: synced within ~10 ms of pipelined;
+#  jax_llm_unroll_mubf16  the towers' and heads' scans kept (session 24's best row);
 #  torch_compile_regional_ckpt  the torch.compile reference that fits an 80 GB card;
 #  jax_llm_unroll      fp32 first moment (session 24: 293.7 ms pipelined, 340.2 synced);
-#  jax_dan_shadow_prune the LLM scanned (session 24: 304.7 / 344.1);
+#  jax_dan_shadow_prune every scan kept (session 24: 304.7 / 344.1);
 #  jax_dots            remat `dots`, no pruning: session 10's best (375.8 ms synced, 349.4
 #                      busy on an H100);
 #  jax_dan_shadow_prune_cond   llm.prune_tail=cond: deviceless est. 38 ms behind slice;
-#  jax_dan_shadow      no pruning; jax_dots_cast_once / jax_dan_cast_once (sessions 10-18);
-#  jax_scan_unroll     every scan unrolled (model.scan_unroll): est 280.4 ms on an H100, but a
-#                      ~10 min compile, so last.
-#   OUT=/tmp/out bash benchmarks/train_split.sh
+#  jax_dan_shadow      no pruning; jax_dots_cast_once / jax_dan_cast_once (sessions 10-18).
+#   OUT=/tmp/out [BATCH=64] bash benchmarks/train_split.sh
 set -u
 OUT=${OUT:-/tmp/train_split}
 mkdir -p "$OUT"
-C="--config=bridge --config.model.llm.depth=8 --batch 32 --steps 20 --warmup 2"
+C="--config=bridge --config.model.llm.depth=8 --batch ${BATCH:-32} --steps 20 --warmup 2"
 P="--config.model.llm.prune_last_layer=false"
 S="--config.model.remat=dots_attention_norms --config.model.kernel_shadow=true"
 U="--config.model.llm.scan_unroll=true"
+A="--config.model.scan_unroll=true --config.optim.mu_dtype=bfloat16"
 EXTRA=()
 if [ "${TORCH_NOCKPT:-0}" = 1 ]; then
   EXTRA=(--run "torch_compile_regional=torch:--mode compile_regional")
 fi
 python3 benchmarks/compare.py --env-check --log "$OUT/log.txt" --json "$OUT/results.json" \
   --deadline "${DEADLINE:-560}" --timeout 300 --common "$C" \
-  --run "jax_llm_unroll_mubf16=jax:$S $U --config.optim.mu_dtype=bfloat16 --profile=/tmp/tp" \
+  --run "jax_unroll_mubf16=jax:$S $A --profile=/tmp/tp" \
   "${EXTRA[@]}" \
   --run "torch_eager_ckpt=torch:--mode eager_ckpt" \
-  --run "jax_llm_unroll_mubf16_nocmdbuf=jax:$S $U --config.optim.mu_dtype=bfloat16 XLA_FLAGS+=--xla_gpu_enable_command_buffer=" \
+  --run "jax_unroll_mubf16_nocmdbuf=jax:$S $A XLA_FLAGS+=--xla_gpu_enable_command_buffer=" \
+  --run "jax_llm_unroll_mubf16=jax:$S $U --config.optim.mu_dtype=bfloat16" \
   --run "torch_compile_regional_ckpt=torch:--mode compile_regional_ckpt" \
   --run "jax_llm_unroll=jax:$S $U" \
   --run "jax_dan_shadow_prune=jax:$S" \
@@ -47,5 +50,4 @@ python3 benchmarks/compare.py --env-check --log "$OUT/log.txt" --json "$OUT/resu
   --run "jax_dan_shadow_prune_cond=jax:$S --config.model.llm.prune_tail=cond" \
   --run "jax_dan_shadow=jax:$S $P" \
   --run "jax_dots_cast_once=jax:--config.model.remat=dots --config.model.cast_kernels_once=true $P" \
-  --run "jax_dan_cast_once=jax:--config.model.remat=dots_attention_norms --config.model.cast_kernels_once=true $P" \
-  --run "jax_scan_unroll=jax:$S --config.model.scan_unroll=true"
+  --run "jax_dan_cast_once=jax:--config.model.remat=dots_attention_norms --config.model.cast_kernels_once=true $P"

@@ -115,12 +115,28 @@ def make_optimizer(config) -> optax.GradientTransformation:
   return tx
 
 
+def rolled_config(config):
+  """`config` with every layer scan rolled (model.scan_unroll, model.llm.scan_unroll off):
+  the same param tree and values, a small program. `config` itself when nothing is unrolled."""
+  m = config.model
+  if not (m.get("scan_unroll", False) or m.llm.get("scan_unroll", False)):
+    return config
+  rolled = config.copy_and_resolve_references()
+  with rolled.unlocked():
+    rolled.model.scan_unroll = False
+    rolled.model.llm.scan_unroll = False
+  return rolled
+
+
 class Trainer:
   """Holds the model, optimiser, mesh and the jitted init / train step for one config."""
 
   def __init__(self, config, mesh):
     self.config, self.mesh = config, mesh
     self.model = damvla.build_model(config)
+    # Init builds the same params with every scan rolled: unrolling only changes the lowering
+    # (config.py, scan_unroll), and an unrolled init program is minutes of XLA fusion work.
+    self.init_model = damvla.build_model(rolled_config(config))
     self.tx = make_optimizer(config)
     with sharding.use_mesh(mesh):
       abstract = jax.eval_shape(self._init_boxed, jax.random.key(0))
@@ -136,7 +152,7 @@ class Trainer:
 
   # -- init -------------------------------------------------------------------------------
   def _init_boxed(self, rng):
-    params = self.model.init(rng, *damvla.init_inputs(self.config, 1))["params"]
+    params = self.init_model.init(rng, *damvla.init_inputs(self.config, 1))["params"]
     return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=self.tx.init(params))
 
   def _init(self, rng):

@@ -67,6 +67,27 @@ def test_train_step_on_mesh_matches_single_device(reference):
   np.testing.assert_allclose(losses["mesh"], losses["one"], rtol=1e-4)
 
 
+def test_unrolled_config_inits_the_same_params_through_a_rolled_program(reference):
+  """With every scan unrolled (model.scan_unroll), Trainer.init runs the rolled model: the same
+  params as the scanned config, bit for bit, from a program that keeps its layer loops (an
+  unrolled init cost ~6.5 of a 9.6-minute GPU compile of the 7B train step)."""
+  cfg, params, _, _ = reference
+  unrolled = C.load_config("debug", ["--config.model.scan_unroll=true"])
+  trainer = step.Trainer(unrolled, sharding.make_mesh(dict(data=1, fsdp=1, tensor=1), jax.devices()[:1]))
+  assert step.rolled_config(cfg) is cfg
+  assert not trainer.init_model.model_cfg.scan_unroll and trainer.model.model_cfg.scan_unroll
+  got = jax.device_get(trainer.init(jax.random.key(0)).params)
+  assert jax.tree.structure(got) == jax.tree.structure(params)
+  for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(params)):
+    np.testing.assert_array_equal(a, b)
+  rolled = step.Trainer(cfg, trainer.mesh)
+  whiles = lambda f, *a: f.lower(*a).as_text().count("stablehlo.while")
+  key, spec = jax.random.key(0), B.batch_spec(cfg)
+  assert whiles(trainer.init, key) == whiles(rolled.init, key)
+  assert whiles(trainer.train_step, trainer.abstract_state, spec) < whiles(
+      rolled.train_step, rolled.abstract_state, spec)
+
+
 def test_make_mesh_errors():
   with pytest.raises(ValueError, match="needs 6 devices"):
     sharding.make_mesh(dict(data=2, fsdp=3, tensor=1))
