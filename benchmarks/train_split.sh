@@ -7,14 +7,14 @@
 # Thunks::Initialize (48 ms, CUDA-graph updates) is exposed then.
 #  jax_unroll_mubf16   remat `dots_attention_norms`, kernel shadow, pruned last layer (slice),
 #                      every scan unrolled (model.scan_unroll: towers, LLM, heads), Adam's first
-#                      moment in bf16 (optim.mu_dtype): profiled. Deviceless H100 estimate
-#                      275.5 ms (against 295.3 for jax_llm_unroll_mubf16); its compile is
-#                      ~2.5 min since Trainer.init runs the rolled model (session 25);
+#                      moment in bf16 (optim.mu_dtype): profiled. Session 25 (H200): 276.9 ms
+#                      pipelined at batch 32 (59.9% MFU), 512.9 at BATCH=64 (63.3%, 1.09x
+#                      torch.compile, 1.63x eager + ckpt); compiles in ~4-5 min on the card;
 #  torch_compile_regional  (H200 only, TORCH_NOCKPT=1) torch.compile without checkpointing;
 #  torch_eager_ckpt    CogACT's setting, the 1.5x target's reference (same call, same card);
 #  jax_unroll_mubf16_nocmdbuf  the first row with no CUDA graphs (command buffers off): no
 #                      per-step graph update on the host, each kernel launched instead.
-#                      Predicted: synced within ~10 ms of pipelined;
+#                      Session 25, BATCH=64: 522.8 ms synced, 516.3 pipelined;
 #  jax_llm_unroll_mubf16  the towers' and heads' scans kept (session 24's best row);
 #  torch_compile_regional_ckpt  the torch.compile reference that fits an 80 GB card;
 #  jax_llm_unroll      fp32 first moment (session 24: 293.7 ms pipelined, 340.2 synced);
