@@ -28,9 +28,12 @@ from damvla_jax import distributed, fileio, logging_utils, sharding
 from damvla_jax import step as step_lib
 
 # Fields that may change between runs in one workdir (loop length, logging, the mesh layout:
-# orbax restores onto any mesh). Anything else differing means "another experiment".
+# orbax restores onto any mesh; how the same params and math are lowered: remat policy and
+# scan unrolling, docs/training.md "Speed on one GPU"). Anything else differing means
+# "another experiment".
 MAY_DIFFER = ("num_steps", "log_every", "checkpoint_every", "keep_checkpoints", "eval_every",
-              "eval_episodes", "eval_max_steps", "mesh", "data.num_workers", "init_from")
+              "eval_episodes", "eval_max_steps", "mesh", "data.num_workers", "init_from",
+              "model.remat", "model.scan_unroll", "model.llm.scan_unroll")
 
 
 class NonFiniteError(FloatingPointError):

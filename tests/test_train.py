@@ -95,6 +95,22 @@ def test_refuses_workdir_of_another_config(two_step_run, tmp_path):
   assert json.loads((wd / "config.json").read_text())["data"]["shuffle_buffer"] == 17
 
 
+def test_lowering_choices_may_differ_on_resume_and_the_experiment_may_not():
+  """Resuming may switch the remat policy or scan unrolling (same params, same math, another
+  program); a changed model or optimizer field is another experiment."""
+  from damvla_jax import config as config_lib, train
+  old = json.loads(json.dumps(config_lib.load_config("debug").to_dict()))
+  fast = config_lib.load_config("debug", ["--config.model.remat=dots_attention_norms",
+                                          "--config.model.scan_unroll=true",
+                                          "--config.model.llm.scan_unroll=true",
+                                          "--config.num_steps=9"])
+  assert train.config_differences(old, json.loads(json.dumps(fast.to_dict()))) == []
+  other = config_lib.load_config("debug", ["--config.model.scan_unroll=true",
+                                           "--config.model.llm.depth=4", "--config.optim.lr=0.5"])
+  assert train.config_differences(old, json.loads(json.dumps(other.to_dict()))) == [
+      "model.llm.depth", "optim.lr"]
+
+
 def test_nan_stops_before_checkpoint(tmp_path):
   """A huge lr (a real override) blows up the params; the run stops naming the step and the
   non-finite state is never checkpointed."""
