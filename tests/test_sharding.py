@@ -67,6 +67,25 @@ def test_train_step_on_mesh_matches_single_device(reference):
   np.testing.assert_allclose(losses["mesh"], losses["one"], rtol=1e-4)
 
 
+def test_fast_settings_give_the_reference_loss_and_grads_on_a_mesh(reference):
+  """The fastest measured single-GPU settings (docs/training.md: bf16, remat
+  dots_attention_norms, every scan unrolled, the bf16 kernel shadow), sharded over
+  (data=2, fsdp=4): the loss and gradients, through the kernels the optimizer state holds, are
+  the float32 single-device reference's to bf16 precision."""
+  _, params, batch, (ref_metrics, ref_grads) = reference
+  fast = ["--config.model.dtype=bfloat16", "--config.model.remat=dots_attention_norms",
+          "--config.model.scan_unroll=true", "--config.model.kernel_shadow=true",
+          "--config.optim.mu_dtype=bfloat16"]
+  t = step.Trainer(C.load_config("debug", fast), sharding.make_mesh(MESHES[0]))
+  state = t.init_from_params(jax.device_put(params, t.state_shardings.params))
+  fn = jax.jit(lambda p, k, b: t.loss_and_grads(p, b, jax.random.key(7), k))
+  with sharding.use_mesh(t.mesh):
+    metrics, grads = jax.device_get(fn(state.params, state.opt_state.kernels, t.put_batch(batch)))
+  np.testing.assert_allclose(metrics["loss"], ref_metrics["loss"], rtol=1e-4)  # measured 1e-7
+  diff = optax.tree.norm(jax.tree.map(lambda a, b: a - b, grads, ref_grads))
+  assert float(diff) <= 2e-2 * float(optax.tree.norm(ref_grads)), float(diff)  # measured 0.5%
+
+
 def test_unrolled_config_inits_the_same_params_through_a_rolled_program(reference):
   """With every scan unrolled (model.scan_unroll), Trainer.init runs the rolled model: the same
   params as the scanned config, bit for bit, from a program that keeps its layer loops (an
