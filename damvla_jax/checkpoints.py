@@ -2,7 +2,8 @@
 
   WORKDIR/checkpoints/<step>/
     state/    the full TrainState (step, params, optimizer state)      -> resume
-    params/   the params alone (fp32, same tree as state.params)       -> inference / init_from
+    params/   the params a policy runs (fp32, state.params' tree; their EMA -> inference / init_from
+              when optim.ema_decay > 0)
     assets/   config.json (resolved config), dataset_statistics.json,
               tokenizer.model (when config.data.tokenizer names a file) -> policy / serving
     data/     process_<i>-of-<n>.json: each process's data-iterator state -> exact resume
@@ -181,7 +182,7 @@ class Checkpointer:
     """Starts an async save of step `step`; returns once device arrays are copied off device."""
     self.manager.save(step, args=ocp.args.Composite(**{
         STATE: ocp.args.StandardSave(state),
-        PARAMS: ocp.args.StandardSave(state.params),
+        PARAMS: ocp.args.StandardSave(state.eval_params),
         ASSETS: FilesSave(assets),
         DATA: ProcessJsonSave(data_state),
     }), force=True)

@@ -177,7 +177,11 @@ def base_config() -> ConfigDict:
   c.optim = ConfigDict(dict(lr=2e-5, weight_decay=0.0, b1=0.9, b2=0.999, eps=1e-8,
                             grad_clip=1.0, warmup_steps=0, freeze="",
                             decay="constant", final_lr_ratio=0.1,
-                            mu_dtype=""))  # "" = the params' dtype; "bfloat16": big_vision's option
+                            mu_dtype="",  # "" = the params' dtype; "bfloat16": big_vision's option
+                            # > 0: keep an exponential moving average of the params (float32,
+                            # warmed up: step.ema_decay); checkpoints' params/ item, which
+                            # policies and init_from read, is then the EMA.
+                            ema_decay=0.0))
 
   # Data (SPEC §2).
   d = c.data = ConfigDict()
@@ -197,6 +201,9 @@ def base_config() -> ConfigDict:
   d.mjx_episodes_per_task = 8
   d.mjx_image_size = 64
   d.mjx_record_batch = 0  # envs per recording rollout (0 = all episodes at once)
+  d.mjx_dart_noise = 0.0  # DART: std (m) of the expert's executed-translation noise; clean labels
+  d.mjx_max_steps = 60  # a recorded episode's step limit (unfinished ones are re-drawn, counted)
+  d.mjx_expert_max_step = 0.0  # the expert's largest translation per step (m); 0 = its own 0.035
   d.cache_dir = ""  # statistics / index / tokenizer cache; "" = $DAMVLA_CACHE or ~/.cache/damvla_jax
   d.tokenizer_vocab_size = 512  # corpus-trained tokenizer (when d.tokenizer == ""), <= llm vocab
   return c

@@ -29,6 +29,33 @@ class TrainState:
   step: jax.Array
   params: Any
   opt_state: Any
+  ema: Any = None  # exponential moving average of params (optim.ema_decay > 0), else None
+
+  @property
+  def eval_params(self):
+    """The params a policy should run: the EMA when training keeps one."""
+    return self.params if self.ema is None else self.ema
+
+
+def ema_decay(config, step: jax.Array) -> jax.Array:
+  """The EMA's decay at `step` (0-based count of updates done): optim.ema_decay, warmed up as
+  min(decay, (1 + step) / (10 + step)) so early averages do not remember the random init."""
+  d = float(config.optim.get("ema_decay", 0.0))
+  s = step.astype(jnp.float32)
+  return jnp.minimum(d, (1.0 + s) / (10.0 + s))
+
+
+def update_ema(ema, params, decay: jax.Array):
+  """ema <- decay * ema + (1 - decay) * params, in the EMA's dtype (float32)."""
+  return jax.tree.map(lambda e, p: (decay * e + (1.0 - decay) * p.astype(e.dtype)).astype(e.dtype),
+                      ema, params)
+
+
+def uses_ema(config) -> bool:
+  d = float(config.optim.get("ema_decay", 0.0))
+  if not 0.0 <= d < 1.0:
+    raise ValueError(f"config.optim.ema_decay must be in [0, 1) (0 = no EMA), got {d}")
+  return d > 0.0
 
 
 def learning_rate(config):
@@ -151,9 +178,13 @@ class Trainer:
                               donate_argnums=(0,))
 
   # -- init -------------------------------------------------------------------------------
+  def _new_state(self, params):
+    ema = jax.tree.map(lambda p: p, params) if uses_ema(self.config) else None
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=self.tx.init(params),
+                      ema=ema)
+
   def _init_boxed(self, rng):
-    params = self.init_model.init(rng, *damvla.init_inputs(self.config, 1))["params"]
-    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=self.tx.init(params))
+    return self._new_state(self.init_model.init(rng, *damvla.init_inputs(self.config, 1))["params"])
 
   def _init(self, rng):
     with sharding.use_mesh(self.mesh):
@@ -161,8 +192,7 @@ class Trainer:
 
   def init_from_params(self, params):
     """A fresh state (step 0, new optimiser state) around given params (e.g. converted weights)."""
-    fn = lambda p: TrainState(step=jnp.zeros((), jnp.int32), params=p, opt_state=self.tx.init(p))
-    return jax.jit(fn, in_shardings=(self.state_shardings.params,),
+    return jax.jit(self._new_state, in_shardings=(self.state_shardings.params,),
                    out_shardings=self.state_shardings)(params)
 
   # -- step -------------------------------------------------------------------------------
@@ -192,7 +222,8 @@ class Trainer:
       params = optax.apply_updates(state.params, updates)
       metrics["grad_norm"] = optax.tree.norm(grads)
       metrics["lr"] = learning_rate(self.config)(state.step)
-      return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
+      ema = None if state.ema is None else update_ema(state.ema, params, ema_decay(self.config, state.step))
+      return TrainState(step=state.step + 1, params=params, opt_state=opt_state, ema=ema), metrics
 
   def put_batch(self, batch: dict):
     """Single-process: places a host batch onto the mesh, batch axis over (data, fsdp)."""

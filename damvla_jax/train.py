@@ -14,6 +14,7 @@ import math
 import os
 import shutil
 import sys
+import time
 from typing import Sequence
 
 import numpy as np
@@ -36,6 +37,16 @@ MAY_DIFFER = ("num_steps", "log_every", "checkpoint_every", "keep_checkpoints", 
               "model.remat", "model.scan_unroll", "model.llm.scan_unroll")
 
 
+STOP_CHECK_EVERY = 10  # steps between looks at the clock (train(stop_at=...))
+
+
+def _agree(flag: bool) -> bool:
+  """True on every process if it is True on process 0 (one decision for all)."""
+  if jax.process_count() == 1:
+    return flag
+  return bool(multihost_utils.broadcast_one_to_all(np.asarray(flag)))
+
+
 class NonFiniteError(FloatingPointError):
   """The loss or gradients became NaN/Inf; raised before that state is checkpointed."""
 
@@ -54,6 +65,9 @@ def parse_args(argv: Sequence[str]):
   p.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (multi-host fallback)")
   p.add_argument("--num-processes", type=int, default=None)
   p.add_argument("--process-id", type=int, default=None)
+  p.add_argument("--max-seconds", type=float, default=None,
+                 help="stop after this many seconds of the loop, checkpointing first (re-run to "
+                      "resume): for preemptible or time-limited jobs")
   args = p.parse_args(rest)
   if name is None:
     p.error(f"--config=NAME is required; available: {', '.join(config_lib.available_configs())}")
@@ -65,13 +79,16 @@ def main(argv: Sequence[str] | None = None) -> None:
   distributed.initialize(args.coordinator, args.num_processes, args.process_id)
   config = config_lib.load_config(name, overrides)
   try:
-    train(config, args.workdir, overwrite=args.overwrite)
+    stop_at = None if args.max_seconds is None else time.time() + args.max_seconds
+    train(config, args.workdir, overwrite=args.overwrite, stop_at=stop_at)
   except (NonFiniteError, WorkdirConflict) as e:
     raise SystemExit(f"damvla_jax.train: {e}") from None
 
 
-def train(config, workdir: str, *, overwrite: bool = False) -> dict:
-  """Runs (or resumes) training; returns the last step's metrics."""
+def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | None = None) -> dict:
+  """Runs (or resumes) training; returns the last step's metrics, with "step" (the last step
+  run) and "finished" (False when stopped at the wall-clock time `stop_at`, time.time()'s
+  clock, after checkpointing: running it again resumes there)."""
   workdir = os.path.abspath(os.path.expanduser(workdir))
   if config.model.head.get("kernel", "xla") != "xla":
     raise ValueError(f"model.head.kernel={config.model.head.kernel!r} is an inference kernel "
@@ -147,14 +164,18 @@ def train(config, workdir: str, *, overwrite: bool = False) -> dict:
   # metrics, so the host queues steps ahead of the device. Non-finite values are caught at
   # the next step that reads them, and parameters are checked before every save.
   sync_every_step = jax.default_backend() == "cpu"
+  finished, step = True, start
   try:
     for step in range(start + 1, config.num_steps + 1):
       state, metrics = trainer.train_step(state, put_batch(next(data_iter)))
       speed.tick()
       log.advance()
-      is_log = step % config.log_every == 0 or step == config.num_steps or step == start + 1
+      # Every process must agree to stop at the same step (they all save it).
+      out_of_time = stop_at is not None and step % STOP_CHECK_EVERY == 0 and _agree(time.time() >= stop_at)
+      is_log = (step % config.log_every == 0 or step == config.num_steps or step == start + 1
+                or out_of_time)
       is_eval = bool(config.eval_every) and step % config.eval_every == 0
-      is_save = step % config.checkpoint_every == 0 or step == config.num_steps
+      is_save = step % config.checkpoint_every == 0 or step == config.num_steps or out_of_time
       if not (sync_every_step or is_log or is_eval or is_save):
         continue
       last = {k: float(host(v)) for k, v in metrics.items()}
@@ -165,16 +186,21 @@ def train(config, workdir: str, *, overwrite: bool = False) -> dict:
       if is_log:
         log.log(step, {**last, **speed.rate()})
       if is_eval and evaluator is not None:
-        log.log(step, {f"eval/{k}": v for k, v in evaluator(state.params, step).items()})
+        log.log(step, {f"eval/{k}": v for k, v in evaluator(state.eval_params, step).items()})
       if is_save:
-        if not bool(host(all_finite(state.params))):
+        if not bool(host(all_finite((state.params, state.ema)))):
           raise NonFiniteError(f"step {step}: parameters contain NaN/Inf; not checkpointed "
                                f"(last checkpoint: step {ckpt.latest_step()})")
         ckpt.save(step, state, data_state=data_iter.get_state(), assets=assets)
+      if out_of_time:
+        finished = step == config.num_steps
+        log.info(f"stopping at step {step} of {config.num_steps} (time limit); checkpointed, "
+                 "re-run to resume")
+        break
   finally:
     ckpt.close()  # waits for the in-flight async save
     log.close()
-  return last
+  return {**last, "step": step, "finished": finished}
 
 
 # ----------------------------------------------------------------------------------------
@@ -241,9 +267,7 @@ def make_data(config, batch_sharding):
   from damvla_jax.data import pipeline
   if config.data.name == "mjx_widowx":  # the embedded default: recorded once if missing
     from damvla_jax.sim import demos
-    demos.ensure_dataset(config.data.data_dir, config.data.mjx_episodes_per_task,
-                         config.data.mjx_image_size, split=config.data.split,
-                         batch_size=config.data.mjx_record_batch or None)
+    demos.ensure_for_config(config.data)
   handles = pipeline.open_datasets(config, config.data.split)
   tokenizer = pipeline.make_tokenizer(config, handles)
   it = pipeline.make_dataset(config, split=config.data.split, process_index=jax.process_index(),
