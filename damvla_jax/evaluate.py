@@ -11,7 +11,9 @@ function the training loop calls for in-loop validation: it takes any policy obj
   policy.step(state, obs, key) -> (state, action float32[N, 7] un-normalised, Bridge convention)
 
 and returns {"tasks": {name: {"success", "episodes", "grasped", "on_target", "released",
-"progress", "instruction"}}, "average": mean success over tasks}.
+"progress", "instruction", and the failure rates "close_attempted", "closed_on_nothing",
+"dropped", "first_close_dist_mm" (median ee-object distance at the first close)}},
+"average": mean success over tasks, "episodes": {name: [...] per episode, task by task}}.
 """
 
 from __future__ import annotations
@@ -33,11 +35,17 @@ from damvla_jax.sim import rollout as rollout_lib
 from damvla_jax.sim import tasks as tasks_lib
 
 
+RATES = ("success", "grasped", "on_target", "released", "on_target_ever", "progress",
+         "close_attempted", "closed_on_nothing", "dropped")
+EPISODE_KEYS = ("success", "grasped", "close_attempted", "closed_on_nothing", "dropped",
+                "first_close_dist")  # kept per episode (the paired comparisons use "success")
+
+
 def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", episodes: int = 24,
              key: jax.Array | int = 0, image_size: int = 224,
              max_steps: int = rollout_lib.MAX_STEPS, *, batch_size: int | None = None,
              video_dir: str | None = None, videos_per_task: int = 1,
-             timings: dict | None = None) -> dict[str, Any]:
+             timings: dict | None = None, render_images: bool = True) -> dict[str, Any]:
   """Runs `episodes` randomised episodes of each task with `policy` and returns success rates.
 
   Args:
@@ -54,6 +62,8 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
     video_dir: if set, writes the first `videos_per_task` episodes of each task as GIF/MP4
       (MuJoCo's renderer when a GL backend works, else the in-loop JAX renderer).
     timings: optional dict that collects the rollout's timing breakdown (sim.rollout).
+    render_images: False for policies that read no image (the scripted expert, the
+      privileged-state policy): physics only, several times faster.
   """
   if isinstance(key, int):
     key = jax.random.key(key)
@@ -64,7 +74,7 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
   jobs = [(k, e) for k in ids for e in range(episodes)]
   bs = len(jobs) if batch_size is None else int(batch_size)
   fn = rollout_lib.make_rollout_fn(policy, image_size=image_size, max_steps=max_steps,
-                                   record=video_dir is not None)
+                                   record=video_dir is not None, render_images=render_images)
   metrics: dict[str, list] = {}
   t0 = time.time()
   for b, start in enumerate(range(0, len(jobs), bs)):
@@ -86,11 +96,16 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
   out: dict[str, Any] = {"tasks": {}}
   for k in ids:
     task, sel = tasks_lib.TASKS[k], task_of == k
+    dist = m["first_close_dist"][sel]
+    dist = dist[dist >= 0]
     out["tasks"][task.name] = {
         "instruction": task.instruction, "episodes": int(episodes),
-        **{name: float(m[name][sel].mean()) for name in
-           ("success", "grasped", "on_target", "released", "on_target_ever", "progress")}}
+        **{name: float(m[name][sel].mean()) for name in RATES},
+        "first_close_dist_mm": float(1000 * np.median(dist)) if len(dist) else None}
   out["average"] = float(np.mean([v["success"] for v in out["tasks"].values()]))
+  out["episodes"] = {name: (np.round(m[name], 4).tolist() if m[name].dtype.kind == "f"
+                            else m[name].astype(int).tolist()) for name in EPISODE_KEYS}
+  out["episode_task"] = [tasks_lib.TASKS[k].name for k in task_of]
   out["seconds"] = time.time() - t0
   out["image_size"], out["max_steps"] = int(image_size), int(max_steps)
   return out

@@ -38,3 +38,12 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, **dumps_kwargs) -> Path
   """`json.dumps(obj, **dumps_kwargs)` written with `atomic_write`. The encoding happens
   before anything touches the disk, so a value that cannot be encoded leaves no trace."""
   return atomic_write(path, json.dumps(obj, **dumps_kwargs))
+
+
+def atomic_write_npz(path: str | os.PathLike, arrays: dict) -> Path:
+  """`numpy.savez` of `arrays` written with `atomic_write` (the name is kept as given)."""
+  import io
+  import numpy as np
+  buf = io.BytesIO()
+  np.savez(buf, **arrays)
+  return atomic_write(path, buf.getvalue())

@@ -13,6 +13,9 @@ writes `DIR/mjx_widowx/1.0.0/` (features.json, dataset_info.json,
   steps/is_first, is_last, is_terminal, reward (1 on the last step), discount
   episode_metadata/file_path "mjx://<task>/<seed>/<i>", episode_id, has_image_0 ...
 
+and beside them recording.json (the settings) and privileged-<split>.npz (the simulator's
+object / target poses and task id at every step, for the privileged-state policy).
+
 Only successful episodes are kept (failed ones are re-drawn with new keys). Each episode ends
 a couple of steps after the expert has released the object and retreated.
 """
@@ -21,7 +24,7 @@ from __future__ import annotations
 
 import argparse
 
-from damvla_jax.sim.demos import DATASET_NAME, DATASET_VERSION, record_dataset
+from damvla_jax.sim.demos import DATASET_NAME, DATASET_VERSION, MAX_STEPS, record_dataset
 
 
 def main(argv=None) -> str:
@@ -31,22 +34,23 @@ def main(argv=None) -> str:
   p.add_argument("--image-size", "--image_size", type=int, default=64)
   p.add_argument("--tasks", default="all")
   p.add_argument("--seed", type=int, default=0)
-  p.add_argument("--max-steps", "--max_steps", type=int, default=40)
+  p.add_argument("--max-steps", "--max_steps", type=int, default=MAX_STEPS,
+                 help="an episode the expert has not finished by then is re-drawn (and counted)")
   p.add_argument("--batch-size", "--batch_size", type=int, default=None,
                  help="envs per rollout (default: all episodes at once)")
-  p.add_argument("--noise", type=float, default=0.0, help="expert translation noise std (m)")
+  p.add_argument("--noise", type=float, default=0.0,
+                 help="DART: std (m) of the noise on the executed translation; labels stay clean")
   p.add_argument("--split", default="train")
   p.add_argument("--name", default=DATASET_NAME)
   p.add_argument("--version", default=DATASET_VERSION)
   p.add_argument("--file-format", "--file_format", default="tfrecord", choices=("tfrecord", "array_record"))
-  p.add_argument("--num-shards", "--num_shards", type=int, default=1)
   a = p.parse_args(argv)
   if a.episodes_per_task < 1:
     p.error("--episodes-per-task must be >= 1")
   path = record_dataset(a.out, a.episodes_per_task, a.image_size, tasks=a.tasks, seed=a.seed,
                         max_steps=a.max_steps, batch_size=a.batch_size, noise=a.noise,
                         split=a.split, name=a.name, version=a.version,
-                        file_format=a.file_format, num_shards=a.num_shards)
+                        file_format=a.file_format)
   return str(path)
 
 

@@ -1,8 +1,9 @@
 """The MJX tabletop suite (issue 6): scene vs SPEC §4, FK, renderer, scripted experts, success
 checks, and the recorded dataset read back through the data pipeline.
 
-One jitted rollout (12 envs: 4 tasks x {expert, never closes, drops after lifting}) is compiled
-once per session and shared; everything else uses C MuJoCo or the small renderer jit.
+One jitted rollout (16 envs: 4 tasks x {expert, never closes, drops after lifting, closes on
+nothing}) is compiled once per session and shared; everything else uses C MuJoCo, the small
+renderer jit or the expert's step alone.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import mujoco
 from damvla_jax.sim import experts, render, rollout, scene, tasks
 
 N_TASKS = len(tasks.TASKS)
-MODES = (0,) * N_TASKS + (1,) * N_TASKS + (2,) * N_TASKS  # env i runs task i % 4, mode MODES[i]
+MODES = (0,) * N_TASKS + (1,) * N_TASKS + (2,) * N_TASKS + (3,) * N_TASKS  # env i: task i % 4, mode MODES[i]
 T = 40
 S = 64
 
@@ -138,6 +139,58 @@ def test_success_rejects_never_grasped_and_dropped(rolled):
   assert not m["on_target"][never | drop].any()
 
 
+def test_failure_metrics_name_what_went_wrong(rolled):
+  m, modes = rolled["metrics"], np.asarray(MODES)
+  ok, never, drop, early = (modes == k for k in range(4))
+  regrasped = rolled["policy_state"]["regrasps"] > 0
+  # the expert closes on its object, except a first try that missed (it then re-grasped)
+  assert m["close_attempted"][ok].all() and not m["closed_on_nothing"][ok & ~regrasped].any()
+  assert not m["dropped"][ok | drop].any()  # mode 2 opens the gripper: a release, not a slip
+  assert ((m["first_close_dist"][ok] >= 0) & (m["first_close_dist"][ok] < 0.02)).all(), m["first_close_dist"][ok]
+  assert not m["close_attempted"][never].any() and (m["first_close_dist"][never] == -1).all()
+  assert m["close_attempted"][early].all() and m["closed_on_nothing"][early].all()
+  assert (m["first_close_dist"][early] > 0.05).all() and not m["success"][early].any()
+  # without DART noise the expert's label is the action it executed
+  np.testing.assert_array_equal(rolled["label"], rolled["action"])
+
+
+def _expert_obs(n, ee, obj, task_id=0):
+  st = np.zeros((n, 7), np.float32)
+  st[:, :3], st[:, 6] = ee, 1.0
+  return {"state": jnp.asarray(st), "obj_pos": jnp.asarray(np.broadcast_to(obj, (n, 3)), jnp.float32),
+          "obj_yaw": jnp.zeros((n,)), "target_pos": jnp.tile(jnp.asarray([[0.3, -0.1, 0.0]]), (n, 1)),
+          "task_id": jnp.full((n,), task_id, jnp.int32), "step": jnp.int32(0)}
+
+
+def test_dart_executes_noisy_translation_and_labels_the_clean_action():
+  n, sigma = 512, 0.004
+  obj = np.array([0.3, 0.1, 0.013], np.float32)
+  obs = _expert_obs(n, obj + [0.0, 0.0, 0.075], obj)  # just above the hover point: small moves
+  clean, noisy = experts.ScriptedExpert(), experts.ScriptedExpert(noise=sigma)
+  key = jax.random.key(1)
+  _, a_clean = clean.step(clean.init(n), obs, key)
+  st, a_noisy = noisy.step(noisy.init(n), obs, key)
+  np.testing.assert_array_equal(np.asarray(st["label"]), np.asarray(a_clean))
+  np.testing.assert_array_equal(np.asarray(a_noisy)[:, 3:], np.asarray(a_clean)[:, 3:])
+  d = np.asarray(a_noisy - a_clean)[:, :3]
+  assert d.std() == pytest.approx(sigma, rel=0.1) and abs(d.mean()) < 5e-4
+  assert np.abs(np.asarray(a_noisy)[:, :3]).max() <= noisy.max_step + 1e-7
+
+
+def test_expert_regrasps_when_the_object_is_not_in_the_gripper():
+  obj = np.array([0.3, 0.1, 0.013], np.float32)
+  lost = _expert_obs(1, obj + [0.0, 0.0, 0.1], obj)  # carrying, the object still on the table
+  held = _expert_obs(1, obj + [0.0, 0.0, 0.01], obj)
+  for expert, obs, phase, regrasps in ((experts.ScriptedExpert(), lost, 0, 1),
+                                       (experts.ScriptedExpert(regrasp=False), lost, 4, 0),
+                                       (experts.ScriptedExpert(), held, 4, 0)):
+    s = dict(expert.init(1), phase=jnp.asarray([4], jnp.int32))
+    s, action = expert.step(s, obs, jax.random.key(0))
+    assert int(s["phase"][0]) == phase and int(s["regrasps"][0]) == regrasps
+    _, action = expert.step(s, obs, jax.random.key(0))
+    assert float(action[0, 6]) == (1.0 if phase == 0 else 0.0)  # re-grasping opens first
+
+
 def test_states_follow_actions(rolled):
   """Bridge relabels arm actions as state[t+1, :6] - state[t, :6]: the commanded deltas must
   be what the simulated end effector does (within tracking error)."""
@@ -174,19 +227,31 @@ def test_dataset_labels_replayed_open_loop_succeed(rolled):
   assert np.asarray(res["metrics"]["success"])[expert].all(), np.asarray(res["metrics"]["success"])
 
 
-def test_recorded_dataset_round_trips_through_data_pipeline(rolled, tmp_path):
-  data = pytest.importorskip("damvla_jax.data.rlds")
-  from damvla_jax.data import rlds_writer, transforms
+@pytest.fixture(scope="module")
+def recorded(rolled, tmp_path_factory):
+  """The expert episodes of `rolled` written as the embedded dataset (+ its privileged sidecar)."""
+  from damvla_jax.data import rlds_writer
   from damvla_jax.sim import demos as rec
+  tmp_path = tmp_path_factory.mktemp("recorded")
   todo = [int(k) if mode == 0 else -1 for k, mode in zip(rolled["task_ids"], MODES)]
   ok = [i for i, k in enumerate(todo) if k >= 0]
   sub = jax.tree.map(lambda x: x, rolled)
   sub["metrics"] = {k: np.where(np.asarray(todo) >= 0, v, False) for k, v in rolled["metrics"].items()}
-  eps = list(rec.episodes_from_result(sub, [max(k, 0) for k in todo]))
-  assert len(eps) == len(ok) == N_TASKS
+  priv = []
+  eps = list(rec.episodes_from_result(sub, [max(k, 0) for k in todo], privileged=priv))
+  assert len(eps) == len(ok) == len(priv) == N_TASKS
   path = rlds_writer.write_rlds_dataset(tmp_path, rec.DATASET_NAME, eps, split="train",
                                         version=rec.DATASET_VERSION, features="bridge_dataset",
                                         image_size=(S, S))
+  rec.write_privileged(path, "train", priv)
+  return tmp_path, path, eps, priv, ok
+
+
+def test_recorded_dataset_round_trips_through_data_pipeline(recorded):
+  data = pytest.importorskip("damvla_jax.data.rlds")
+  from damvla_jax.data import rlds_writer, transforms
+  from damvla_jax.sim import demos as rec
+  tmp_path, path, eps, priv, ok = recorded
   assert path == tmp_path / "mjx_widowx" / "1.0.0"
   ds = data.open_rlds(tmp_path, "mjx_widowx")
   assert len(ds) == N_TASKS
@@ -214,3 +279,39 @@ def test_recorded_dataset_round_trips_through_data_pipeline(rolled, tmp_path):
   batch_lib.validate(b, cfg, "mjx_widowx batch")
   assert np.all(np.abs(b["actions"][..., :6]) <= 1.0)
   assert set(np.unique(b["actions"][..., 6])) <= {0.0, 1.0}
+
+
+def test_privileged_sidecar_and_the_state_policy(rolled, recorded):
+  """privileged-train.npz matches the rollout step for step; the state policy reads it beside
+  the VLA's own chunk labels, trains, and acts in the rollout's policy interface; a later
+  split written into the same directory keeps the sidecar."""
+  from damvla_jax import config as config_lib, state_policy
+  from damvla_jax.data import rlds_writer
+  from damvla_jax.sim import demos as rec
+  tmp_path, path, eps, priv, ok = recorded
+  p = rec.load_privileged(path, "train")
+  lengths = [len(e["steps"]["action"]) for e in eps]
+  assert p["episode_lengths"].tolist() == lengths
+  first = np.cumsum([0] + lengths)[:-1]
+  for j, i in enumerate(ok):
+    np.testing.assert_array_equal(p["obj_pos"][first[j]:first[j] + lengths[j]], rolled["obs"]["obj_pos"][:lengths[j], i])
+    np.testing.assert_array_equal(p["state"][first[j]], rolled["obs"]["state"][0, i])
+  cfg = config_lib.load_config("sim", [f"--config.data.data_dir={tmp_path}",
+                                       f"--config.data.cache_dir={tmp_path / 'cache'}"])
+  d = state_policy.state_dataset(cfg)
+  n = sum(lengths)
+  assert d["features"].shape == (n, 28) and d["actions"].shape == (n, cfg.model.horizon, 7)
+  np.testing.assert_allclose(d["features"][:, 10:13], p["obj_pos"], atol=1e-6)  # obj xyz column
+  run = state_policy.train_state_policy(cfg, steps=200, batch=64, data=d)
+  assert run.report["final_loss"] < 0.5 * run.report["initial_loss"], run.report
+  pol = run.sim_policy()
+  obs = {k: jnp.asarray(rolled["obs"][k][0]) for k in ("state", "obj_pos", "obj_yaw", "target_pos")}
+  obs.update(task_id=jnp.asarray(rolled["task_ids"]), step=jnp.int32(0),
+             image=jnp.asarray(rolled["obs"]["image"][0]))
+  st, action = rollout._policy_step(pol, pol.init(len(MODES)), obs, jax.random.key(0))
+  assert action.shape == (len(MODES), 7) and np.isfinite(np.asarray(action)).all()
+  assert set(np.unique(np.asarray(action[:, 6]))) <= {0.0, 1.0}
+  # another split into the same directory: the train sidecar stays
+  rlds_writer.write_rlds_dataset(tmp_path, rec.DATASET_NAME, eps[:1], split="val",
+                                 version=rec.DATASET_VERSION, features="bridge_dataset", image_size=(S, S))
+  assert rec.load_privileged(path, "train")["episode_lengths"].tolist() == lengths

@@ -387,7 +387,8 @@ def write_rlds_dataset(out_root: str | os.PathLike, name: str, episodes: Iterabl
       "action": float32[T,7], "language_instruction": list[str] (T)}, "episode_metadata": {...}}`.
       Images may also be given as a list of T JPEG byte strings. Missing images are zeros;
       missing is_first/is_last/is_terminal/reward/discount follow RLDS conventions.
-    split: split name ("train", "val", ...). Other splits already in the directory are kept.
+    split: split name ("train", "val", ...). Other splits already in the directory are kept,
+      and so are other files beside the shards.
     version: dataset version directory.
     features: a `tfds.features.FeaturesDict`, a layout name ("bridge_dataset",
       "fractal20220817_data"), or None: the layout registered for `name`, else Bridge's.
@@ -438,6 +439,12 @@ def write_rlds_dataset(out_root: str | os.PathLike, name: str, episodes: Iterabl
           continue
         split_infos.append(s)
         for p in final.glob(f"{name}-{s['name']}.{file_format}-*"):
+          shutil.copy2(p, tmp / p.name)
+      # Other files beside the shards (a writer's sidecars, e.g. damvla_jax.sim.demos') stay.
+      ours = {"features.json", "dataset_info.json"}
+      for p in final.iterdir():
+        if p.is_file() and p.name not in ours and not (tmp / p.name).exists() and \
+            not p.name.startswith(f"{name}-{split}.{file_format}-"):
           shutil.copy2(p, tmp / p.name)
     features.save_config(os.fspath(tmp))
     (tmp / "dataset_info.json").write_text(

@@ -59,6 +59,14 @@ class EnvState:
   grasped: jax.Array      # bool[] object was ever lifted in the closed gripper
   progress: jax.Array     # float[] max over steps of 1 - d_xy/d_xy(0), clipped to [0, 1]
   on_target_ever: jax.Array  # bool[]
+  # Failure diagnostics (final_metrics): a close was commanded; the fingers closed fully on
+  # nothing; the object fell out of the still-closed gripper; ee-object distance when the first
+  # close was commanded (-1 if never); the object was held (lifted) at the previous step.
+  close_attempted: jax.Array  # bool[]
+  closed_on_nothing: jax.Array  # bool[]
+  dropped: jax.Array  # bool[]
+  first_close_dist: jax.Array  # float[] (m)
+  held: jax.Array  # bool[]
 
 
 def _quat_yaw(yaw: jax.Array) -> jax.Array:
@@ -121,9 +129,11 @@ def reset(model: mjx.Model, key: jax.Array, task_id: jax.Array) -> EnvState:
   data = mjx.forward(model, data)
   st = ee_state(data)
   d0 = jnp.linalg.norm(sample_pose["obj_pos"][:2] - sample_pose["target_pos"][:2])
+  no = jnp.bool_(False)
   return EnvState(data=data, q_cmd=q_ready, ee_target=st[:6], task_id=jnp.int32(task_id),
-                  step=jnp.int32(0), init_dist=d0, grasped=jnp.bool_(False),
-                  progress=jnp.float32(0.0), on_target_ever=jnp.bool_(False))
+                  step=jnp.int32(0), init_dist=d0, grasped=no, progress=jnp.float32(0.0),
+                  on_target_ever=no, close_attempted=no, closed_on_nothing=no, dropped=no,
+                  first_close_dist=jnp.float32(-1.0), held=no)
 
 
 def step(model: mjx.Model, env: EnvState, action: jax.Array) -> EnvState:
@@ -141,7 +151,7 @@ def step(model: mjx.Model, env: EnvState, action: jax.Array) -> EnvState:
   data = jax.lax.fori_loop(0, scene.SUBSTEPS, lambda _, d: mjx.step(model, d), data)
   env = dataclasses.replace(env, data=data, q_cmd=q_cmd, ee_target=jnp.concatenate([pos, rpy]),
                             step=env.step + 1)
-  return _update_metrics(env)
+  return _update_metrics(env, closing=action[6] < 0.5)
 
 
 def _metrics(env: EnvState) -> dict[str, jax.Array]:
@@ -150,14 +160,26 @@ def _metrics(env: EnvState) -> dict[str, jax.Array]:
   return tasks_lib.evaluate_state(env.task_id, obj, target_pos(env), st[:3], st[6])
 
 
-def _update_metrics(env: EnvState) -> EnvState:
+EMPTY_CLOSE_OPENING = 0.05  # gripper opening (of 1) below which nothing is between the pads
+
+
+def _update_metrics(env: EnvState, closing: jax.Array) -> EnvState:
+  """Accumulates the episode metrics after a step whose gripper command was `closing`."""
   m = _metrics(env)
   obj, _ = object_pose(env)
+  st = ee_state(env.data)
   d = jnp.linalg.norm(obj[:2] - target_pos(env)[:2])
   prog = jnp.clip(1.0 - d / jnp.maximum(env.init_dist, 1e-3), 0.0, 1.0)
-  return dataclasses.replace(env, grasped=env.grasped | m["lifted_grasp"],
-                             progress=jnp.maximum(env.progress, prog),
-                             on_target_ever=env.on_target_ever | m["on_target"])
+  first = closing & ~env.close_attempted
+  held = m["lifted_grasp"]
+  return dataclasses.replace(
+      env, grasped=env.grasped | held, progress=jnp.maximum(env.progress, prog),
+      on_target_ever=env.on_target_ever | m["on_target"],
+      close_attempted=env.close_attempted | closing,
+      closed_on_nothing=env.closed_on_nothing | (closing & (st[6] < EMPTY_CLOSE_OPENING)),
+      dropped=env.dropped | (env.held & closing & (jnp.linalg.norm(obj - st[:3]) > 0.035)),
+      first_close_dist=jnp.where(first, jnp.linalg.norm(obj - st[:3]), env.first_close_dist),
+      held=held)
 
 
 def observe(env: EnvState, renderer: render_lib.Renderer | None) -> dict[str, jax.Array]:
@@ -173,7 +195,9 @@ def observe(env: EnvState, renderer: render_lib.Renderer | None) -> dict[str, ja
 def final_metrics(env: EnvState) -> dict[str, jax.Array]:
   m = _metrics(env)
   return {"success": m["success"], "on_target": m["on_target"], "released": m["released"],
-          "grasped": env.grasped, "progress": env.progress, "on_target_ever": env.on_target_ever}
+          "grasped": env.grasped, "progress": env.progress, "on_target_ever": env.on_target_ever,
+          "close_attempted": env.close_attempted, "closed_on_nothing": env.closed_on_nothing,
+          "dropped": env.dropped, "first_close_dist": env.first_close_dist}
 
 
 @jax.tree_util.register_pytree_node_class
@@ -250,7 +274,9 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
 
   Returns {"metrics": {name: [N]}, "policy_state": the final one, and if record: "obs":
   {name: [T+1, N, ...]} (the observations of steps 0..T, image uint8[T+1, N, S, S, 3] when
-  rendering, plus qpos and mocap_pos for videos) and "action" float32[T, N, 7]}.
+  rendering, plus qpos and mocap_pos for videos), "action" float32[T, N, 7] (executed) and,
+  for a policy whose state holds a "label" (the scripted expert's clean action under DART
+  noise), "label" float32[T, N, 7]}.
   """
   model = scene.mjx_model() if model is None else model
   reset_all, step_all, final_all = _batched_env_fns(int(image_size), bool(render_images))
@@ -261,7 +287,7 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
   k_pol = jax.random.fold_in(key, 1)
   envs, obs = reset_all(model, reset_key, task_id)
   pstate = policy.init(n)
-  rec_obs, rec_act = [], []
+  rec_obs, rec_act, rec_label = [], [], []
   snapshot = lambda: dict(obs, qpos=envs.data.qpos, mocap_pos=envs.data.mocap_pos)
   clock = time.perf_counter()
 
@@ -281,6 +307,8 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
                                   jax.random.fold_in(k_pol, t))
     if record:
       rec_act.append(action)
+      if isinstance(pstate, dict) and "label" in pstate:  # DART: the clean action of this step
+        rec_label.append(pstate["label"])
     envs, obs = step_all(model, envs, action)
     if t == 0:
       lap("first_step_s")  # includes compiling the policy step (and the env step) if new
@@ -290,6 +318,8 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
     rec_obs.append(snapshot())
     result["obs"] = jax.tree.map(lambda *xs: jnp.stack(xs), *rec_obs)
     result["action"] = jnp.stack(rec_act)
+    if rec_label:
+      result["label"] = jnp.stack(rec_label)
   return result
 
 
