@@ -1,19 +1,25 @@
-"""The simulation study (issue 10): DAM-VLA against the single-head baseline and the weighting
-ablations, trained from scratch on the MJX demonstrations and evaluated on the four tasks.
+"""The simulation study (docs/results.md): DAM-VLA against the single-head baseline and the
+ablations on the MJX suite, with 95% confidence intervals.
 
-  python -m damvla_jax.study --config=sim_study --workdir=runs/study --out=runs/study/results.json
+  python -m damvla_jax.study --config=sim_study --workdir=runs/study --pretrain-vision \
+      --variants=state,full,dam_off --seeds=0,1,2,3 --time-budget-s=540
 
-For each seed, for each variant (full, dam_off = one head, the CogACT baseline; tw_off;
-acw_off): `damvla_jax.train.train` (the real training loop, same data, steps and seed across
-variants) -> `Policy.from_checkpoint` -> `damvla_jax.evaluate.evaluate` on the same randomised
-initial poses for every run -> the router's weight along held-out scripted episodes (the
-"val" split, recorded with another seed) against the trajectory labels it was trained on.
-Results are written atomically after every run (a cut-off study keeps what it finished);
-a rerun resumes: finished workdirs are only re-evaluated.
+Once per study: the demonstrations (the config's train split, DART noise; a clean held-out
+"val" split) and, with --pretrain-vision, the towers pretrained on renders
+(damvla_jax.vision_pretrain, WORKDIR/vision_init), which every image variant but `scratch`
+starts from. Then for each seed, for each variant: `damvla_jax.train.train` (the real training
+loop, same data, steps and seed across variants) -> `Policy.from_checkpoint` (the EMA params) ->
+`damvla_jax.evaluate.evaluate` on the same initial poses for every run (--eval-seed), with the
+adaptive ensemble and, for the first seed, without it -> the router's weight along the held-out
+demonstrations, the executed action's imitation R^2 on held-out and training frames, and a
+frozen read-out probe of the trained towers. `state` is the privileged-state policy
+(damvla_jax.state_policy), the suite's ceiling.
 
-One process does everything, so the env program (MJX physics + IK + renderer of N envs) is
-compiled once and shared by the recording and every evaluation, and JAX's persistent
-compilation cache (under --workdir) serves the second seed's train steps.
+Results are written atomically after every run; a rerun resumes (finished runs are reused when
+the setup matches). With --time-budget-s a run's training stops in time to be evaluated later:
+it is checkpointed, and the next call resumes it. Every run records its card, jax version and
+date. Each image run's final checkpoint re-evaluates alone: `python -m damvla_jax.evaluate
+--checkpoint=WORKDIR/<variant>_seed<k> --seed=<eval seed> --episodes=N --image-size=224`.
 """
 
 from __future__ import annotations
@@ -39,9 +45,13 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "dam_off": {"ablation.dam": False},   # one head, no router: the CogACT baseline
     "tw_off": {"ablation.tw": False},     # no trajectory-level weights
     "acw_off": {"ablation.acw": False},   # no chunk-level decay (gamma = 1)
+    "dl_off": {"ablation.dl": False},     # the router reads the last layer (f_cog), not f_rea
+    "scratch": {"init_from": ""},         # full DAM-VLA with towers trained from scratch
+    "state": {},                          # the privileged-state policy (state_policy): the ceiling
 }
-EVAL_SEED = 2026   # the same initial poses for every variant and training seed
+EVAL_SEED = 2026   # default evaluation poses: the same for every variant and training seed
 VAL_SEED = 7777    # held-out demonstrations for the router diagnostics
+PROBE_SEED = 4242  # renders of the towers' read-out probe
 TRAIN_REPORT_EPISODES = 32  # training episodes scored like the held-out ones (imitation_train)
 MEAN_SAMPLES = 4  # diffusion samples averaged per frame for the *_mean imitation reports
 # A run's imitation reports (one diffusion sample, and the mean of MEAN_SAMPLES; held-out and
@@ -103,19 +113,14 @@ def reusable_runs(prev: dict, base_name: str, overrides: Sequence[str]) -> dict[
 
 
 def ensure_val_split(config, episodes_per_task: int) -> None:
-  """Adds a "val" split of scripted episodes (another seed) to the embedded dataset."""
-  from damvla_jax.data import rlds_writer
+  """Adds a "val" split of clean scripted episodes (another seed, no DART noise) to the
+  embedded dataset."""
   from damvla_jax.sim import demos
   d = config.data
-  root = Path(os.path.expanduser(d.data_dir))
-  info = root / demos.DATASET_NAME / demos.DATASET_VERSION / "dataset_info.json"
-  if info.exists() and any(s["name"] == "val" for s in json.loads(info.read_text()).get("splits", [])):
-    return
-  eps = list(demos.record_episodes(episodes_per_task, d.mjx_image_size, seed=VAL_SEED,
-                                   batch_size=d.mjx_record_batch or None))
-  rlds_writer.write_rlds_dataset(root, demos.DATASET_NAME, eps, split="val",
-                                 version=demos.DATASET_VERSION, features="bridge_dataset",
-                                 image_size=(d.mjx_image_size, d.mjx_image_size))
+  demos.ensure_dataset(d.data_dir, episodes_per_task, d.mjx_image_size, split="val",
+                       batch_size=d.mjx_record_batch or None, noise=0.0, seed=VAL_SEED,
+                       max_steps=int(d.mjx_max_steps),
+                       expert_max_step=float(d.mjx_expert_max_step) or None)
 
 
 def split_frames(config, tokenizer, split: str, episodes: int | None = None
@@ -198,6 +203,8 @@ def action_report(pred: np.ndarray, frames: dict[str, np.ndarray], scale: np.nda
   `scale` [A-1]: action units per normalised unit of each arm dim ((q99 - q01) / 2).
 
   arm_r2_step0: 1 - SSE / SST of the arm dims of the action executed now (per dim and pooled);
+  translation_r2_step0: the same pooled over x, y, z alone (roll and pitch labels are small IK
+  corrections the image cannot show);
   translation_err_mm_step0: median / mean |dxyz| error of that action; gripper_acc_step0:
   the binarised gripper against the label; *_on_{arm,gripper}_frames: the same split by the
   router label. A low R^2 means the policy does not imitate (under-fitting or poor
@@ -214,10 +221,13 @@ def action_report(pred: np.ndarray, frames: dict[str, np.ndarray], scale: np.nda
     return 1.0 - sse / np.maximum(sst, 1e-12), 1.0 - sse.sum() / max(sst.sum(), 1e-12)
 
   per_dim, pooled = r2(slice(None))
+  y0, p0 = y[:, 0, :3], p[:, 0, :3]
+  translation_r2 = 1.0 - ((p0 - y0) ** 2).sum() / max(((y0 - y0.mean(0)) ** 2).sum(), 1e-12)
   dxyz = (p[:, 0, :3] - y[:, 0, :3]) * np.asarray(scale, np.float32)[:3]
   err_mm = 1000.0 * np.linalg.norm(dxyz, axis=-1)
   grip_ok = (p[:, 0, a_arm] >= 0.5) == (y[:, 0, a_arm] >= 0.5)
   out = {"frames": int(len(y)), "arm_r2_step0": float(pooled),
+         "translation_r2_step0": float(translation_r2),
          "arm_r2_step0_per_dim": [float(v) for v in per_dim],
          "arm_rmse_chunk": float(np.sqrt(((p[..., :a_arm] - y[..., :a_arm]) ** 2).mean())),
          "translation_err_mm_step0": {"median": float(np.median(err_mm)), "mean": float(err_mm.mean())},
@@ -257,12 +267,84 @@ def traces_svg(traces: Sequence[dict], title: str, width: int = 720, row_h: int 
   return "\n".join(parts)
 
 
+def label_shares(config, split: str | None = None) -> dict[str, Any]:
+  """How the paper's trajectory labeller (SPEC §1.5: sigma_l, sigma_r around the gripper
+  flips, w_hat = w_t > 0.5) splits a dataset's frames: the share labelled "gripper" (the
+  manipulation head's), episode lengths and the step of the first close. The same standardised
+  trajectories as training (`transforms` specs), for any dataset the config names."""
+  from damvla_jax import weighting
+  from damvla_jax.data import pipeline
+  handles = pipeline.open_datasets(config, split)
+  lengths, labelled, first_close = [], [], []
+  for h in handles:
+    for i in range(h.ds.num_episodes):
+      traj = h.spec.standardize(h.ds[i], h.ds.where(i))
+      g = traj.actions[:, -1]
+      w = weighting.trajectory_weights(g, config.weights.sigma_l, config.weights.sigma_r)
+      lengths.append(len(g))
+      labelled.append(int(weighting.router_labels(w).sum()))
+      closes = np.nonzero((g[1:] < 0.5) & (g[:-1] >= 0.5))[0]
+      if len(closes):
+        first_close.append(int(closes[0]) + 1)
+  lengths = np.asarray(lengths)
+  return {"episodes": int(len(lengths)), "frames": int(lengths.sum()),
+          "gripper_label_fraction": float(np.sum(labelled) / max(lengths.sum(), 1)),
+          "episode_length": {"median": float(np.median(lengths)), "mean": float(lengths.mean()),
+                             "min": int(lengths.min()), "max": int(lengths.max())},
+          "first_close_step_median": float(np.median(first_close)) if first_close else None,
+          "episodes_with_a_close": int(len(first_close)),
+          "sigma_l": float(config.weights.sigma_l), "sigma_r": float(config.weights.sigma_r)}
+
+
 # ----------------------------------------------------------------------------------------
-# Summary.
+# Summary: means with 95% confidence intervals, and paired differences to full DAM-VLA.
 # ----------------------------------------------------------------------------------------
+def t_interval(values: Sequence[float]) -> dict[str, Any]:
+  """Mean and 95% t-interval half-width over independent values (seeds); half_width None
+  below two values."""
+  from scipy import stats
+  a = np.asarray(values, np.float64)
+  out = {"mean": float(a.mean()), "n": int(len(a)), "values": a.tolist(), "half_width": None,
+         "std": float(a.std(ddof=1)) if len(a) > 1 else 0.0}
+  if len(a) > 1:
+    out["half_width"] = float(stats.t.ppf(0.975, len(a) - 1) * a.std(ddof=1) / np.sqrt(len(a)))
+  return out
+
+
+def episode_interval(success: np.ndarray) -> dict[str, Any]:
+  """Mean and 95% normal-approximation half-width over episodes (0/1 outcomes, or per-episode
+  differences of paired outcomes): the evaluation's sampling error alone, training seed fixed."""
+  a = np.asarray(success, np.float64)
+  hw = 1.959964 * a.std(ddof=1) / np.sqrt(len(a)) if len(a) > 1 else None
+  return {"mean": float(a.mean()), "n": int(len(a)), "half_width": None if hw is None else float(hw)}
+
+
+def _successes(run: dict) -> np.ndarray | None:
+  ep = run.get("eval", {}).get("episodes")
+  return None if not ep else np.asarray(ep["success"], np.float64)
+
+
+def paired_difference(runs: Sequence[dict], variant: str, reference: str = "full") -> dict | None:
+  """`variant` minus `reference`, paired by seed (and by episode: the same initial poses):
+  the t-interval over the per-seed differences of average success, and the normal interval
+  over every (seed, episode) pair. None without a shared seed."""
+  ref = {r["seed"]: r for r in runs if r["variant"] == reference and "eval" in r}
+  var = {r["seed"]: r for r in runs if r["variant"] == variant and "eval" in r}
+  seeds = sorted(set(ref) & set(var))
+  if not seeds:
+    return None
+  out = {"seeds": seeds, "by_seed": t_interval([var[s]["eval"]["average"] - ref[s]["eval"]["average"]
+                                                for s in seeds])}
+  pairs = [(_successes(var[s]), _successes(ref[s])) for s in seeds]
+  if all(a is not None and b is not None and len(a) == len(b) for a, b in pairs):
+    out["by_episode"] = episode_interval(np.concatenate([a - b for a, b in pairs]))
+  return out
+
+
 def summarize(runs: Sequence[dict]) -> dict[str, Any]:
-  """Per variant: mean and spread (half the max - min over seeds, and the std) of the
-  average success and of each task's success."""
+  """Per variant: the average success and each task's, as t_interval over seeds (plus the
+  spread), the episode-level interval of the pooled episodes, the difference to full DAM-VLA
+  (paired_difference), failure rates, router accuracy and imitation R^2."""
   out: dict[str, Any] = {}
   for v in dict.fromkeys(r["variant"] for r in runs):
     rs = [r for r in runs if r["variant"] == v and "eval" in r]
@@ -271,11 +353,22 @@ def summarize(runs: Sequence[dict]) -> dict[str, Any]:
     avg = np.asarray([r["eval"]["average"] for r in rs])
     tasks = {t: np.asarray([r["eval"]["tasks"][t]["success"] for r in rs])
              for t in rs[0]["eval"]["tasks"]}
-    stat = lambda a: {"mean": float(a.mean()), "half_range": float((a.max() - a.min()) / 2),
-                      "std": float(a.std(ddof=1)) if len(a) > 1 else 0.0, "values": a.tolist()}
+    stat = lambda a: dict(t_interval(a), half_range=float((a.max() - a.min()) / 2))
     out[v] = {"seeds": [r["seed"] for r in rs], "average": stat(avg),
               "tasks": {t: stat(a) for t, a in tasks.items()},
               "devices": sorted({r["device"] for r in rs if r.get("device")})}
+    succ = [_successes(r) for r in rs]
+    if all(x is not None for x in succ):
+      out[v]["average_by_episode"] = episode_interval(np.concatenate(succ))
+    for rate in ("grasped", "closed_on_nothing", "dropped"):
+      vals = [np.mean([t[rate] for t in r["eval"]["tasks"].values()]) for r in rs
+              if all(rate in t for t in r["eval"]["tasks"].values())]
+      if vals:
+        out[v][rate] = stat(np.asarray(vals))
+    if v != "full":
+      diff = paired_difference(runs, v)
+      if diff:
+        out[v]["minus_full"] = diff
     acc = [r["router"]["accuracy"] for r in rs if r.get("router")]
     if acc:
       out[v]["router_accuracy"] = stat(np.asarray(acc))
@@ -283,71 +376,158 @@ def summarize(runs: Sequence[dict]) -> dict[str, Any]:
       r2 = [r[key]["arm_r2_step0"] for r in rs if r.get(key)]
       if r2:
         out[v][name] = stat(np.asarray(r2))
+      tr2 = [r[key]["translation_r2_step0"] for r in rs if r.get(key, {}).get("translation_r2_step0") is not None]
+      if tr2:
+        out[v][name.replace("arm_r2", "translation_r2")] = stat(np.asarray(tr2))
   return out
 
 
+def _pct(s: dict | None) -> str:
+  if not s:
+    return "—"
+  hw = s.get("half_width")
+  return f"{100 * s['mean']:.1f}" + (f" ± {100 * hw:.1f}" if hw is not None else "")
+
+
 def markdown_table(summary: dict[str, Any]) -> str:
+  """Success (mean ± 95% CI over seeds; with one seed, the episode-level CI in brackets), the
+  paired difference to full DAM-VLA, failure rates, router accuracy and imitation R^2."""
   if not summary:
     return "(no finished runs)"
   tasks = list(next(iter(summary.values()))["tasks"])
-  pct = lambda s: f"{100 * s['mean']:.1f} ± {100 * s['half_range']:.1f}"
   lines = ["| variant | seeds | " + " | ".join(tasks)
-           + " | average | router acc. | held-out arm R² | train arm R² | held-out, mean of samples"
-           " | train, mean of samples |",
-           "|---" * (len(tasks) + 8) + "|"]
+           + " | average | minus full (by seed; by episode) | grasped | closed on nothing | dropped"
+           " | router acc. | held-out arm R² | held-out translation R² | train translation R² |",
+           "|---" * (len(tasks) + 11) + "|"]
   for v, s in summary.items():
-    ra = pct(s["router_accuracy"]) if "router_accuracy" in s else "—"
-    r2 = lambda k: f"{s[k]['mean']:.3f} ± {s[k]['half_range']:.3f}" if k in s else "—"
-    lines.append(f"| {v} | {len(s['seeds'])} | " + " | ".join(pct(s["tasks"][t]) for t in tasks)
-                 + f" | **{pct(s['average'])}** | {ra} | "
-                 + " | ".join(r2(k) for k in IMITATION_R2.values()) + " |")
+    avg = f"**{_pct(s['average'])}**"
+    if s["average"].get("half_width") is None and s.get("average_by_episode"):
+      avg += f" ({_pct(s['average_by_episode'])})"
+    d = s.get("minus_full")
+    diff = "—" if not d else (_pct(d["by_seed"]) + ("; " + _pct(d["by_episode"]) if d.get("by_episode") else ""))
+    r2 = lambda k: f"{s[k]['mean']:.3f}" if k in s else "—"
+    lines.append(f"| {v} | {len(s['seeds'])} | " + " | ".join(_pct(s["tasks"][t]) for t in tasks)
+                 + f" | {avg} | {diff} | {_pct(s.get('grasped'))} | {_pct(s.get('closed_on_nothing'))}"
+                 f" | {_pct(s.get('dropped'))} | {_pct(s.get('router_accuracy'))} | {r2('heldout_arm_r2')}"
+                 f" | {r2('heldout_translation_r2')} | {r2('train_translation_r2')} |")
   return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------------------
 # The study.
 # ----------------------------------------------------------------------------------------
+PROBE_FRAMES = (4096, 1024)  # renders (fit, test) for the towers' frozen read-out of every run
+
+
+def _probe_set(config) -> tuple[dict, dict]:
+  from damvla_jax import vision_pretrain
+  n_fit, n_test = PROBE_FRAMES
+  s = config.model.image_size
+  return (vision_pretrain.render_scenes(n_fit, s, seed=PROBE_SEED),
+          vision_pretrain.render_scenes(n_test, s, seed=PROBE_SEED + 1))
+
+
+def ensure_vision_init(config, directory: Path, *, frames: int, steps: int, log) -> dict:
+  """The pretrained towers (damvla_jax.vision_pretrain) in `directory`, made there first if
+  missing; returns their report."""
+  from damvla_jax import vision_pretrain
+  report_file = directory / "report.json"
+  if report_file.exists():
+    return json.loads(report_file.read_text())
+  t0 = time.time()
+  s = config.model.image_size
+  train = vision_pretrain.render_scenes(frames, s, seed=0, verbose=True)
+  test = vision_pretrain.render_scenes(2048, s, seed=10_000)
+  t_render = time.time() - t0
+  towers, report = vision_pretrain.pretrain(config, train, test, steps=steps, batch=256, lr=1e-3)
+  report.update(render_seconds=t_render, device=jax.devices()[0].device_kind, jax=jax.__version__,
+                date=time.strftime("%Y-%m-%d"))
+  vision_pretrain.save_towers(towers, str(directory), config, report)
+  fileio.atomic_write_json(report_file, report, indent=1)
+  log(f"vision towers pretrained in {time.time() - t0:.0f}s (render {t_render:.0f}s): "
+      f"dino read-out object xy R2 {report['readout_dino']['group/object_xy']:.3f}, "
+      f"{report['readout_dino']['object_xy_mm']:.1f} mm")
+  return report
+
+
+def run_state_variant(config, seed: int, episodes: int, eval_seed: int, batch: int | None) -> dict:
+  """The privileged-state policy (damvla_jax.state_policy) trained on the same demonstrations
+  and evaluated on the same poses, with the ensemble and without it."""
+  from damvla_jax import evaluate as eval_lib
+  from damvla_jax import state_policy
+  t0 = time.time()
+  run = state_policy.train_state_policy(config, seed=seed)
+  t_train = time.time() - t0
+  ev = eval_lib.evaluate(run.sim_policy(), "all", episodes, eval_seed, config.model.image_size,
+                         config.eval_max_steps, batch_size=batch, render_images=False)
+  plain = eval_lib.evaluate(run.sim_policy(ensemble_horizon=None), "all", episodes, eval_seed,
+                            config.model.image_size, config.eval_max_steps, batch_size=batch,
+                            render_images=False)
+  return {"train": run.report, "eval": ev, "eval_no_ensemble": plain,
+          "seconds": {"train": t_train, "total": time.time() - t0}}
+
+
 def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[str],
               seeds: Sequence[int], workdir: str, out: str, episodes: int | None = None,
               val_episodes: int = 8, time_budget_s: float | None = None,
-              no_ensemble_eval: bool = True) -> dict[str, Any]:
+              eval_reserve_s: float = 150.0, no_ensemble_eval: bool = True,
+              pretrain_vision: bool = False, pretrain_frames: int = 32768,
+              pretrain_steps: int = 4000, eval_seed: int = EVAL_SEED) -> dict[str, Any]:
   from damvla_jax import evaluate as eval_lib
   from damvla_jax import policy as policy_lib
   from damvla_jax import train as train_lib
+  from damvla_jax import vision_pretrain
 
   t_start = time.time()
+  deadline = None if time_budget_s is None else t_start + time_budget_s
   root = Path(os.path.abspath(os.path.expanduser(workdir)))
   out_path = Path(out)
   jax.config.update("jax_compilation_cache_dir", str(root / "jax_cache"))
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
   dev = jax.devices()[0]
-  base = variant_config(base_name, overrides, variants[0], seeds[0])
+  vision_dir = root / "vision_init"
+  if pretrain_vision:
+    overrides = list(overrides) + [f"--config.init_from={vision_dir}"]
+  base = variant_config(base_name, overrides, "full", seeds[0])
   episodes = int(episodes or base.eval_episodes)
   eval_batch = int(base.data.mjx_record_batch or 0) or None
   results: dict[str, Any] = {
       "config": base_name, "overrides": list(overrides), "variants": list(variants),
       "seeds": list(seeds), "episodes_per_task": episodes, "max_steps": int(base.eval_max_steps),
+      "eval_seed": int(eval_seed),
       "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "jax": jax.__version__,
-      "date": time.strftime("%Y-%m-%d"), "runs": [], "skipped": [], "timing": {}}
+      "date": time.strftime("%Y-%m-%d"), "runs": [], "skipped": [], "unfinished": [], "timing": {}}
   results["setup"] = study_setup(base_name, overrides)
   prev = json.loads(out_path.read_text()) if out_path.exists() else {}
   log = lambda msg: print(f"[study {time.time() - t_start:6.1f}s] {msg}", file=sys.stderr, flush=True)
-  done = reusable_runs(prev, base_name, overrides)
-  if prev and not same_setup(prev, base_name, overrides):
-    log(f"{out_path}: its runs used another config or overrides; they are not reused "
-        f"(theirs: {prev.get('config')} {prev.get('overrides')})")
+  same = bool(prev) and same_setup(prev, base_name, overrides) and (
+      prev.get("eval_seed", EVAL_SEED) == eval_seed and prev.get("episodes_per_task") == episodes)
+  done = reusable_runs(prev, base_name, overrides) if same else {}
+  if prev and not same:
+    log(f"{out_path}: its runs used another config, overrides, evaluation seed or episode count; "
+        f"they are not reused (theirs: {prev.get('config')} {prev.get('overrides')})")
+  for k in ("vision_pretrain", "probe_reference"):
+    if same and k in prev:
+      results[k] = prev[k]
+
+  def save():
+    results["summary"] = summarize(results["runs"])
+    results["timing"]["elapsed_s"] = time.time() - t_start
+    fileio.atomic_write_json(out_path, results, indent=1, default=float)
+
   # The demonstrations (train split, as train.py would record them) and the held-out split.
   from damvla_jax.sim import demos
   t1 = time.time()
-  d = base.data
-  demos.ensure_dataset(d.data_dir, d.mjx_episodes_per_task, d.mjx_image_size, split=d.split,
-                       batch_size=d.mjx_record_batch or None)
+  demos.ensure_for_config(base.data)
   results["timing"]["record_train_s"] = time.time() - t1
   t1 = time.time()
   ensure_val_split(base, val_episodes)
   results["timing"]["record_val_s"] = time.time() - t1
   log(f"data ready: {results['timing']}")
-  run_times: list[float] = []
+  if pretrain_vision:
+    results["vision_pretrain"] = ensure_vision_init(base, vision_dir, frames=pretrain_frames,
+                                                    steps=pretrain_steps, log=log)
+  probe_set = None
   val = None  # the held-out frames, loaded at the first run (the same for every run)
   train_frames = None  # as many training episodes, for the same report on fitted data
   # The headline comparison first (the first two variants, every seed), then the rest, so a
@@ -358,20 +538,34 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
     if (v, seed) in done:
       results["runs"].append(done[(v, seed)])
       continue
-    elapsed = time.time() - t_start
-    estimate = run_times[-1] if run_times else 0.0  # the first run also paid the compiles
-    if time_budget_s is not None and elapsed + estimate > time_budget_s:
-      log(f"skipping {v} seed {seed}: {elapsed:.0f}s used, ~{estimate:.0f}s per run, "
-          f"budget {time_budget_s:.0f}s")
+    if deadline is not None and time.time() + eval_reserve_s > deadline:
+      log(f"skipping {v} seed {seed}: out of time (budget {time_budget_s:.0f}s)")
       results["skipped"].append({"variant": v, "seed": seed})
       continue
     t0 = time.time()
     config = variant_config(base_name, overrides, v, seed)
+    prov = {k: results[k] for k in PROVENANCE}
+    if v == "state":
+      log(f"state policy seed {seed}")
+      run = {"variant": v, "seed": seed, **prov,
+             **run_state_variant(config, seed, episodes, eval_seed, eval_batch)}
+      results["runs"].append(run)
+      save()
+      log(f"state seed {seed}: success {run['eval']['average']:.3f} "
+          f"(no ensemble {run['eval_no_ensemble']['average']:.3f})")
+      continue
     run_dir = root / f"{v}_seed{seed}"
     log(f"train {v} seed {seed} -> {run_dir}")
-    last = train_lib.train(config, str(run_dir))
+    stop_at = None if deadline is None else deadline - eval_reserve_s
+    last = train_lib.train(config, str(run_dir), stop_at=stop_at)
     t_train = time.time() - t0
-    if not last:  # a finished workdir: nothing trained now; report its last logged step
+    if not last.get("finished", True):
+      log(f"{v} seed {seed}: stopped at step {last['step']} of {config.num_steps} (time budget); "
+          "the next call resumes it")
+      results["unfinished"].append({"variant": v, "seed": seed, "step": last["step"]})
+      save()
+      break
+    if "loss" not in last:  # a finished workdir: nothing trained now; report its last logged step
       from damvla_jax import logging_utils
       rows = [r for r in logging_utils.read_metrics(str(run_dir)) if "loss" in r]
       last = rows[-1] if rows else {}
@@ -380,15 +574,14 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
     policy = policy_lib.Policy.from_checkpoint(str(run_dir), unroll=False)
     t1 = time.time()
     eval_times: dict[str, float] = {}
-    ev = eval_lib.evaluate(policy, "all", episodes, EVAL_SEED, config.model.image_size,
+    ev = eval_lib.evaluate(policy, "all", episodes, eval_seed, config.model.image_size,
                            config.eval_max_steps, batch_size=eval_batch, timings=eval_times)
     t_eval = time.time() - t1
-    run = {"variant": v, "seed": seed, **{k: results[k] for k in PROVENANCE},
-           "train": last, "eval": ev,
+    run = {"variant": v, "seed": seed, **prov, "train": last, "eval": ev,
            "seconds": {"train": t_train, "eval": t_eval, "eval_breakdown": eval_times}}
-    if seed == seeds[0] and no_ensemble_eval:  # diagnostic: execute chunk[0], re-plan every step
+    if seed == seeds[0] and no_ensemble_eval:  # execute chunk[0], re-plan every step
       run["eval_no_ensemble"] = eval_lib.evaluate(
-          policy_lib.make_sim_policy(policy, ensemble_horizon=None), "all", episodes, EVAL_SEED,
+          policy_lib.make_sim_policy(policy, ensemble_horizon=None), "all", episodes, eval_seed,
           config.model.image_size, config.eval_max_steps, batch_size=eval_batch)
     if val is None:
       val = val_frames(config, policy.tokenizer)
@@ -406,23 +599,34 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
       one, mean = sample_predictions(policy, frames, MEAN_SAMPLES)
       run[name] = action_report(one, frames, scale)
       run[name + "_mean"] = dict(action_report(mean, frames, scale), samples=MEAN_SAMPLES)
+    # What the trained towers read (frozen features, ridge read-out on renders).
+    if probe_set is None:
+      probe_set = _probe_set(config)
+    from damvla_jax import checkpoints as ckpt_lib
+    trained = ckpt_lib.load_inference_params(str(run_dir))["vision"]
+    run["tower_probe"] = vision_pretrain.probe(config, trained, *probe_set)
+    if "probe_reference" not in results:
+      from damvla_jax.model import damvla
+      import flax.linen as nn
+      rand = nn.meta.unbox(jax.jit(lambda r: damvla.build_model(config).init(
+          r, *damvla.init_inputs(config, 1)))(jax.random.key(seed))["params"])
+      results["probe_reference"] = {"random_init": vision_pretrain.probe(config, rand["vision"], *probe_set)}
+      if pretrain_vision:
+        towers = vision_pretrain.load_towers(str(vision_dir))
+        results["probe_reference"]["pretrained"] = vision_pretrain.probe(config, towers, *probe_set)
     run["seconds"]["total"] = time.time() - t0
-    run_times.append(run["seconds"]["total"])
     results["runs"].append(run)
-    results["summary"] = summarize(results["runs"])
-    results["timing"]["elapsed_s"] = time.time() - t_start
-    fileio.atomic_write_json(out_path, results, indent=1, default=float)
+    save()
     per_task = ", ".join(f"{k} {r['success']:.2f}" for k, r in ev["tasks"].items())
     log(f"{v} seed {seed}: success {ev['average']:.3f} ({per_task}); "
+        f"no ensemble {run.get('eval_no_ensemble', {}).get('average', float('nan')):.3f}; "
         f"router acc {run.get('router', {}).get('accuracy', float('nan')):.3f}; "
         f"arm R2 held-out {run['imitation']['arm_r2_step0']:.3f} "
         f"(mean of {MEAN_SAMPLES}: {run['imitation_mean']['arm_r2_step0']:.3f}) / "
-        f"train {run['imitation_train']['arm_r2_step0']:.3f} "
-        f"({run['imitation_train_mean']['arm_r2_step0']:.3f}), "
-        f"gripper acc {run['imitation']['gripper_acc_step0']:.3f}; "
-        f"train {t_train:.0f}s eval {t_eval:.0f}s")
-  results["summary"] = summarize(results["runs"])
-  results["timing"]["elapsed_s"] = time.time() - t_start
+        f"train {run['imitation_train']['arm_r2_step0']:.3f}; translation R2 held-out "
+        f"{run['imitation']['translation_r2_step0']:.3f}; tower probe object xy "
+        f"{run['tower_probe']['group/object_xy']:.3f}; train {t_train:.0f}s eval {t_eval:.0f}s")
+  save()
   plain = [dict(r, eval=r["eval_no_ensemble"]) for r in results["runs"] if "eval_no_ensemble" in r]
   if plain:
     results["summary_no_ensemble"] = summarize(plain)
@@ -448,21 +652,38 @@ def main(argv: Sequence[str] | None = None) -> dict:
   p.add_argument("--workdir", required=True, help="one training workdir per run, the JAX cache")
   p.add_argument("--out", default=None, help="results JSON (default WORKDIR/results.json); "
                  "a .md table and a _router.svg plot are written next to it")
-  p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
+  p.add_argument("--variants", default="full,dam_off,tw_off,acw_off,dl_off",
+                 help=f"comma list of {', '.join(VARIANTS)}")
   p.add_argument("--seeds", default="0,1")
   p.add_argument("--episodes", type=int, default=None, help="per task (default config.eval_episodes)")
   p.add_argument("--val-episodes", "--val_episodes", type=int, default=8,
                  help="held-out demonstrations per task for the router diagnostics")
   p.add_argument("--time-budget-s", "--time_budget_s", type=float, default=None,
                  help="start no run that would end past this many seconds")
+  p.add_argument("--eval-reserve-s", "--eval_reserve_s", type=float, default=150.0,
+                 help="with --time-budget-s: a run's training stops (checkpointed, resumed by the "
+                      "next call) this long before the budget ends, to leave time to evaluate it")
   p.add_argument("--skip-no-ensemble-eval", action="store_true",
                  help="evaluate the first seed's runs with the ensemble only")
+  p.add_argument("--eval-seed", "--eval_seed", type=int, default=EVAL_SEED,
+                 help="seed of the evaluation poses (the same for every run of a study)")
+  p.add_argument("--pretrain-vision", action="store_true",
+                 help="pretrain the towers on renders first (WORKDIR/vision_init, made once) and "
+                      "start every variant but 'scratch' from them (--config.init_from)")
+  p.add_argument("--pretrain-frames", type=int, default=32768)
+  p.add_argument("--pretrain-steps", type=int, default=4000)
   a = p.parse_args(rest)
-  res = run_study(name or "sim_study", overrides, variants=[v for v in a.variants.split(",") if v],
+  variants = [v for v in a.variants.split(",") if v]
+  for v in variants:
+    if v not in VARIANTS:
+      p.error(f"--variants: unknown variant {v!r}; known: {', '.join(VARIANTS)}")
+  res = run_study(name or "sim_study", overrides, variants=variants,
                   seeds=[int(s) for s in a.seeds.split(",") if s], workdir=a.workdir,
                   out=a.out or os.path.join(a.workdir, "results.json"), episodes=a.episodes,
                   val_episodes=a.val_episodes, time_budget_s=a.time_budget_s,
-                  no_ensemble_eval=not a.skip_no_ensemble_eval)
+                  eval_reserve_s=a.eval_reserve_s, no_ensemble_eval=not a.skip_no_ensemble_eval,
+                  pretrain_vision=a.pretrain_vision, pretrain_frames=a.pretrain_frames,
+                  pretrain_steps=a.pretrain_steps, eval_seed=a.eval_seed)
   return res
 
 

@@ -13,12 +13,16 @@ from damvla_jax import study
 def test_variant_configs_change_only_their_switch():
   full = study.variant_config("sim_study", [], "full", 0)
   assert full.ablation.dam and full.ablation.tw and full.ablation.acw and full.seed == 0
-  for name, key in (("dam_off", "dam"), ("tw_off", "tw"), ("acw_off", "acw")):
+  for name, key in (("dam_off", "dam"), ("tw_off", "tw"), ("acw_off", "acw"), ("dl_off", "dl")):
     c = study.variant_config("sim_study", ["--config.num_steps=7"], name, 1)
     assert not c.ablation[key] and c.seed == 1 and c.num_steps == 7
     assert {k for k, v in c.ablation.items() if v != full.ablation[k]} == {key}
-  # the study's data and model: renders at the model's size, decoded once into memory
+  scratch = study.variant_config("sim_study", ["--config.init_from=/towers"], "scratch", 0)
+  assert scratch.init_from == "" and study.variant_config("sim_study", ["--config.init_from=/towers"],
+                                                          "full", 0).init_from == "/towers"
+  # the study's data and model: renders at the model's size, decoded once into memory, EMA
   assert full.data.mjx_image_size == full.model.image_size and full.data.in_memory
+  assert full.optim.ema_decay > 0 and full.data.mjx_dart_noise > 0
   with pytest.raises(KeyError, match="unknown variant"):
     study.variant_config("sim_study", [], "vt_off", 0)
 
@@ -42,36 +46,78 @@ def test_router_report_counts_against_labels():
   assert len(root.findall("{http://www.w3.org/2000/svg}rect")) == 2  # one bar per gripper frame
 
 
-def _run(variant, seed, avg, tasks, acc=None, r2=None):
+def _run(variant, seed, avg, tasks, acc=None, r2=None, episodes=None):
   r = {"variant": variant, "seed": seed,
-       "eval": {"average": avg, "tasks": {k: {"success": v} for k, v in tasks.items()}}}
+       "eval": {"average": avg, "tasks": {k: {"success": v, "grasped": v, "closed_on_nothing": 0.0,
+                                              "dropped": 0.0} for k, v in tasks.items()}}}
+  if episodes is not None:
+    r["eval"]["episodes"] = {"success": list(episodes)}
   if acc is not None:
     r["router"] = {"accuracy": acc}
   if r2 is not None:  # arm R^2: held-out, train (one sample), held-out, train (mean of samples)
     keys = ("imitation", "imitation_train", "imitation_mean", "imitation_train_mean")
-    r.update({k: {"arm_r2_step0": x} for k, x in zip(keys, r2)})
+    r.update({k: {"arm_r2_step0": x, "translation_r2_step0": x + 0.1} for k, x in zip(keys, r2)})
   return r
 
 
-def test_summary_mean_spread_and_table():
-  runs = [dict(_run("full", 0, 0.7, {"a": 0.6, "b": 0.8}, 0.9), device="gpu:H100"), _run("full", 1, 0.5, {"a": 0.4, "b": 0.6}, 0.8, r2=(0.2, 0.5, 0.3, 0.6)),
-          _run("dam_off", 0, 0.3, {"a": 0.2, "b": 0.4}), {"variant": "tw_off", "seed": 0}]
+def test_intervals_over_seeds_and_over_episodes():
+  from scipy import stats
+  t = study.t_interval([0.5, 0.7, 0.6])
+  assert t["mean"] == pytest.approx(0.6) and t["n"] == 3
+  assert t["half_width"] == pytest.approx(stats.t.ppf(0.975, 2) * 0.1 / np.sqrt(3))
+  assert study.t_interval([0.4])["half_width"] is None
+  e = study.episode_interval(np.array([1, 0, 1, 1] * 25))
+  assert e["mean"] == 0.75 and e["n"] == 100
+  assert e["half_width"] == pytest.approx(1.959964 * np.std([1, 0, 1, 1] * 25, ddof=1) / 10)
+
+
+def test_paired_difference_by_seed_and_by_episode():
+  # the same poses: episode i of each seed; dam_off loses episode 0 of seed 0 and 1 of seed 1
+  runs = [_run("full", 0, 0.75, {"a": 0.75}, episodes=[1, 1, 1, 0]),
+          _run("full", 1, 0.5, {"a": 0.5}, episodes=[1, 1, 0, 0]),
+          _run("dam_off", 0, 0.5, {"a": 0.5}, episodes=[0, 1, 1, 0]),
+          _run("dam_off", 1, 0.25, {"a": 0.25}, episodes=[1, 0, 0, 0]),
+          _run("dam_off", 2, 0.9, {"a": 0.9}, episodes=[1, 1, 1, 1])]  # no full seed 2: unpaired
+  d = study.paired_difference(runs, "dam_off")
+  assert d["seeds"] == [0, 1]
+  assert d["by_seed"]["values"] == [-0.25, -0.25] and d["by_seed"]["half_width"] == 0.0
+  diffs = np.array([-1, 0, 0, 0, 0, -1, 0, 0])
+  assert d["by_episode"]["mean"] == pytest.approx(diffs.mean())
+  assert d["by_episode"]["half_width"] == pytest.approx(1.959964 * diffs.std(ddof=1) / np.sqrt(8))
+  assert study.paired_difference(runs, "tw_off") is None
+
+
+def test_summary_and_table():
+  runs = [dict(_run("full", 0, 0.7, {"a": 0.6, "b": 0.8}, 0.9, episodes=[1, 0, 1, 1]), device="gpu:H100"),
+          _run("full", 1, 0.5, {"a": 0.4, "b": 0.6}, 0.8, r2=(0.2, 0.5, 0.3, 0.6), episodes=[1, 0, 0, 1]),
+          _run("dam_off", 0, 0.3, {"a": 0.2, "b": 0.4}, episodes=[0, 0, 1, 0]),
+          {"variant": "tw_off", "seed": 0}]
   s = study.summarize(runs)
   assert set(s) == {"full", "dam_off"}  # a run without an evaluation is not summarised
-  assert s["full"]["average"]["mean"] == pytest.approx(0.6)
-  assert s["full"]["average"]["half_range"] == pytest.approx(0.1)
-  assert s["full"]["average"]["std"] == pytest.approx(np.std([0.7, 0.5], ddof=1))
-  assert s["full"]["tasks"]["b"]["values"] == [0.8, 0.6]
-  assert s["full"]["router_accuracy"]["mean"] == pytest.approx(0.85)
-  assert "router_accuracy" not in s["dam_off"] and s["dam_off"]["average"]["half_range"] == 0.0
-  assert s["full"]["devices"] == ["gpu:H100"] and s["dam_off"]["devices"] == []
+  full = s["full"]
+  assert full["average"]["mean"] == pytest.approx(0.6) and full["average"]["half_range"] == pytest.approx(0.1)
+  assert full["average"]["std"] == pytest.approx(np.std([0.7, 0.5], ddof=1))
+  assert full["average"]["half_width"] == pytest.approx(study.t_interval([0.7, 0.5])["half_width"])
+  assert full["tasks"]["b"]["values"] == [0.8, 0.6]
+  assert full["average_by_episode"]["mean"] == pytest.approx(5 / 8)
+  assert full["router_accuracy"]["mean"] == pytest.approx(0.85) and full["grasped"]["mean"] == pytest.approx(0.6)
+  assert "router_accuracy" not in s["dam_off"] and s["dam_off"]["average"]["half_width"] is None
+  assert s["dam_off"]["minus_full"]["by_seed"]["values"] == [pytest.approx(-0.4)]
+  assert "minus_full" not in full
+  assert full["devices"] == ["gpu:H100"] and s["dam_off"]["devices"] == []
+  assert full["heldout_arm_r2"]["values"] == [0.2] and full["train_arm_r2"]["mean"] == 0.5
+  assert full["heldout_translation_r2"]["mean"] == pytest.approx(0.3)
   table = study.markdown_table(s).splitlines()
-  assert table[0].startswith("| variant | seeds | a | b | average |")
-  assert s["full"]["heldout_arm_r2"]["values"] == [0.2] and s["full"]["train_arm_r2"]["mean"] == 0.5
-  assert s["full"]["heldout_arm_r2_mean"]["mean"] == 0.3 and s["full"]["train_arm_r2_mean"]["mean"] == 0.6
-  assert table[2] == ("| full | 2 | 50.0 ± 10.0 | 70.0 ± 10.0 | **60.0 ± 10.0** | 85.0 ± 5.0 "
-                      "| 0.200 ± 0.000 | 0.500 ± 0.000 | 0.300 ± 0.000 | 0.600 ± 0.000 |")
-  assert table[3].endswith("| **30.0 ± 0.0** | — | — | — | — | — |")
+  assert table[0].startswith("| variant | seeds | a | b | average | minus full")
+  hw = 100 * full["average"]["half_width"]
+  assert table[2].startswith(f"| full | 2 | 50.0 ± {100 * full['tasks']['a']['half_width']:.1f} |")
+  assert f"| **60.0 ± {hw:.1f}** | — |" in table[2]
+  assert table[2].endswith("| 0.200 | 0.300 | 0.600 |")
+  # one seed: the episode-level interval in brackets; the paired difference by seed and episode
+  ep = study.episode_interval(np.array([0, 0, 1, 0]))
+  d = s["dam_off"]["minus_full"]["by_episode"]
+  assert (f"| **30.0** ({100 * ep['mean']:.1f} ± {100 * ep['half_width']:.1f}) | -40.0; "
+          f"{100 * d['mean']:.1f} ± {100 * d['half_width']:.1f} |") in table[3]
 
 
 def test_action_report_r2_translation_and_gripper():

@@ -1,0 +1,23 @@
+"""The simulation study's second suite variant: a Bridge-like slow approach, where the paper's
+premise holds (docs/results.md).
+
+In `sim_study` the scripted expert moves up to 35 mm per 5 Hz step, so it closes the gripper
+at step 6-9: sigma_l = 6 then covers the whole approach and most frames are labelled "gripper".
+Here it moves at most 15 mm per step, as slow as a teleoperator: the approach lasts well over
+2 sigma_l, the first close comes at step ~15-20 and arm-motion frames are the majority.
+Everything else is `sim_study`'s.
+"""
+
+from damvla_jax import config as cfg
+
+
+def get_config():
+  c = cfg.get_config("sim_study")
+  c.unlock()
+  c.name = "sim_study_slow"
+  d = c.data
+  d.data_dir = "~/.cache/damvla_jax/datasets/sim_study_slow"
+  d.mjx_expert_max_step = 0.015
+  d.mjx_max_steps = 110  # the slowest layouts take ~90 steps at this speed
+  d.mjx_dart_noise = 0.003  # DART noise scaled with the step
+  return c
