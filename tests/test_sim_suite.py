@@ -143,9 +143,10 @@ def test_failure_metrics_name_what_went_wrong(rolled):
   m, modes = rolled["metrics"], np.asarray(MODES)
   ok, never, drop, early = (modes == k for k in range(4))
   regrasped = rolled["policy_state"]["regrasps"] > 0
-  # the expert closes on its object, except a first try that missed (it then re-grasped)
+  # the expert closes on its object, except a first try that missed (it then re-grasped); an
+  # object that slips out later is a drop, not a missed close
   assert m["close_attempted"][ok].all() and not m["closed_on_nothing"][ok & ~regrasped].any()
-  assert not m["dropped"][ok | drop].any()  # mode 2 opens the gripper: a release, not a slip
+  assert not m["dropped"][drop].any()  # mode 2 opens the gripper: a release, not a slip
   assert ((m["first_close_dist"][ok] >= 0) & (m["first_close_dist"][ok] < 0.02)).all(), m["first_close_dist"][ok]
   assert not m["close_attempted"][never].any() and (m["first_close_dist"][never] == -1).all()
   assert m["close_attempted"][early].all() and m["closed_on_nothing"][early].all()

@@ -59,14 +59,16 @@ class EnvState:
   grasped: jax.Array      # bool[] object was ever lifted in the closed gripper
   progress: jax.Array     # float[] max over steps of 1 - d_xy/d_xy(0), clipped to [0, 1]
   on_target_ever: jax.Array  # bool[]
-  # Failure diagnostics (final_metrics): a close was commanded; the fingers closed fully on
-  # nothing; the object fell out of the still-closed gripper; ee-object distance when the first
-  # close was commanded (-1 if never); the object was held (lifted) at the previous step.
+  # Failure diagnostics (final_metrics): a close was commanded; a close missed (the fingers
+  # shut on nothing before holding the object); the object fell out of the still-closed
+  # gripper; ee-object distance when the first close was commanded (-1 if never); the object
+  # was held (lifted) at the previous step; it has been held since the gripper last opened.
   close_attempted: jax.Array  # bool[]
   closed_on_nothing: jax.Array  # bool[]
   dropped: jax.Array  # bool[]
   first_close_dist: jax.Array  # float[] (m)
   held: jax.Array  # bool[]
+  held_since_close: jax.Array  # bool[]
 
 
 def _quat_yaw(yaw: jax.Array) -> jax.Array:
@@ -133,7 +135,7 @@ def reset(model: mjx.Model, key: jax.Array, task_id: jax.Array) -> EnvState:
   return EnvState(data=data, q_cmd=q_ready, ee_target=st[:6], task_id=jnp.int32(task_id),
                   step=jnp.int32(0), init_dist=d0, grasped=no, progress=jnp.float32(0.0),
                   on_target_ever=no, close_attempted=no, closed_on_nothing=no, dropped=no,
-                  first_close_dist=jnp.float32(-1.0), held=no)
+                  first_close_dist=jnp.float32(-1.0), held=no, held_since_close=no)
 
 
 def step(model: mjx.Model, env: EnvState, action: jax.Array) -> EnvState:
@@ -172,11 +174,13 @@ def _update_metrics(env: EnvState, closing: jax.Array) -> EnvState:
   prog = jnp.clip(1.0 - d / jnp.maximum(env.init_dist, 1e-3), 0.0, 1.0)
   first = closing & ~env.close_attempted
   held = m["lifted_grasp"]
+  held_since_close = closing & (env.held_since_close | held)
+  missed = closing & (st[6] < EMPTY_CLOSE_OPENING) & ~held_since_close
   return dataclasses.replace(
       env, grasped=env.grasped | held, progress=jnp.maximum(env.progress, prog),
       on_target_ever=env.on_target_ever | m["on_target"],
       close_attempted=env.close_attempted | closing,
-      closed_on_nothing=env.closed_on_nothing | (closing & (st[6] < EMPTY_CLOSE_OPENING)),
+      closed_on_nothing=env.closed_on_nothing | missed, held_since_close=held_since_close,
       dropped=env.dropped | (env.held & closing & (jnp.linalg.norm(obj - st[:3]) > 0.035)),
       first_close_dist=jnp.where(first, jnp.linalg.norm(obj - st[:3]), env.first_close_dist),
       held=held)
