@@ -472,7 +472,8 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
               val_episodes: int = 8, time_budget_s: float | None = None,
               eval_reserve_s: float = 150.0, no_ensemble_eval: bool = True,
               pretrain_vision: bool = False, pretrain_frames: int = 32768,
-              pretrain_steps: int = 4000, eval_seed: int = EVAL_SEED) -> dict[str, Any]:
+              pretrain_steps: int = 4000, eval_seed: int = EVAL_SEED,
+              eval_unfinished: bool = False) -> dict[str, Any]:
   from damvla_jax import evaluate as eval_lib
   from damvla_jax import policy as policy_lib
   from damvla_jax import train as train_lib
@@ -562,7 +563,13 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
     if not last.get("finished", True):
       log(f"{v} seed {seed}: stopped at step {last['step']} of {config.num_steps} (time budget); "
           "the next call resumes it")
-      results["unfinished"].append({"variant": v, "seed": seed, "step": last["step"]})
+      entry = {"variant": v, "seed": seed, "step": last["step"], **prov, "train": last}
+      if eval_unfinished:  # where it stands (success with the ensemble only); not summarised
+        policy = policy_lib.Policy.from_checkpoint(str(run_dir), unroll=False)
+        entry["eval"] = eval_lib.evaluate(policy, "all", episodes, eval_seed, config.model.image_size,
+                                          config.eval_max_steps, batch_size=eval_batch)
+        log(f"{v} seed {seed} at step {last['step']}: success {entry['eval']['average']:.3f}")
+      results["unfinished"].append(entry)
       save()
       break
     if "loss" not in last:  # a finished workdir: nothing trained now; report its last logged step
@@ -670,6 +677,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
   p.add_argument("--pretrain-vision", action="store_true",
                  help="pretrain the towers on renders first (WORKDIR/vision_init, made once) and "
                       "start every variant but 'scratch' from them (--config.init_from)")
+  p.add_argument("--eval-unfinished", action="store_true",
+                 help="evaluate a run the time budget stopped (recorded under 'unfinished')")
   p.add_argument("--pretrain-frames", type=int, default=32768)
   p.add_argument("--pretrain-steps", type=int, default=4000)
   a = p.parse_args(rest)
@@ -683,7 +692,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                   val_episodes=a.val_episodes, time_budget_s=a.time_budget_s,
                   eval_reserve_s=a.eval_reserve_s, no_ensemble_eval=not a.skip_no_ensemble_eval,
                   pretrain_vision=a.pretrain_vision, pretrain_frames=a.pretrain_frames,
-                  pretrain_steps=a.pretrain_steps, eval_seed=a.eval_seed)
+                  pretrain_steps=a.pretrain_steps, eval_seed=a.eval_seed,
+                  eval_unfinished=a.eval_unfinished)
   return res
 
 
