@@ -223,3 +223,31 @@ def test_reused_runs_keep_the_card_and_date_they_ran_on():
   assert done[("tw_off", 0)]["device"] == "gpu:NVIDIA H200" and done[("tw_off", 0)]["date"] == "2026-12-14"
   assert study.reusable_runs(prev, "sim_study", ["--config.num_steps=7"]) == {}  # another setup
   assert study.reusable_runs({}, "sim_study", []) == {}
+
+
+def test_label_shares_on_the_real_bridge_shard(oxe_debug_dir, tmp_path):
+  """study.label_shares reads the real shard through the training standardisation and counts
+  the paper's labeller's "gripper" frames; wider windows label more of them."""
+  from damvla_jax import config as cfg, weighting
+  from damvla_jax.data import pipeline
+  c = cfg.get_config("debug")
+  c.unlock()
+  c.data.update(name="bridge", data_dir=str(oxe_debug_dir), cache_dir=str(tmp_path))
+  r = study.label_shares(c)
+  (h,) = pipeline.open_datasets(c)
+  assert r["episodes"] == h.ds.num_episodes and r["frames"] == int(np.sum(h.episode_lengths))
+  n = sum(int(weighting.router_labels(weighting.trajectory_weights(
+      h.spec.standardize(h.ds[i], "").actions[:, -1], 6.0, 2.0)).sum()) for i in range(h.ds.num_episodes))
+  assert r["gripper_label_fraction"] == pytest.approx(n / r["frames"])
+  assert 0.0 < r["gripper_label_fraction"] < 1.0 and r["episodes_with_a_close"] > 0
+  c.weights.sigma_l = 20.0
+  assert study.label_shares(c)["gripper_label_fraction"] >= r["gripper_label_fraction"]
+
+
+def test_slow_suite_variant_only_slows_the_expert():
+  fast, slow = study.variant_config("sim_study", [], "full", 0), study.variant_config("sim_study_slow", [], "full", 0)
+  assert slow.data.mjx_expert_max_step == 0.015 and fast.data.mjx_expert_max_step == 0.0
+  assert slow.data.mjx_max_steps > fast.data.mjx_max_steps and slow.data.data_dir != fast.data.data_dir
+  diff = {k for k in slow.data.keys() if slow.data[k] != fast.data[k]}
+  assert diff == {"data_dir", "mjx_expert_max_step", "mjx_max_steps", "mjx_dart_noise"}
+  assert slow.model.to_dict() == fast.model.to_dict() and slow.optim.to_dict() == fast.optim.to_dict()
