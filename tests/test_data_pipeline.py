@@ -101,6 +101,29 @@ def test_stats_cli_writes_issue_layout_and_caches(bridge, cache, tmp_path):
   assert stats_lib.dataset_hash(ds, transforms.FRACTAL) != stats_lib.dataset_hash(ds, transforms.BRIDGE)
 
 
+def test_stats_cache_is_keyed_by_the_shard_files(tmp_path):
+  """A shard changed after its statistics were cached is read again (here: one flipped byte
+  in a record's payload, same size, fails its checksum), not answered from the cache."""
+  import os
+  import shutil
+  _need_bridge()
+  src = OXE_DEBUG / "bridge_dataset" / "1.0.0"
+  dst = tmp_path / "data" / "bridge_dataset" / "1.0.0"
+  shutil.copytree(src, dst)
+  os.chmod(dst, 0o755)
+  for f in dst.iterdir():
+    os.chmod(f, 0o644)
+  args = ["--data-dir", str(tmp_path / "data"), "--dataset", "bridge_orig", "--split", "train",
+          "--out", str(tmp_path / "s.json"), "--cache-dir", str(tmp_path / "cache")]
+  assert stats_lib.main(args) == 0
+  shard = dst / "bridge_dataset-train.tfrecord-00000-of-00001"
+  data = bytearray(shard.read_bytes())
+  data[len(data) // 2] ^= 0xFF
+  shard.write_bytes(bytes(data))
+  with pytest.raises(Exception, match="checksum|crc|CRC"):
+    stats_lib.main(args)
+
+
 def test_frames_chunks_pad_weights_and_instruction(bridge, cache):
   ds, st, _, texts = bridge
   c = debug_config(OXE_DEBUG, cache)

@@ -1,8 +1,10 @@
 """Action statistics per dataset (SPEC §2): q01/q99, mean/std, min/max and counts.
 
 Computed once over all standardised transitions of a split, cached as JSON under a key that
-hashes the dataset (dataset_info.json, features.json, split) and the standardisation code, and
-saved with every checkpoint so inference un-normalises with the training statistics.
+hashes the dataset (dataset_info.json, features.json, split, and each shard file's name, size
+and modification time, so a rewritten or damaged shard is read again) and the
+standardisation code, and saved with every checkpoint so inference un-normalises with the
+training statistics.
 
   python -m damvla_jax.data.stats --data-dir DIR --dataset NAME --split SPLIT --out FILE.json
 
@@ -31,11 +33,15 @@ def default_cache_dir() -> Path:
 
 
 def dataset_hash(ds: rlds.RLDSDataset, spec: transforms.DatasetSpec) -> str:
-  """sha256 over the dataset's identity (info, features, split) and the transform's code."""
+  """sha256 over the dataset's identity (info, features, split, the split's shard files: name,
+  size, modification time) and the transform's code."""
   h = hashlib.sha256()
   info = json.loads((ds.directory / "dataset_info.json").read_text())
   split = [s for s in info.get("splits", []) if s["name"] == ds.split]
   h.update(json.dumps([ds.name, ds.version, ds.split, ds.file_format, split], sort_keys=True).encode())
+  for path in ds.shard_paths:
+    st = os.stat(path)
+    h.update(json.dumps([os.path.basename(path), st.st_size, st.st_mtime_ns]).encode())
   h.update((ds.directory / "features.json").read_bytes())
   h.update(spec.name.encode())
   h.update(spec.fingerprint().encode())
