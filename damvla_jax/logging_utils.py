@@ -32,7 +32,9 @@ class MetricsLogger:
     self.bar = None
     if not enabled:
       return
-    _truncate_after(self.path, start_step)  # rows past the restored step are replayed anyway
+    dropped = _truncate_after(self.path, start_step)  # rows past the restored step are replayed
+    if dropped:
+      print(f"{self.path}: dropped {dropped}", file=sys.stderr)
     from tensorboardX import SummaryWriter
     self.writer = SummaryWriter(os.path.join(workdir, "tensorboard"), purge_step=start_step + 1)
     # Redraw often on a terminal, every 30 s into a log file (cluster jobs).
@@ -72,16 +74,32 @@ class MetricsLogger:
       self._file.close()
 
 
-def _truncate_after(path: str, step: int) -> None:
-  """Drops metrics.jsonl rows with step > `step` (written before a crash, replayed on resume)."""
+def _truncate_after(path: str, step: int) -> str:
+  """Drops metrics.jsonl rows with step > `step` (written before a crash, replayed on resume)
+  and a torn last line (a crash mid-write). Returns what was dropped, in words ("" if nothing).
+  A damaged line before the last one is an error naming the file and line."""
   if not os.path.exists(path):
-    return
+    return ""
   with open(path) as f:
-    rows = [line for line in f if line.strip()]
-  keep = [line for line in rows if json.loads(line).get("step", 0) <= step]
-  if len(keep) != len(rows):
-    with open(path, "w") as f:
+    lines = [line for line in f if line.strip()]
+  rows, torn = [], False
+  for i, line in enumerate(lines):
+    try:
+      rows.append((line if line.endswith("\n") else line + "\n", json.loads(line)))
+    except json.JSONDecodeError:
+      if i != len(lines) - 1:
+        raise ValueError(f"{path}: line {i + 1} is not JSON ({line[:60]!r}); the metrics log is "
+                         "damaged before its last line") from None
+      torn = True
+  keep = [line for line, r in rows if r.get("step", 0) <= step]
+  if len(keep) != len(lines):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
       f.writelines(keep)
+    os.replace(tmp, path)
+  parts = (["a torn last line"] if torn else []) + (
+      [f"{len(rows) - len(keep)} rows past step {step}"] if len(keep) != len(rows) else [])
+  return " and ".join(parts)
 
 
 class Throughput:

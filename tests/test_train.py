@@ -47,6 +47,19 @@ def test_resume_is_bit_identical_and_loss_falls(two_step_run, tmp_path):
   assert last < 0.85 * first, (first, last)
 
 
+def test_resume_drops_a_torn_last_metrics_line(two_step_run, tmp_path):
+  """A crash mid-write leaves half a row in metrics.jsonl: the resume drops it, says so, and
+  rewrites the rows past the restored step."""
+  wd = tmp_path / "torn"
+  shutil.copytree(two_step_run, wd)
+  with open(wd / "metrics.jsonl", "a") as f:
+    f.write('{"step": 3, "loss": 1.2}\n{"step": 4, "lo')
+  p = run_train(wd, "--config.num_steps=4", "--config.checkpoint_every=2")
+  assert "torn last line" in p.stderr and "rows past step 2" in p.stderr
+  assert [r["step"] for r in metrics(wd)] == [1, 2, 3, 4]
+  assert metrics(wd)[2]["loss"] != 1.2  # the stale row was replaced by the replayed step
+
+
 def test_metrics_and_checkpoint_layout(two_step_run):
   """metrics.jsonl rows carry every term; the checkpoint has state/params/assets/data items."""
   rows = metrics(two_step_run)
