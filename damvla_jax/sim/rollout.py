@@ -109,8 +109,11 @@ def ee_state(data: mjx.Data) -> jax.Array:
   return jnp.concatenate([data.site_xpos[i], rpy, _gripper_opening(data.qpos)[None]])
 
 
-def reset(model: mjx.Model, key: jax.Array, task_id: jax.Array) -> EnvState:
-  """A fresh episode of task `task_id` (int32[]) with poses drawn from `key`."""
+def initial_state(key: jax.Array, task_id: jax.Array) -> dict[str, jax.Array]:
+  """The start of an episode of task `task_id` (int32[]) with poses drawn from `key`, as the
+  simulator's inputs (both backends set these): qpos float[nq], mocap_pos float[nmocap, 3],
+  ctrl float[nu], the arm's joint targets q_cmd float[6] and the initial object-target xy
+  distance init_dist float[]."""
   m = scene.mj_model()
   lay = scene.layout()
   sample_pose = tasks_lib.sample_layout(key, task_id)
@@ -125,33 +128,63 @@ def reset(model: mjx.Model, key: jax.Array, task_id: jax.Array) -> EnvState:
                       jnp.float32)
   mocap = mocap.at[jnp.asarray(lay.target_mocap)[task_id]].set(sample_pose["target_pos"])
   ctrl = jnp.concatenate([q_ready, _finger_ctrl(jnp.float32(1.0))])
-  data = mjx.make_data(model).replace(qpos=qpos, mocap_pos=mocap, ctrl=ctrl)
-  data = mjx.forward(model, data)
-  st = ee_state(data)
   d0 = jnp.linalg.norm(sample_pose["obj_pos"][:2] - sample_pose["target_pos"][:2])
+  return {"qpos": qpos, "mocap_pos": mocap, "ctrl": ctrl, "q_cmd": q_ready, "init_dist": d0}
+
+
+def new_episode(data: Any, init: dict[str, jax.Array], task_id: jax.Array) -> EnvState:
+  """The EnvState of a fresh episode: `data` holds the simulator's state after a forward pass
+  from `initial_state`'s `init` (anything with mjx.Data's qpos, mocap_pos, site_xpos,
+  site_xmat, geom_xpos and geom_xmat fields)."""
+  st = ee_state(data)
   no = jnp.bool_(False)
-  return EnvState(data=data, q_cmd=q_ready, ee_target=st[:6], task_id=jnp.int32(task_id),
-                  step=jnp.int32(0), init_dist=d0, grasped=no, progress=jnp.float32(0.0),
-                  on_target_ever=no, close_attempted=no, closed_on_nothing=no, dropped=no,
-                  first_close_dist=jnp.float32(-1.0), held=no)
+  return EnvState(data=data, q_cmd=init["q_cmd"], ee_target=st[:6], task_id=jnp.int32(task_id),
+                  step=jnp.int32(0), init_dist=init["init_dist"], grasped=no,
+                  progress=jnp.float32(0.0), on_target_ever=no, close_attempted=no,
+                  closed_on_nothing=no, dropped=no, first_close_dist=jnp.float32(-1.0), held=no)
+
+
+def reset(model: mjx.Model, key: jax.Array, task_id: jax.Array) -> EnvState:
+  """A fresh episode of task `task_id` (int32[]) with poses drawn from `key`."""
+  init = initial_state(key, task_id)
+  data = mjx.make_data(model).replace(qpos=init["qpos"], mocap_pos=init["mocap_pos"],
+                                      ctrl=init["ctrl"])
+  return new_episode(mjx.forward(model, data), init, task_id)
+
+
+def control(ee_target: jax.Array, q_cmd: jax.Array, action: jax.Array
+            ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+  """The controller of one control step (both backends run this function): action float[7]
+  (un-normalised, Bridge convention) moves the commanded ee target float[6] (deltas clipped,
+  xyz clipped to the workspace, roll/pitch clipped, yaw wrapped) and the IK turns it into arm
+  joint targets, starting from the previous ones q_cmd float[6]. Returns (ee_target float[6],
+  q_cmd float[6], ctrl float[nu] for the actuators, closing bool[]: the gripper command)."""
+  action = jnp.nan_to_num(action.astype(jnp.float32))
+  dpos = jnp.clip(action[:3], -0.1, 0.1)
+  drot = jnp.clip(action[3:6], -0.5, 0.5)
+  pos = jnp.clip(ee_target[:3] + dpos, jnp.asarray(scene.WORKSPACE_LO, jnp.float32),
+                 jnp.asarray(scene.WORKSPACE_HI, jnp.float32))
+  rpy = ee_target[3:] + drot
+  rpy = jnp.concatenate([jnp.clip(rpy[:2], -1.2, 1.2), jnp.mod(rpy[2:] + np.pi, 2 * np.pi) - np.pi])
+  q_cmd = scene.ik_step(q_cmd, pos, scene.rpy_to_mat(rpy))
+  ctrl = jnp.concatenate([q_cmd, _finger_ctrl(action[6])])
+  return jnp.concatenate([pos, rpy]), q_cmd, ctrl, action[6] < 0.5
+
+
+def after_physics(env: EnvState, data: Any, ee_target: jax.Array, q_cmd: jax.Array,
+                  closing: jax.Array) -> EnvState:
+  """The EnvState after the physics of a control step (`data`: the simulator's state, as in
+  `new_episode`), with the episode metrics updated."""
+  env = dataclasses.replace(env, data=data, q_cmd=q_cmd, ee_target=ee_target, step=env.step + 1)
+  return _update_metrics(env, closing=closing)
 
 
 def step(model: mjx.Model, env: EnvState, action: jax.Array) -> EnvState:
   """One 5 Hz control step with action float[7] (un-normalised, Bridge convention)."""
-  action = jnp.nan_to_num(action.astype(jnp.float32))
-  dpos = jnp.clip(action[:3], -0.1, 0.1)
-  drot = jnp.clip(action[3:6], -0.5, 0.5)
-  pos = jnp.clip(env.ee_target[:3] + dpos, jnp.asarray(scene.WORKSPACE_LO, jnp.float32),
-                 jnp.asarray(scene.WORKSPACE_HI, jnp.float32))
-  rpy = env.ee_target[3:] + drot
-  rpy = jnp.concatenate([jnp.clip(rpy[:2], -1.2, 1.2), jnp.mod(rpy[2:] + np.pi, 2 * np.pi) - np.pi])
-  q_cmd = scene.ik_step(env.q_cmd, pos, scene.rpy_to_mat(rpy))
-  ctrl = jnp.concatenate([q_cmd, _finger_ctrl(action[6])])
+  ee_target, q_cmd, ctrl, closing = control(env.ee_target, env.q_cmd, action)
   data = env.data.replace(ctrl=ctrl)
   data = jax.lax.fori_loop(0, scene.SUBSTEPS, lambda _, d: mjx.step(model, d), data)
-  env = dataclasses.replace(env, data=data, q_cmd=q_cmd, ee_target=jnp.concatenate([pos, rpy]),
-                            step=env.step + 1)
-  return _update_metrics(env, closing=action[6] < 0.5)
+  return after_physics(env, data, ee_target, q_cmd, closing)
 
 
 def _metrics(env: EnvState) -> dict[str, jax.Array]:
