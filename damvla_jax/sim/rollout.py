@@ -1,5 +1,13 @@
 """The tabletop environment in MJX and the vmapped policy-in-the-loop rollout.
 
+Two physics backends run this env (`make_rollout_fn(..., backend="auto")` picks one,
+`resolve_backend` says how): MJX, here, where reset / step / observe of all N envs are one
+jitted, vmapped JAX program (the backend on accelerators), and C MuJoCo
+(`sim.mujoco_rollout`, the backend on CPU hosts), which steps the physics on the host and runs
+the rest of this module's functions (`initial_state`, `new_episode`, `control`,
+`after_physics`, `observe`, `final_metrics`) jitted and vmapped, exactly as here. Both take
+`rollout`'s arguments and return its dict.
+
 Control (SPEC §1): 5 Hz; the 7-D action `[dx, dy, dz, droll, dpitch, dyaw, gripper]` moves an
 end-effector target in the base frame (deltas, rpy added to the target's roll/pitch/yaw) and
 sets the gripper absolutely (1 = open, 0 = closed). Damped-least-squares IK (scene.ik_step)
@@ -292,7 +300,8 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
             max_steps: int = MAX_STEPS, record: bool = False, render_images: bool = True,
             model: mjx.Model | None = None, reset_key: jax.Array | None = None,
             timings: dict | None = None) -> dict[str, Any]:
-  """Runs N = len(task_id) episodes in parallel (vmapped), `max_steps` control steps each.
+  """Runs N = len(task_id) episodes in parallel (vmapped), `max_steps` control steps each, on
+  MJX (`sim.mujoco_rollout.rollout` is the same function on C MuJoCo; `make_rollout_fn` picks).
 
   The env (reset, physics + IK + rendering of all N envs) and the policy are separate jitted
   programs driven by a host loop over control steps: MJX's GPU compile is paid once per
@@ -356,8 +365,31 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
   return result
 
 
+BACKENDS = ("auto", "mjx", "mujoco")
+
+
+def resolve_backend(backend: str = "auto") -> str:
+  """The physics backend of the rollout: "mjx" (this module: everything in one jitted, vmapped
+  JAX program per step) or "mujoco" (sim.mujoco_rollout: C MuJoCo's physics on the host, the
+  rest the same JAX code). "auto" is "mujoco" when JAX's default backend is the CPU, where
+  MJX compiles for minutes and steps slowly, and "mjx" on accelerators."""
+  if backend not in BACKENDS:
+    raise ValueError(f"unknown sim backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+  if backend == "auto":
+    return "mujoco" if jax.default_backend() == "cpu" else "mjx"
+  return backend
+
+
 def make_rollout_fn(policy: Policy, *, image_size: int = 224, max_steps: int = MAX_STEPS,
-                    record: bool = False, render_images: bool = True):
-  """fn(task_id int32[N], key, reset_key=None) -> rollout result for this policy."""
-  return functools.partial(rollout, policy, image_size=image_size, max_steps=max_steps,
+                    record: bool = False, render_images: bool = True, backend: str = "auto"):
+  """fn(task_id int32[N], key, reset_key=None, ...) -> rollout result for this policy, on the
+  physics backend `backend` (`resolve_backend`): `rollout` here (MJX) or
+  `sim.mujoco_rollout.rollout` (C MuJoCo). Both take the same arguments, draw the same
+  layouts for the same keys and return the same dict."""
+  if resolve_backend(backend) == "mujoco":
+    from damvla_jax.sim import mujoco_rollout
+    run = mujoco_rollout.rollout
+  else:
+    run = rollout
+  return functools.partial(run, policy, image_size=image_size, max_steps=max_steps,
                            record=record, render_images=render_images)
