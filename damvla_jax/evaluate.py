@@ -1,10 +1,13 @@
-"""Policy evaluation on the MJX tabletop suite (issue 6; the stand-in for SIMPLER's WidowX
+"""Policy evaluation on the tabletop suite (issue 6; the stand-in for SIMPLER's WidowX
 visual-matching protocol, SPEC §3: 5 Hz, 120 steps, success judged at the final step).
 
   python -m damvla_jax.evaluate --policy=scripted --tasks=all --episodes=24 --out=eval.json
   python -m damvla_jax.evaluate --checkpoint=DIR --tasks=all --episodes=24 --out=eval.json
 
-The episodes of all tasks run vmapped together (`sim.rollout`: jitted env + policy steps). `evaluate()` is the
+The episodes of all tasks run batched together, the policy jitted and vmapped over the envs,
+on the physics backend `backend` picks (`sim.rollout.resolve_backend`): "auto" runs C MuJoCo
+(`sim.mujoco_rollout`) when JAX runs on the CPU and MJX (`sim.rollout`) on accelerators; both
+draw the same layouts for the same keys and render the same images. `evaluate()` is the
 function the training loop calls for in-loop validation: it takes any policy object with
 
   policy.init(num_envs) -> state
@@ -45,7 +48,8 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
              key: jax.Array | int = 0, image_size: int = 224,
              max_steps: int = rollout_lib.MAX_STEPS, *, batch_size: int | None = None,
              video_dir: str | None = None, videos_per_task: int = 1,
-             timings: dict | None = None, render_images: bool = True) -> dict[str, Any]:
+             timings: dict | None = None, render_images: bool = True,
+             backend: str = "auto") -> dict[str, Any]:
   """Runs `episodes` randomised episodes of each task with `policy` and returns success rates.
 
   Args:
@@ -64,6 +68,7 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
     timings: optional dict that collects the rollout's timing breakdown (sim.rollout).
     render_images: False for policies that read no image (the scripted expert, the
       privileged-state policy): physics only, several times faster.
+    backend: "auto" (C MuJoCo on a CPU host, MJX elsewhere), "mujoco" or "mjx".
   """
   if isinstance(key, int):
     key = jax.random.key(key)
@@ -74,7 +79,8 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
   jobs = [(k, e) for k in ids for e in range(episodes)]
   bs = len(jobs) if batch_size is None else int(batch_size)
   fn = rollout_lib.make_rollout_fn(policy, image_size=image_size, max_steps=max_steps,
-                                   record=video_dir is not None, render_images=render_images)
+                                   record=video_dir is not None, render_images=render_images,
+                                   backend=backend)
   metrics: dict[str, list] = {}
   t0 = time.time()
   for b, start in enumerate(range(0, len(jobs), bs)):
@@ -108,6 +114,7 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
   out["episode_task"] = [tasks_lib.TASKS[k].name for k in task_of]
   out["seconds"] = time.time() - t0
   out["image_size"], out["max_steps"] = int(image_size), int(max_steps)
+  out["backend"] = rollout_lib.resolve_backend(backend)
   return out
 
 
@@ -166,6 +173,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
   p.add_argument("--batch-size", "--batch_size", type=int, default=None)
   p.add_argument("--replan-every", "--replan_every", type=int, default=1)
   p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--backend", default="auto", choices=rollout_lib.BACKENDS,
+                 help="physics: auto = C MuJoCo when JAX runs on the CPU, else MJX")
   p.add_argument("--out", default=None, help="write the results JSON here")
   p.add_argument("--video-dir", "--video_dir", default=None, help="write rollout videos here")
   a = p.parse_args(argv)
@@ -177,7 +186,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
   else:
     policy = load_checkpoint_policy(a.checkpoint, step=a.step, replan_every=a.replan_every)
   res = evaluate(policy, a.tasks, a.episodes, a.seed, a.image_size, a.max_steps,
-                 batch_size=a.batch_size, video_dir=a.video_dir)
+                 batch_size=a.batch_size, video_dir=a.video_dir, backend=a.backend)
   res["policy"] = a.policy or a.checkpoint
   text = json.dumps(res, indent=2)
   if a.out:

@@ -16,6 +16,7 @@ writes `DIR/mjx_widowx/1.0.0/` (features.json, dataset_info.json,
 and beside them recording.json (the settings) and privileged-<split>.npz (the simulator's
 object / target poses and task id at every step, for the privileged-state policy).
 
+The expert runs on C MuJoCo when JAX runs on the CPU and on MJX elsewhere (--backend).
 Only successful episodes are kept (failed ones are re-drawn with new keys). Each episode ends
 a couple of steps after the expert has released the object and retreated.
 """
@@ -40,6 +41,8 @@ def main(argv=None) -> str:
                  help="envs per rollout (default: all episodes at once)")
   p.add_argument("--noise", type=float, default=0.0,
                  help="DART: std (m) of the noise on the executed translation; labels stay clean")
+  p.add_argument("--backend", default="auto", choices=("auto", "mjx", "mujoco"),
+                 help="physics: auto = C MuJoCo when JAX runs on the CPU, else MJX")
   p.add_argument("--split", default="train")
   p.add_argument("--name", default=DATASET_NAME)
   p.add_argument("--version", default=DATASET_VERSION)
@@ -50,7 +53,7 @@ def main(argv=None) -> str:
   path = record_dataset(a.out, a.episodes_per_task, a.image_size, tasks=a.tasks, seed=a.seed,
                         max_steps=a.max_steps, batch_size=a.batch_size, noise=a.noise,
                         split=a.split, name=a.name, version=a.version,
-                        file_format=a.file_format)
+                        file_format=a.file_format, backend=a.backend)
   return str(path)
 
 

@@ -1,5 +1,11 @@
-"""Scripted-expert demonstrations of the MJX tabletop suite as an RLDS dataset in the Bridge
+"""Scripted-expert demonstrations of the tabletop suite as an RLDS dataset in the Bridge
 layout (SPEC §2; issue 6): the embedded default dataset the README's main command trains on.
+
+The expert runs batched on the physics backend `backend` picks (`sim.rollout.resolve_backend`:
+"auto" is C MuJoCo, `sim.mujoco_rollout`, when JAX runs on the CPU and MJX on accelerators).
+Both draw the same layouts for the same seed and render the images with the same JAX
+renderer; their physics differ slightly (docs/sim.md, "Backends"). recording.json notes the
+backend a split was recorded on.
 
 `record_dataset(out_root, ...)` writes `out_root/mjx_widowx/1.0.0/` (one record per episode:
 `steps/observation/{image_0, state}`, `steps/action`, `steps/language_instruction`, RLDS flags,
@@ -39,9 +45,11 @@ PRIVILEGED_KEYS = ("state", "obj_pos", "obj_yaw", "target_pos", "task_id")
 def record_episodes(episodes_per_task: int, image_size: int = 64, *, tasks: str = "all",
                     seed: int = 0, max_steps: int = MAX_STEPS, batch_size: int | None = None,
                     noise: float = 0.0, expert_max_step: float | None = None, verbose: bool = True,
-                    counts: dict | None = None, privileged: list | None = None) -> Iterator[dict]:
+                    counts: dict | None = None, privileged: list | None = None,
+                    backend: str = "auto") -> Iterator[dict]:
   """Yields Bridge-layout episode dicts (numpy) of the scripted expert, `episodes_per_task`
-  successful ones per task. All tasks run together in one vmapped rollout batch. `counts`, if
+  successful ones per task. All tasks run together in one rollout batch, on the physics
+  backend `backend` ("auto": C MuJoCo on a CPU host, else MJX; "mujoco"; "mjx"). `counts`, if
   given, receives the rollouts run, the episodes kept and the failed (re-drawn) ones;
   `privileged`, if given, one dict of per-step simulator state per episode yielded."""
   import jax
@@ -53,7 +61,8 @@ def record_episodes(episodes_per_task: int, image_size: int = 64, *, tasks: str 
                                                    else {"max_step": float(expert_max_step)}))
   n_total = episodes_per_task * len(ids)
   bs = int(batch_size or n_total)
-  fn = rollout.make_rollout_fn(policy, image_size=image_size, max_steps=max_steps, record=True)
+  fn = rollout.make_rollout_fn(policy, image_size=image_size, max_steps=max_steps, record=True,
+                               backend=backend)
   need = {k: episodes_per_task for k in ids}
   key = jax.random.key(seed)
   count = 0
@@ -154,9 +163,10 @@ def record_dataset(out_root: str | os.PathLike, episodes_per_task: int = 8, imag
                    batch_size: int | None = None, noise: float = 0.0,
                    expert_max_step: float | None = None, split: str = "train",
                    name: str = DATASET_NAME, version: str = DATASET_VERSION,
-                   file_format: str = "tfrecord") -> Path:
-  """Records `episodes_per_task` successful expert episodes per task as split `split`;
-  returns the dataset dir."""
+                   file_format: str = "tfrecord", backend: str = "auto") -> Path:
+  """Records `episodes_per_task` successful expert episodes per task as split `split` on the
+  physics backend `backend` (see `record_episodes`); returns the dataset dir."""
+  from damvla_jax.sim import rollout
   from damvla_jax import fileio
   from damvla_jax.data.rlds_writer import write_rlds_dataset
   t0 = time.time()
@@ -164,7 +174,8 @@ def record_dataset(out_root: str | os.PathLike, episodes_per_task: int = 8, imag
   priv: list = []
   eps = list(record_episodes(episodes_per_task, image_size, tasks=tasks, seed=seed,
                              max_steps=max_steps, batch_size=batch_size, noise=noise,
-                             expert_max_step=expert_max_step, counts=counts, privileged=priv))
+                             expert_max_step=expert_max_step, counts=counts, privileged=priv,
+                             backend=backend))
   path = Path(write_rlds_dataset(out_root, name, eps, split=split, version=version,
                                  features="bridge_dataset", image_size=(image_size, image_size),
                                  file_format=file_format))
@@ -172,7 +183,8 @@ def record_dataset(out_root: str | os.PathLike, episodes_per_task: int = 8, imag
   rec = json.loads((path / RECORDING_FILE).read_text()) if (path / RECORDING_FILE).exists() else {}
   rec[split] = {"episodes_per_task": episodes_per_task, "image_size": image_size, "seed": seed,
                 "max_steps": max_steps, "noise": noise, "tasks": tasks,
-                "expert_max_step": expert_max_step, **counts}
+                "expert_max_step": expert_max_step, "backend": rollout.resolve_backend(backend),
+                **counts}
   fileio.atomic_write_json(path / RECORDING_FILE, rec, indent=1, sort_keys=True)
   steps = sum(len(e["steps"]["action"]) for e in eps)
   print(f"[record] wrote {len(eps)} episodes ({steps} steps) to {path} in {time.time() - t0:.1f}s "
