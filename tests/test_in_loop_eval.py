@@ -1,6 +1,6 @@
-"""The training loop's in-loop MJX validation with a learned policy (issues 5 and 6): the
-evaluator train.py builds runs the debug DAM-VLA in the jitted, vmapped MJX rollout and
-returns per-task success rates."""
+"""The training loop's in-loop validation with a learned policy (issues 5, 6 and 38): the
+evaluator train.py builds runs the debug DAM-VLA in the suite's rollout (here on the CPU: the
+C MuJoCo backend, the policy jitted and vmapped) and returns per-task success rates."""
 
 import numpy as np
 
@@ -11,7 +11,7 @@ from damvla_jax import policy as policy_lib, tokenizer as tok_lib
 from damvla_jax.sim import tasks as sim_tasks
 
 
-def test_in_loop_evaluator_runs_the_learned_policy_in_mjx(tmp_path):
+def test_in_loop_evaluator_runs_the_learned_policy_in_the_sim(tmp_path):
   config = config_lib.load_config("debug", ["--config.eval_every=1", "--config.eval_episodes=1",
                                             "--config.eval_max_steps=3"])
   tok_path = tmp_path / "sim.model"

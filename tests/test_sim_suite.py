@@ -1,9 +1,11 @@
-"""The MJX tabletop suite (issue 6): scene vs SPEC §4, FK, renderer, scripted experts, success
+"""The tabletop suite (issue 6): scene vs SPEC §4, FK, renderer, scripted experts, success
 checks, and the recorded dataset read back through the data pipeline.
 
-One jitted rollout (16 envs: 4 tasks x {expert, never closes, drops after lifting, closes on
-nothing}) is compiled once per session and shared; everything else uses C MuJoCo, the small
-renderer jit or the expert's step alone.
+One rollout (16 envs: 4 tasks x {expert, never closes, drops after lifting, closes on
+nothing}) runs once per session on the default backend (BACKEND: C MuJoCo when JAX runs on
+the CPU, MJX on accelerators) and is shared; the open-loop replay runs on the same backend.
+tests/test_sim_cpu_backend.py checks that the two backends agree. Everything else uses C
+MuJoCo directly, the small renderer jit or the expert's step alone.
 """
 
 from __future__ import annotations
@@ -24,12 +26,13 @@ N_TASKS = len(tasks.TASKS)
 MODES = (0,) * N_TASKS + (1,) * N_TASKS + (2,) * N_TASKS + (3,) * N_TASKS  # env i: task i % 4, mode MODES[i]
 T = 40
 S = 64
+BACKEND = "auto"
 
 
 @pytest.fixture(scope="module")
 def rolled():
   policy = experts.ScriptedExpert(failure_modes=MODES)
-  fn = rollout.make_rollout_fn(policy, image_size=S, max_steps=T, record=True)
+  fn = rollout.make_rollout_fn(policy, image_size=S, max_steps=T, record=True, backend=BACKEND)
   tid = jnp.arange(len(MODES), dtype=jnp.int32) % N_TASKS
   res = jax.tree.map(np.asarray, fn(tid, jax.random.key(3)))
   res["task_ids"] = np.asarray(tid)
@@ -118,7 +121,7 @@ def test_renderer_image_changes_when_object_moves():
   assert img0.std() > 10  # not a blank frame
 
 
-def test_mjx_scripted_experts_succeed(rolled):
+def test_scripted_experts_succeed(rolled):
   m = rolled["metrics"]
   expert = np.asarray(MODES) == 0
   assert m["success"][expert].all(), {k: v[expert] for k, v in m.items()}
@@ -207,7 +210,7 @@ def test_states_follow_actions(rolled):
 def test_dataset_labels_replayed_open_loop_succeed(rolled):
   """A perfect imitator of the embedded dataset's labels succeeds: the mjx_widowx
   standardisation's actions, replayed open loop from the same initial states (same reset
-  keys, same compiled env program as `rolled`), redo every expert episode."""
+  keys, same backend and env programs as `rolled`), redo every expert episode."""
   from damvla_jax.data import transforms
   from damvla_jax.sim import demos as rec
   spec = transforms.get_spec("mjx_widowx")
@@ -222,8 +225,9 @@ def test_dataset_labels_replayed_open_loop_succeed(rolled):
     acts[:n, i] = traj.actions
     acts[n:, i] = np.concatenate([np.zeros(6), traj.actions[-1, 6:]])  # then hold still
     lengths.append(n)
-  res = rollout.rollout(rollout.ActionReplay(jnp.asarray(acts)), jnp.asarray(rolled["task_ids"]),
-                        jax.random.key(3), image_size=S, max_steps=min(max(lengths) + 2, T))
+  replay = rollout.make_rollout_fn(rollout.ActionReplay(jnp.asarray(acts)), image_size=S,
+                                  max_steps=min(max(lengths) + 2, T), backend=BACKEND)
+  res = replay(jnp.asarray(rolled["task_ids"]), jax.random.key(3))
   assert np.asarray(res["metrics"]["success"])[expert].all(), np.asarray(res["metrics"]["success"])
 
 
