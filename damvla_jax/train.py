@@ -290,14 +290,15 @@ def load_init_params(path: str, abstract_params, config):
 
 
 def make_evaluator(config, dataset_statistics, tokenizer_file, log):
-  """In-loop MJX validation (damvla_jax.evaluate), or None with one log line saying why."""
+  """In-loop validation in the tabletop suite (damvla_jax.evaluate; physics on C MuJoCo when JAX
+  runs on the CPU, MJX elsewhere), or None with one log line saying why."""
   if not config.eval_every:
     return None
   try:
     from damvla_jax import evaluate as eval_lib
     from damvla_jax import policy as policy_lib
   except ImportError as e:
-    log.info(f"in-loop validation skipped: the MJX evaluation is not available yet ({e})")
+    log.info(f"in-loop validation skipped: the sim evaluation is not available yet ({e})")
     return None
   if not tokenizer_file:
     log.info("in-loop validation skipped: this data has no tokenizer to encode the sim's "
