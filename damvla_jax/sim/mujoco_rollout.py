@@ -1,9 +1,10 @@
 """The tabletop environment on C MuJoCo: the CPU backend of the policy-in-the-loop rollout.
 
 `rollout.make_rollout_fn(..., backend="auto")` picks this backend when JAX runs on the CPU and
-MJX (`rollout.rollout`) on accelerators. On a CPU MJX is slow to compile and slow to step
-(each vmapped env pays for every contact pair, in float32 XLA code); C MuJoCo steps one env
-in a few hundred microseconds and compiles nothing.
+MJX (`rollout.rollout`) on accelerators. On a CPU MJX is slow to compile (minutes) and slow
+to step (each vmapped env pays for every contact pair, in float32 XLA code); C MuJoCo runs a
+control step of one env (scene.SUBSTEPS physics steps) in about 0.4 ms and compiles nothing
+(docs/sim.md, "Backends").
 
 Only the physics moves to C MuJoCo. Everything else is the MJX env's own JAX code, jitted and
 vmapped over the N envs, so the two backends share it line for line:
