@@ -5,7 +5,8 @@ In `sim_study` the scripted expert moves up to 35 mm per 5 Hz step, so it closes
 at step 6-9: sigma_l = 6 then covers the whole approach and most frames are labelled "gripper".
 Here it moves at most 15 mm per step, as slow as a teleoperator: the approach lasts well over
 2 sigma_l, the first close comes at step ~15-20 and arm-motion frames are the majority.
-Everything else is `sim_study`'s.
+Episodes are longer, so the evaluation runs 160 steps (not SIMPLER's 120). Everything else is
+`sim_study`'s.
 """
 
 from damvla_jax import config as cfg
@@ -18,6 +19,7 @@ def get_config():
   d = c.data
   d.data_dir = "~/.cache/damvla_jax/datasets/sim_study_slow"
   d.mjx_expert_max_step = 0.015
-  d.mjx_max_steps = 110  # the slowest layouts take ~90 steps at this speed
+  d.mjx_max_steps = 150  # the slowest layouts take ~130 steps at this speed
   d.mjx_dart_noise = 0.003  # DART noise scaled with the step
+  c.eval_max_steps = 160  # the expert succeeds in 93% of episodes within 110 steps, 97% within 160
   return c

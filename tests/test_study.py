@@ -251,3 +251,4 @@ def test_slow_suite_variant_only_slows_the_expert():
   diff = {k for k in slow.data.keys() if slow.data[k] != fast.data[k]}
   assert diff == {"data_dir", "mjx_expert_max_step", "mjx_max_steps", "mjx_dart_noise"}
   assert slow.model.to_dict() == fast.model.to_dict() and slow.optim.to_dict() == fast.optim.to_dict()
+  assert slow.eval_max_steps > fast.eval_max_steps

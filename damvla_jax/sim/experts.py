@@ -98,7 +98,9 @@ class ScriptedExpert:
     yaw_ok = jnp.abs(yaw_err) < 0.08
     timed = jnp.asarray([0, 0, 3, 0, 0, 0, 3, 0])[phase]
     adv = jnp.where(timed > 0, timer + 1 >= timed, reached & yaw_ok)
-    adv = adv | ((timer >= 12) & (phase != DONE_PHASE))  # never stall forever
+    # never stall forever: 12 steps at the default speed, as many more as a slower one needs
+    stall = int(round(12 * 0.035 / self.max_step))
+    adv = adv | ((timer >= stall) & (phase != DONE_PHASE))
     # failure mode 2: once lifted, skip the carry and open the gripper where it is
     drop = (mode == 2) & (phase == 3) & (ee[2] > 0.07)
     adv = adv & ~drop
