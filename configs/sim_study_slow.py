@@ -1,10 +1,11 @@
 """The simulation study's second suite variant: a Bridge-like slow approach, where the paper's
 premise holds (docs/results.md).
 
-In `sim_study` the scripted expert moves up to 35 mm per 5 Hz step, so it closes the gripper
-at step 6-9: sigma_l = 6 then covers the whole approach and most frames are labelled "gripper".
-Here it moves at most 15 mm per step, as slow as a teleoperator: the approach lasts well over
-2 sigma_l, the first close comes at step ~15-20 and arm-motion frames are the majority.
+In `sim_study` the scripted expert moves up to 35 mm per 5 Hz step and closes the gripper at
+step ~10: sigma_l = 6 covers most of the approach and half the frames are labelled "gripper".
+Here it moves at most 15 mm per step, as slow as a teleoperator: the approach lasts longer
+than 2 sigma_l (the first close at step 14, median) and arm-motion frames are the majority
+(57%; docs/results.md).
 Episodes are longer, so the evaluation runs 160 steps (not SIMPLER's 120). Everything else is
 `sim_study`'s.
 """
