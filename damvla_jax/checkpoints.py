@@ -153,6 +153,23 @@ def make_assets(config_dict: dict, dataset_statistics: dict | None, tokenizer_pa
   return files
 
 
+def check_shapes(stored, abstract, where: str) -> None:
+  """Raises ValueError naming the first leaf whose stored shape differs from the expected one
+  (stored: orbax item metadata; abstract: ShapeDtypeStructs); a stored tree without that leaf
+  is left to the restore to report."""
+  from damvla_jax.tree_paths import path_str
+  if stored is None:
+    return
+  key = lambda p: path_str(p).replace("[", "").replace("]", "")  # metadata spells indices [i]
+  have = {key(p): tuple(m.shape) for p, m in jax.tree_util.tree_leaves_with_path(stored)
+          if hasattr(m, "shape")}
+  for p, a in jax.tree_util.tree_leaves_with_path(abstract):
+    k = key(p)
+    if hasattr(a, "shape") and k in have and have[k] != tuple(a.shape):
+      raise ValueError(f"{where}: {k} has shape {have[k]} in the checkpoint, the configured model "
+                       f"expects {tuple(a.shape)} (was it written with another model config?)")
+
+
 def abstract_with_shardings(abstract_tree, shardings):
   """ShapeDtypeStructs carrying the target shardings: restore lands directly on the mesh."""
   # Shardings lead: where they hold one sharding for an empty subtree (optax.MaskedNode of
@@ -188,7 +205,11 @@ class Checkpointer:
     }), force=True)
 
   def restore(self, step: int, abstract_state):
-    """(state, data_state) of `step`, `abstract_state` = ShapeDtypeStructs with shardings."""
+    """(state, data_state) of `step`, `abstract_state` = ShapeDtypeStructs with shardings. A
+    stored array whose shape differs from the model's is an error naming it and both shapes."""
+    item = os.path.join(self.directory, str(step), STATE)
+    meta = ocp.StandardCheckpointer().metadata(item)
+    check_shapes(getattr(meta, "item_metadata", meta), abstract_state, item)
     out = self.manager.restore(step, args=ocp.args.Composite(**{
         STATE: ocp.args.StandardRestore(abstract_state),
         DATA: ProcessJsonRestore(),

@@ -89,3 +89,24 @@ def test_resolve_errors_name_the_path(tmp_path):
       assert str(bad) in str(e)
     else:
       raise AssertionError("expected FileNotFoundError")
+
+
+def test_restore_with_another_model_shape_names_the_parameter(tmp_path):
+  """Resuming a workdir whose checkpoint was written by a model of other widths fails before
+  any array is read, naming the parameter and both shapes."""
+  import pytest
+  from damvla_jax import config as config_lib, sharding, step as step_lib
+  make = lambda *o: step_lib.Trainer(config_lib.load_config("debug", ["--config.batch_size=2", *o]),
+                                     sharding.make_mesh({"data": 1, "fsdp": 1, "tensor": 1}, jax.devices()[:1]))
+  small = make()
+  ckpt = checkpoints.Checkpointer(str(tmp_path), keep=1)
+  ckpt.save(1, small.init(jax.random.key(0)), data_state={}, assets={})
+  ckpt.close()
+  wide = make("--config.model.dino.width=48")
+  abstract = checkpoints.abstract_with_shardings(wide.abstract_state, wide.state_shardings)
+  with pytest.raises(ValueError, match=r"params/.*/kernel has shape \(32, 32\) in the checkpoint, "
+                                       r"the configured model expects \(48, 32\)"):
+    checkpoints.Checkpointer(str(tmp_path), keep=1).restore(1, abstract)
+  same = checkpoints.abstract_with_shardings(small.abstract_state, small.state_shardings)
+  state, _ = checkpoints.Checkpointer(str(tmp_path), keep=1).restore(1, same)
+  assert int(state.step) == 0
