@@ -187,7 +187,7 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
               for p, kk in zip(leaves, ks)]
     return jax.tree.unflatten(treedef, leaves)
   params = jax.jit(random_params)(jax.random.key(seed))
-  if m.head.fused_qkv and not base.model.head.fused_qkv:  # unrolled or pallas: as Policy does
+  if m.head.fused_qkv and not base.model.head.fused_qkv:  # the unrolled program: as Policy does
     params = {k: layers.fuse_qkv(v) for k, v in params.items()}
   if unroll and base.model.scan_layers:
     params = policy_lib.unstack_layers(params)
@@ -218,14 +218,6 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
       f.write(ddim_hlo)
   kinds = launch_counts(ddim_hlo)
   launches = kinds["total"]
-  kernel_diff = None
-  if m.head.get("kernel", "xla") != "xla":  # the same params through XLA's blocks: max |diff|
-    ref_config = config_lib.load_config(name, overrides + ["--config.model.head.kernel=xla"])
-    ref_config = policy_lib.inference_config(ref_config, unroll)
-    ref_config.model.head.fused_qkv = bool(m.head.fused_qkv)
-    ref_model = damvla.build_model(ref_config)
-    ref = jax.jit(lambda p, lat, key: damvla.sample_head(ref_model, p, head, lat, key, ref_config))
-    kernel_diff = float(jnp.abs(ref(params, lat, key) - out).max())
   profile = None
   if profile_dir:
     profile = profile_trace.trace_calls(profile_dir, lambda i: ddim_c(params, lat, key), profile_calls)
@@ -235,7 +227,7 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
               per_step_ms=ddim_ms / steps,
               forward_launches=count_launches(fwd_c.as_text()), launches=launches,
               us_per_launch=1e3 * ddim_ms / max(launches, 1), iters=iters, launch_kinds=kinds,
-              overrides=list(overrides), profile=profile, kernel_max_abs_diff=kernel_diff,
+              overrides=list(overrides), profile=profile,
               actions=np.asarray(out, np.float32))
 
 

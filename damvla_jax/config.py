@@ -87,11 +87,9 @@ def dit(size: str = "B") -> dict:
   # fused_qkv: one q/k/v projection per layer (one GEMM launch instead of three; the layout
   # layers.fuse_qkv converts separate-projection params to). The unrolled inference program
   # always uses it: Policy fuses the trained params at load (policy.inference_config).
-  # kernel: "pallas" runs each block as four Pallas (Triton) kernels at inference
-  # (model/fused_dit.py; no backward pass, so training needs "xla").
   # attention: the heads' attention implementation; "" means model.attention's. "reduce" writes
   # it without GEMMs (layers.reduce_attention), for their ~20-token sequences.
-  return dict(width=width, depth=depth, heads=heads, mlp_ratio=4, fused_qkv=False, kernel="xla",
+  return dict(width=width, depth=depth, heads=heads, mlp_ratio=4, fused_qkv=False,
               attention="")
 
 

@@ -460,16 +460,14 @@ def inference_config(config, unroll: bool):
   unrolled (model.scan_layers=False, diffusion.ddim_unroll=True). On a GPU a scanned stack is
   a while loop (a host round trip per iteration and no fusion across layers): at batch 1 the
   ~150 loop iterations of towers + LLM + 10 DDIM steps x DiT layers dominate the latency.
-  The unrolled program and model.head.kernel=pallas also imply head.fused_qkv, and the
-  unrolled program model.fused_qkv (the towers' and, without GQA, the LLM's): one q/k/v
+  The unrolled program also implies head.fused_qkv and model.fused_qkv (the towers' and, without GQA, the LLM's): one q/k/v
   projection per layer, whose params Policy fuses at load (fused_subtrees). XLA merges the
   three GEMMs anyway; what goes is one slicing fusion per layer (-0.3 ms for the heads' 120
   on an H100, docs/benchmarks.md session 6) and 2-4 program arguments per layer.
   model.llm.matmul=fp8 implies model.fused_qkv and llm.fused_gate_up, scanned or not: XLA's
   merge of fp8 GEMMs concatenates their weights on every call."""
-  pallas = config.model.head.get("kernel", "xla") == "pallas"
   fp8 = config.model.llm.get("matmul", "") in layers.FP8_MODES
-  if not unroll and not fp8 and not (pallas and not config.model.head.fused_qkv):
+  if not unroll and not fp8:
     return config
   c = as_config(config.to_dict())
   if unroll:
@@ -482,7 +480,7 @@ def inference_config(config, unroll: bool):
     # per call at 7B, docs/benchmarks.md session 23). Same values: one column scale each.
     c.model.fused_qkv = True
     c.model.llm.fused_gate_up = True
-  if unroll or pallas:
+  if unroll:
     c.model.head.fused_qkv = True  # one [D, 3, N, H] q/k/v matrix: Policy fuses the heads' params
   return c
 

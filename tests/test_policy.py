@@ -378,30 +378,6 @@ def test_select_routed_head_equals_the_cond_program(tokenizer_path, vt):
       np.testing.assert_allclose(batch["normalized_actions"][0], b["normalized_actions"], atol=1e-5)
 
 
-def test_policy_with_pallas_heads_acts_like_the_xla_policy(tokenizer_path, tmp_path):
-  """model.head.kernel=pallas end to end (model/fused_dit.py; interpreted kernels on CPU):
-  the same params give the same chunk (gripper head: 21 tokens, padded), Policy fuses q / k / v for the
-  kernels, and training refuses the inference-only kernel."""
-  from damvla_jax import train
-  base = C.load_config("debug")
-  fast = C.load_config("debug", ["--config.model.head.kernel=pallas"])
-  params = P.init_params(base, jax.random.key(1))
-  for name, seed in (("arm_head", 2), ("gripper_head", 3)):
-    proj = params[name]["final_proj"]["dense"]
-    proj["kernel"] = 0.05 * jax.random.normal(jax.random.key(seed), proj["kernel"].shape)
-  for bias in (4.0,):  # the gripper head (the kernels are one function for both)
-    p = _with_router_bias(params, bias)
-    a = P.Policy(base, p, STATS, tokenizer_path).act(_image(2), INSTRUCTIONS[0], key=jax.random.key(4))
-    pol = P.Policy(fast, p, STATS, tokenizer_path)
-    assert "qkv" in pol.params["arm_head"]["blocks"]["layers"]["block"]["attn"]
-    b = pol.act(_image(2), INSTRUCTIONS[0], key=jax.random.key(4))
-    assert a["head"] == b["head"] == ("gripper" if bias > 0 else "arm")
-    assert np.abs(a["normalized_actions"]).max() > 1e-2
-    np.testing.assert_allclose(b["normalized_actions"], a["normalized_actions"], atol=2e-5)
-  with pytest.raises(ValueError, match="model.head.kernel"):
-    train.train(fast, str(tmp_path / "run"))
-
-
 def test_study_sample_predictions_average_fresh_noise(setup):
   """study.sample_predictions: the first pass is one draw, the second output the mean of
   `samples` draws with fresh diffusion noise (a second Policy of the same seed replays them)."""

@@ -202,8 +202,7 @@ def checkpoints_assets(workdir):
 
 
 @pytest.mark.parametrize("override,match", [
-    ("--config.model.llm.matmul=fp8", "model.llm.matmul='fp8' is an inference layout"),
-    ("--config.model.head.kernel=pallas", "model.head.kernel='pallas' is an inference kernel")])
+    ("--config.model.llm.matmul=fp8", "model.llm.matmul='fp8' is an inference layout")])
 def test_inference_only_layouts_refuse_to_train(tmp_path, override, match):
   """Inference-only switches fail at once, naming the field, and write nothing."""
   from damvla_jax import config as config_lib, train

@@ -16,7 +16,6 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-from damvla_jax.model import fused_dit
 from damvla_jax.model.layers import Dense, Norm, Stack, _dtype, partitioned
 
 
@@ -52,7 +51,6 @@ class DiT(nn.Module):
   remat: str = "none"
   attention: str = "xla"
   fused_qkv: bool = False
-  kernel: str = "xla"  # xla | pallas (the blocks as four Pallas kernels each: fused_dit.py)
 
   @nn.compact
   def __call__(self, x_t, t, f_cog, vis=None, drop=None, key_mask=None):
@@ -78,17 +76,8 @@ class DiT(nn.Module):
     block = dict(num_heads=self.heads, mlp_dim=self.mlp_ratio * self.width,
                  norm="layernorm_noaffine", norm_eps=1e-6, mlp="gelu_tanh", use_bias=True,
                  attention=self.attention, fused_qkv=self.fused_qkv, dtype=self.dtype)
-    if self.kernel == "pallas" and not self.is_initializing():
-      if key_mask is not None:
-        raise ValueError("model.head.kernel=pallas takes no key mask; use model.routed_head=cond")
-      fused_dit.check_supported(self.width, self.heads, self.mlp_ratio * self.width)
-      x = fused_dit.stack(self.variables["params"]["blocks"], x, depth=self.depth,
-                          heads=self.heads, eps=1e-6)
-    elif self.kernel in ("xla", "pallas"):  # pallas inits the same params through Stack
-      x, _ = Stack(self.depth, block, scan=self.scan, remat="none", scan_unroll=self.scan_unroll,
-                   name="blocks")(x, key_mask=key_mask)
-    else:
-      raise ValueError(f"model.head.kernel={self.kernel!r}; expected 'xla' or 'pallas'")
+    x, _ = Stack(self.depth, block, scan=self.scan, remat="none", scan_unroll=self.scan_unroll,
+                 name="blocks")(x, key_mask=key_mask)
     x = Norm("layernorm_noaffine", eps=1e-6, dtype=self.dtype, name="final_norm")(x)
     out = dense(self.action_dim, "final_proj", kernel_init=nn.initializers.zeros_init())(x)
     return out[:, -self.horizon:].astype(jnp.float32)
@@ -99,5 +88,4 @@ def make_head(model_cfg, num_vis_tokens: int, name: str) -> DiT:
   return DiT(width=h.width, depth=h.depth, heads=h.heads, mlp_ratio=h.mlp_ratio,
              action_dim=m.action_dim, horizon=m.horizon, num_vis_tokens=num_vis_tokens,
              dtype=_dtype(m.dtype), scan=m.scan_layers, attention=h.get("attention") or m.attention,
-             scan_unroll=bool(m.get("scan_unroll", False)), fused_qkv=bool(h.fused_qkv),
-             kernel=h.get("kernel", "xla"), name=name)
+             scan_unroll=bool(m.get("scan_unroll", False)), fused_qkv=bool(h.fused_qkv), name=name)
