@@ -149,11 +149,10 @@ def run(name: str, overrides: list[str], args) -> dict:
     trainer = step_lib.Trainer(config, mesh)
   n_params = step_lib.count_params(trainer.abstract_state.params)
   result["params"] = n_params
-  if config.model.attention == "xla" and config.model.head.get("attention", "") in ("", "xla"):
+  if config.model.attention == "xla":
     xla_cfg = config
   else:
-    xla_cfg = config_lib.load_config(name, overrides + ["--config.model.attention=xla",
-                                                        "--config.model.head.attention=xla"])
+    xla_cfg = config_lib.load_config(name, overrides + ["--config.model.attention=xla"])
   model_x = step_lib.damvla.build_model(xla_cfg)
   spec = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in batch_lib.batch_spec(config).items()}
   traced = flops_lib.jaxpr_matmul_flops(

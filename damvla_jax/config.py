@@ -87,10 +87,7 @@ def dit(size: str = "B") -> dict:
   # fused_qkv: one q/k/v projection per layer (one GEMM launch instead of three; the layout
   # layers.fuse_qkv converts separate-projection params to). The unrolled inference program
   # always uses it: Policy fuses the trained params at load (policy.inference_config).
-  # attention: the heads' attention implementation; "" means model.attention's. "reduce" writes
-  # it without GEMMs (layers.reduce_attention), for their ~20-token sequences.
-  return dict(width=width, depth=depth, heads=heads, mlp_ratio=4, fused_qkv=False,
-              attention="")
+  return dict(width=width, depth=depth, heads=heads, mlp_ratio=4, fused_qkv=False)
 
 
 def base_config() -> ConfigDict:
@@ -146,7 +143,7 @@ def base_config() -> ConfigDict:
   # everything_saveable (layers.REMAT_POLICIES: dots_attention also keeps cuDNN attention's
   # forward outputs, dots_attention_norms the pre-norm outputs too)
   m.remat = "nothing_saveable"
-  # xla | cudnn | reduce. cudnn: cuDNN flash attention where it takes the call (bf16 on a GPU;
+  # xla | cudnn. cudnn: cuDNN flash attention where it takes the call (bf16 on a GPU;
   # anything else, CPU included, runs the XLA path bit for bit). On an H100 it made the 7B-width
   # train step 12% faster and batch-1 inference 1.7 ms faster (docs/benchmarks.md, session 10).
   m.attention = "cudnn"

@@ -276,54 +276,6 @@ def test_even_length_attention_pads_odd_lengths_without_changing_the_result(t, s
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
-@pytest.mark.parametrize("t,s,n,k,causal,masked", [(21, 21, 4, 4, False, True),   # keys masked
-                                                   (9, 9, 4, 2, True, False)])    # causal, GQA
-def test_reduce_attention_matches_dot_product_attention(t, s, n, k, causal, masked):
-  """The GEMM-free attention of the heads (layers.reduce_attention: products and sums only)
-  gives XLA's dot_product_attention outputs and gradients, masks and GQA included; and the
-  traced program has no dot_general in it."""
-  from damvla_jax.model import layers
-  rng = np.random.default_rng(t * 10 + s)
-  q, kk, v = (jnp.asarray(rng.normal(size=sh), jnp.float32)
-              for sh in ((2, t, n, 8), (2, s, k, 8), (2, s, k, 8)))
-  km = jnp.asarray(rng.random((2, s)) > 0.3).at[:, 0].set(True) if masked else None
-  ref = lambda q, kk, v: layers.attention_op(q, kk, v, causal=causal, implementation="xla", key_mask=km)
-  red = lambda q, kk, v: layers.attention_op(q, kk, v, causal=causal, implementation="reduce", key_mask=km)
-  np.testing.assert_allclose(red(q, kk, v), ref(q, kk, v), atol=1e-6)
-  assert "dot_general" not in str(jax.make_jaxpr(red)(q, kk, v))
-  w = jnp.asarray(rng.normal(size=(2, t, n, 8)), jnp.float32)
-  loss = lambda f: (lambda *a: jnp.sum(f(*a) * w))
-  for got, want in zip(jax.grad(loss(red), argnums=(0, 1, 2))(q, kk, v),
-                       jax.grad(loss(ref), argnums=(0, 1, 2))(q, kk, v)):
-    np.testing.assert_allclose(got, want, atol=1e-5)
-
-
-def test_head_attention_override_changes_only_how_the_heads_attend():
-  """model.head.attention=reduce: the same head params and the same noise predictions (every
-  param perturbed, so the zero-initialised output layer does not hide a difference), with and
-  without a key mask; the LLM's and towers' attention stays model.attention's."""
-  from damvla_jax.model import dit
-  cfg = C.load_config("debug")
-  red_cfg = C.load_config("debug", ["--config.model.head.attention=reduce"])
-  assert dit.make_head(red_cfg.model, 4, "h").attention == "reduce"
-  assert dit.make_head(cfg.model, 4, "h").attention == cfg.model.attention == "cudnn"
-  rng = np.random.default_rng(0)
-  b, h, a = 2, cfg.model.horizon, cfg.model.action_dim
-  x, f = jnp.asarray(rng.normal(size=(b, h, a)), jnp.float32), jnp.asarray(rng.normal(size=(b, 32)), jnp.float32)
-  vis = jnp.asarray(rng.normal(size=(b, 4, 16)), jnp.float32)
-  t = jnp.asarray([3, 70])
-  head, red = dit.make_head(cfg.model, 4, "h"), dit.make_head(red_cfg.model, 4, "h")
-  params = head.init(jax.random.key(0), x, t, f, vis)["params"]
-  leaves, tree = jax.tree.flatten(params)
-  params = jax.tree.unflatten(tree, [p + 0.05 * jnp.asarray(rng.normal(size=p.shape), p.dtype) for p in leaves])
-  km = jnp.ones((b, 1 + 4 + h), bool).at[1, 2:4].set(False)
-  for mask in (None, km):
-    want = head.apply({"params": params}, x, t, f, vis, key_mask=mask)
-    got = red.apply({"params": params}, x, t, f, vis, key_mask=mask)
-    assert float(jnp.abs(want).mean()) > 1e-2
-    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)
-
-
 def test_fp8_matmul_is_one_product_of_row_and_column_scaled_fp8_operands():
   """layers.fp8_matmul: exactly (x_q * s_row) @ (w_q * s_col)^T, each e4m3 value within its
   rounding (2^-4 relative) of the input, and one outlier token leaves the others' precision."""

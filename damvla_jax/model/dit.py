@@ -87,5 +87,5 @@ def make_head(model_cfg, num_vis_tokens: int, name: str) -> DiT:
   h, m = model_cfg.head, model_cfg
   return DiT(width=h.width, depth=h.depth, heads=h.heads, mlp_ratio=h.mlp_ratio,
              action_dim=m.action_dim, horizon=m.horizon, num_vis_tokens=num_vis_tokens,
-             dtype=_dtype(m.dtype), scan=m.scan_layers, attention=h.get("attention") or m.attention,
+             dtype=_dtype(m.dtype), scan=m.scan_layers, attention=m.attention,
              scan_unroll=bool(m.get("scan_unroll", False)), fused_qkv=bool(h.fused_qkv), name=name)

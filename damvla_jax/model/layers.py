@@ -297,45 +297,17 @@ def even_length_attention(q, k, v, *, causal: bool, implementation: str):
   return out[:, :t]
 
 
-def reduce_attention(q, k, v, *, causal: bool, key_mask=None):
-  """softmax(q k^T / sqrt(H)) v written as broadcast products and sums, no dot_general: for
-  the action heads' ~20-token sequences, where a GEMM per product (plus the transposes that put
-  the head axis first) is launch-bound. XLA fuses each product with its sum: one reduction for
-  the logits, the softmax, one reduction for the output, all in float32. Same shapes and masks
-  as `attention_op`."""
-  n, kv = q.shape[2], k.shape[2]
-  if kv != n:
-    k, v = jnp.repeat(k, n // kv, axis=2), jnp.repeat(v, n // kv, axis=2)
-  f32 = jnp.float32
-  scale = q.shape[-1] ** -0.5
-  logits = jnp.sum(q[:, :, None].astype(f32) * k[:, None].astype(f32), axis=-1) * scale  # [B,T,S,N]
-  t, s = q.shape[1], k.shape[1]
-  mask = None
-  if causal:
-    mask = (jnp.arange(t)[:, None] >= jnp.arange(s)[None, :])[None, :, :, None]
-  if key_mask is not None:
-    km = key_mask[:, None, :, None] if key_mask.ndim == 2 else key_mask[..., None]
-    mask = km if mask is None else mask & km
-  if mask is not None:
-    logits = jnp.where(mask, logits, jnp.finfo(f32).min)
-  probs = jax.nn.softmax(logits, axis=2)
-  out = jnp.sum(probs[..., None] * v[:, None].astype(f32), axis=2)  # [B, T, N, H]
-  return out.astype(q.dtype)
-
-
 def attention_op(q, k, v, *, causal: bool, implementation: str | None, key_mask=None):
   """[B, T, N, H] x [B, S, K, H] -> [B, T, N, H]; GQA when K < N. key_mask: bool [B, S], the
   keys every query may attend to, or [B, T, S], per query (None: all); a masked call runs XLA's
-  attention (or "reduce").
+  attention.
 
-  implementation "reduce" is `reduce_attention` (no GEMMs: short sequences). "cudnn" runs cuDNN
+  implementation "cudnn" runs cuDNN
   flash attention where it supports the call (bf16/fp16 on
   a GPU; odd lengths padded by `even_length_attention`) and falls back to XLA's
   einsum-softmax-einsum per call otherwise (logged once per shape), so float32 and CPU runs
   are the XLA path, bit for bit.
   """
-  if implementation == "reduce":
-    return reduce_attention(q, k, v, causal=causal, key_mask=key_mask)
   if key_mask is not None:
     mask = key_mask[:, None, None, :] if key_mask.ndim == 2 else key_mask[:, None]
     return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=causal, implementation="xla")
@@ -355,7 +327,7 @@ def attention_op(q, k, v, *, causal: bool, implementation: str | None, key_mask=
       logging.warning("attention=cudnn falls back to xla for q%s k%s %s causal=%s: %s",
                       q.shape, k.shape, q.dtype, causal, reason)
   elif implementation not in (None, "xla"):
-    raise ValueError(f"model.attention={implementation!r}; expected 'xla', 'cudnn' or 'reduce'")
+    raise ValueError(f"model.attention={implementation!r}; expected 'xla' or 'cudnn'")
   return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation="xla")
 
 
