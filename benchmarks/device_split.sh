@@ -16,17 +16,10 @@
 #  staged_pack  Policy(staged=True, pack_args=True): four programs dispatched back to back
 #           (DINOv2; SigLIP + projector; LLM + router; the routed head), so the host prepares
 #           each one's arguments while the device runs the one before, each packed;
-#  fp8u_t46 the LLM's projections as FP8 GEMMs with model.llm.matmul=fp8_unfused (the quantized
-#           activation materialised before each GEMM, so the MLP's FP8 GEMMs stay on cuBLASLt
-#           instead of Triton fusions: session 10's ran no faster than bf16, while q/k/v and o
-#           on cuBLASLt ran 1.5-1.7x) and a 46-token text field (304 LLM positions, a multiple
-#           of 16: cuBLASLt's FP8 GEMM needs no pad of its input and slice of its output).
-#           Since session 24 fp8 fuses gate/up and q/k/v at load (llm.fused_gate_up): the
-#           deviceless compile (session 23) showed XLA's dot merger concatenating those fp8
-#           weights on every call, ~8.9 GB of copies (~3 ms), likely most of session 10's
-#           "+1.8 ms of quantization"; fused, the program moves 16.6 GB (bf16: 22.8). Predicted
-#           1.5-2.5 ms under the bf16 base row;
-#  fp8_t46  the same with model.llm.matmul=fp8 (the quantization fused into Triton GEMMs);
+#  fp8_t46  the LLM's projections as FP8 GEMMs (model.llm.matmul=fp8; gate/up and q/k/v fused
+#           at load, so XLA's dot merger concatenates no fp8 weights per call) and a 46-token
+#           text field (304 LLM positions, a multiple of 16: the FP8 GEMM needs no pad of its
+#           input and slice of its output);
 #  pack     Policy(pack_args=True): the 630 small leaves (biases, norms, layer scales) as two
 #           buffers, 470 program arguments instead of 1,098 (the host prepares each one per
 #           call: ~2.5 ms before the graph launch in session 10);
@@ -53,7 +46,6 @@ timeout "${LIMIT:-570}" python3 benchmarks/inference_latency.py --configs=bridge
   --variant "staged_pack_fp8_t46=--policy-only --staged --pack-args --config.model.llm.matmul=fp8 --text-buckets=46" \
   --variant "staged_pack=--policy-only --staged --pack-args" \
   --variant "fp8_t46=--policy-only --config.model.llm.matmul=fp8 --text-buckets=46" \
-  --variant "fp8u_t46=--policy-only --config.model.llm.matmul=fp8_unfused --text-buckets=46" \
   --variant "pack=--policy-only --pack-args" \
   --variant "cublaslt=--policy-only --compiler-option=xla_gpu_enable_cublaslt=true" \
   --variant "fp8=--policy-only --config.model.llm.matmul=fp8" \

@@ -51,8 +51,7 @@ def llama(size: str = "7B") -> dict:
   matmul: the decoder layers' projections. "" computes them in model.dtype; "fp8" (inference
   only) runs each as one FP8 GEMM, with per-token activation and per-column weight scales
   (layers.fp8_matmul), on params that `Policy` converts from the trained ones
-  (layers.quantize_fp8); "fp8_unfused" the same with the quantized activation materialised
-  before each GEMM.
+  (layers.quantize_fp8).
 
   prune_last_layer: the last decoder layer computes only the two rows the latents read (f_rea's
   and f_cog's) past its keys and values. Same latents; 7.2% fewer train-step FLOPs at 8 layers.

@@ -156,9 +156,9 @@ _CASTABLE = tuple(jnp.dtype(d) for d in ("float64", "float32", "bfloat16", "floa
 
 
 def trained_config(config):
-  """The config of the params training writes. model.llm.matmul "fp8" / "fp8_unfused" is an
+  """The config of the params training writes. model.llm.matmul "fp8" is an
   inference layout (Policy converts trained params to it), so it is turned off here."""
-  if config.model.llm.get("matmul", "") not in layers.FP8_MODES:
+  if config.model.llm.get("matmul", "") != "fp8":
     return config
   c = as_config(config.to_dict())
   c.model.llm.matmul = ""
@@ -169,7 +169,7 @@ def quantize_params(config, params):
   """Trained params -> the params `config` reads: with model.llm.matmul=fp8 the LLM layers'
   kernels become float8 with per-column scales (layers.quantize_fp8; params already in that
   layout pass through). Other configs: unchanged."""
-  if config.model.llm.get("matmul", "") not in layers.FP8_MODES:
+  if config.model.llm.get("matmul", "") != "fp8":
     return params
   llm = params.get("llm", {}).get("layers") if isinstance(params, Mapping) else None
   if llm is not None and any(getattr(p[-1], "key", None) == "kernel_fp8"
@@ -466,7 +466,7 @@ def inference_config(config, unroll: bool):
   on an H100, docs/benchmarks.md session 6) and 2-4 program arguments per layer.
   model.llm.matmul=fp8 implies model.fused_qkv and llm.fused_gate_up, scanned or not: XLA's
   merge of fp8 GEMMs concatenates their weights on every call."""
-  fp8 = config.model.llm.get("matmul", "") in layers.FP8_MODES
+  fp8 = config.model.llm.get("matmul", "") == "fp8"
   if not unroll and not fp8:
     return config
   c = as_config(config.to_dict())

@@ -327,12 +327,6 @@ def test_fp8_llm_runs_fp8_products_on_converted_params_and_fails_clearly_otherwi
   text = jax.jit(lambda p_, t: m8.apply({"params": p_}, t)).lower(p8, tok).as_text()
   f8_dots = [l for l in text.splitlines() if "dot_general" in l and "xf8E4M3FN>, tensor" in l]
   assert len(f8_dots) == 7, f8_dots  # q k v o gate up down, once in the scanned layer body
-  # "fp8_unfused": the quantized activations materialised before each GEMM, the same values
-  cfg_u = C.load_config("debug", ["--config.model.llm.matmul=fp8_unfused"])
-  m_u = llm.make_llm(cfg_u.model)
-  np.testing.assert_array_equal(np.asarray(m_u.apply({"params": p8}, tok)[0]), h8.astype(np.float32))
-  text_u = jax.jit(lambda p_, t: m_u.apply({"params": p_}, t)).lower(p8, tok).as_text()
-  assert text_u.count("optimization_barrier") >= 4 > text.count("optimization_barrier")
   with pytest.raises(ValueError, match="quantize_fp8"):
     m8.apply({"params": p}, tok)
   broken = jax.tree.map(lambda x: x, p)

@@ -48,11 +48,8 @@ def fp8_quantize(x: jax.Array, axis: int | None = -1) -> tuple[jax.Array, jax.Ar
   return q, scale
 
 
-FP8_MODES = ("fp8", "fp8_unfused")
-
-
 def fp8_matmul(x: jax.Array, kernel_t: jax.Array, kernel_scale: jax.Array, n_in: int,
-               out_dtype: Dtype, unfused: bool = False) -> jax.Array:
+               out_dtype: Dtype) -> jax.Array:
   """x [..., *in] @ a quantized kernel -> [..., F] in out_dtype.
 
   kernel_t: float8 [F, K] (the kernel flattened to [K, F], transposed); kernel_scale: float32
@@ -61,16 +58,9 @@ def fp8_matmul(x: jax.Array, kernel_t: jax.Array, kernel_scale: jax.Array, n_in:
   float8 operands is one FP8 GEMM on Hopper / Ada GPUs (both operands K-major: XLA inserts no
   transpose), accumulated in float32 and written in bf16 (or float32); the row and column
   scales are applied to its output, an elementwise op XLA fuses into the consumer. Elsewhere
-  XLA upcasts the operands: the same values.
-
-  unfused: the quantized activation is materialised (an optimization barrier) before the GEMM,
-  so XLA cannot fuse the quantization into a Triton GEMM as its prologue: on an H100 the MLP's
-  fused FP8 GEMMs ran no faster than bf16 while the plain ones ran on cuBLASLt 1.5-1.7x faster
-  (docs/benchmarks.md, session 10). The same values either way."""
+  XLA upcasts the operands: the same values."""
   lead = x.shape[:x.ndim - n_in]
   xq, x_scale = fp8_quantize(x.reshape(*lead, -1), axis=-1)  # [..., K], [..., 1]
-  if unfused:
-    xq, x_scale = jax.lax.optimization_barrier((xq, x_scale))
   acc = jnp.float32 if jnp.dtype(out_dtype) == jnp.float32 else jnp.bfloat16
   y = jax.lax.dot_general(xq, kernel_t, (((xq.ndim - 1,), (1,)), ((), ())),
                           preferred_element_type=acc)
@@ -135,16 +125,16 @@ class Dense(nn.Module):
   use_bias: bool = True
   dtype: Dtype = jnp.float32
   kernel_init: Callable = default_kernel_init
-  matmul: str = ""  # "" (dtype's dot) | "fp8" | "fp8_unfused" (fp8_matmul's unfused)
+  matmul: str = ""  # "" (dtype's dot) | "fp8"
 
   @nn.compact
   def __call__(self, x):
     features = (self.features,) if isinstance(self.features, int) else tuple(self.features)
     bias_axes = self.kernel_axes[-len(features):] if self.kernel_axes else ()
-    if self.matmul in FP8_MODES:
+    if self.matmul == "fp8":
       return self._fp8(x, features, bias_axes)
     if self.matmul:
-      raise ValueError(f"Dense matmul={self.matmul!r}; expected '', {' or '.join(map(repr, FP8_MODES))}")
+      raise ValueError(f"Dense matmul={self.matmul!r}; expected '' or 'fp8'")
     return nn.DenseGeneral(
         features=features, axis=self.axis, use_bias=self.use_bias, dtype=self.dtype,
         param_dtype=jnp.float32,
@@ -170,8 +160,7 @@ class Dense(nn.Module):
                        "damvla_jax.model.layers.quantize_fp8 (found a float kernel)")
     dense = _Fp8Params(k, f, w_axes, self.use_bias, bias_axes, features, name="dense")
     kernel_t, scale, bias = dense()
-    y = fp8_matmul(x, kernel_t, scale, n_in, self.dtype,
-                   unfused=self.matmul == "fp8_unfused").reshape(*x.shape[:x.ndim - n_in], *features)
+    y = fp8_matmul(x, kernel_t, scale, n_in, self.dtype).reshape(*x.shape[:x.ndim - n_in], *features)
     if bias is not None:
       y = y + bias.astype(self.dtype)
     return y
