@@ -32,10 +32,7 @@
 #           the GEMMs XLA gives Triton: in the LLM, the down projection (62 us a layer against
 #           42.8 for gate, the same FLOPs, on cuBLAS). At batch 1 its M = 306 rows take three
 #           128-row tiles (384 rows, 20% of them padding) and its N = 4096 columns 32: 96 tiles
-#           for 132 SMs, under one wave. A 64-row tile or split-K may fill the card better;
-#  stacked  Policy(stack_args=True): 115 program arguments instead of 1,454. Last: its GPU compile
-#           took over 85 s in session 9; stack_args="dynamic" compiled in 62 s in session 10 but
-#           ran 6.5 ms slower (the slices copied).
+#           for 132 SMs, under one wave. A 64-row tile or split-K may fill the card better.
 #   OUT=/tmp/out bash benchmarks/device_split.sh
 set -u
 OUT=${OUT:-/tmp/device_split}
@@ -51,5 +48,4 @@ timeout "${LIMIT:-570}" python3 benchmarks/inference_latency.py --configs=bridge
   --variant "fp8=--policy-only --config.model.llm.matmul=fp8" \
   --variant "xla=--policy-only --config.model.attention=xla" \
   --variant "exhaustive=--policy-only --compiler-option=xla_gpu_exhaustive_tiling_search=true" \
-  --variant "stacked=--policy-only --stack-args" \
   2>&1 | grep -v '^{' | tail -40

@@ -94,8 +94,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
                  param_dtype: str | None, image_hw: tuple[int, int] | None,
                  unroll: bool | None = None, profile_dir: str = "",
                  compiler_options: dict | None = None, vlm_only: bool = False,
-                 on_row=None, text_buckets: tuple[int, ...] = (), stack_args: bool | str = False,
-                 params=None, label: str = "", policy_only: bool = False,
+                 on_row=None, text_buckets: tuple[int, ...] = (), params=None, label: str = "", policy_only: bool = False,
                  init_s: float = 0.0, pack_args: bool = False, staged: bool = False) -> list[dict]:
   """Rows per batch size. `vlm_only`: the router and whole-VLM programs alone (the policy
   program is not compiled), timed and, with `profile_dir`, profiled. `on_row(row)` after each
@@ -107,7 +106,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
   n_params = sum(int(x.size) for x in jax.tree.leaves(params))
   n_bytes = sum(int(x.size) * x.dtype.itemsize for x in jax.tree.leaves(params))
   pol = policy_lib.Policy(config, params, None, None, unroll=unroll, compiler_options=compiler_options,
-                          text_buckets=text_buckets, stack_args=stack_args, pack_args=pack_args,
+                          text_buckets=text_buckets, pack_args=pack_args,
                           staged=staged)
   del params
   s = int(config.model.image_size)
@@ -127,7 +126,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
     profiling = bool(profile_dir) and b == 1
     d = os.path.join(profile_dir, f"{name}_{label or 'base'}_b{b}_unroll{pol.unroll}")
     row = dict(config=name, label=label, overrides=list(overrides), batch=b, unroll=pol.unroll,
-               stack_args=pol.stack_args, pack_args=pol.pack_args, staged=pol.staged,
+               pack_args=pol.pack_args, staged=pol.staged,
                n_args=len(jax.tree.leaves(pol.program_params)),
                first_program_args=len(jax.tree.leaves(pol.program_params[0] if pol.staged
                                                       else pol.program_params)),
@@ -227,9 +226,6 @@ def parser() -> argparse.ArgumentParser:
                       "Policy default for the device (auto), or each in turn (both)")
   p.add_argument("--text-buckets", default="", help="e.g. 16,32: Policy(text_buckets=), the "
                  "text field cut to the smallest bucket that holds the prompt (24 tokens)")
-  p.add_argument("--stack-args", nargs="?", const="static", default="", help="Policy("
-                 "stack_args=): 'static' (the bare flag) or 'dynamic' layer slices: the "
-                 "unrolled program takes the stacked layer params and slices them inside")
   p.add_argument("--pack-args", action="store_true", help="Policy(pack_args=True): the small "
                  "leaves (biases, norms) passed as one buffer per dtype (fewer program arguments)")
   p.add_argument("--staged", action="store_true", help="Policy(staged=True): four programs "
@@ -243,7 +239,7 @@ def parser() -> argparse.ArgumentParser:
                  help="repeatable: after the main row, one row per variant with the same params "
                       "(one init for all): ARGS are this script's options and --config.* "
                       "overrides added to the command line's, e.g. 'cudnn=--config.model."
-                      "attention=cudnn' or 'stacked=--stack-args'. A variant may not change "
+                      "attention=cudnn' or 'packed=--pack-args'. A variant may not change "
                       "the params' shapes")
   return p
 
@@ -301,7 +297,7 @@ def main(argv=None) -> list[dict]:
           bench_config(name, v_over, [int(b) for b in va.batch_sizes.split(",")], va.iters,
                        max(va.warmup, 1), param_dtype, image_hw, u, va.profile,
                        compiler_options(va.compiler_option), vlm_only=va.vlm_only,
-                       on_row=add, stack_args=va.stack_args, params=params, label=label,
+                       on_row=add, params=params, label=label,
                        policy_only=va.policy_only, init_s=0.0 if label else init_s,
                        pack_args=va.pack_args, staged=va.staged,
                        text_buckets=tuple(int(k) for k in va.text_buckets.split(",") if k.strip()))

@@ -304,13 +304,9 @@ class InferenceFn:
   validation, a reloaded checkpoint) reuse the compiled program; `trace_count` counts traces.
   """
 
-  def __init__(self, config, unroll: bool = False, compiler_options: Mapping[str, Any] | None = None,
-               stack_args: bool | str = False):
+  def __init__(self, config, unroll: bool = False, compiler_options: Mapping[str, Any] | None = None):
     self.config = inference_config(config, unroll)
     self.unroll = bool(unroll)
-    # The unrolled program fed the scanned layout's stacked params (one argument per weight
-    # kind of a stack, not per layer): the layers are sliced inside the program (Policy(stack_args=)).
-    self.stack_args = check_stack_args(stack_args)
     # XLA options of these programs alone (e.g. {"xla_gpu_command_buffer_update_mode": ...}):
     # per executable, unlike XLA_FLAGS, which must be set before the backend starts.
     self.compiler_options = dict(compiler_options or {})
@@ -324,15 +320,9 @@ class InferenceFn:
         self._stage_dino, self._stage_vision, self._stage_llm, self._stage_act))
 
   def model_params(self, params):
-    """The params as the model reads them (inside the program: with stack_args, each layer
-    sliced out of its stack; packed small leaves, Policy(pack_args=), sliced out of their
-    buffers)."""
-    if isinstance(params, PackedParams):
-      params = params.unpack()
-    if self.stack_args == "dynamic":  # a layer index XLA cannot fold into a constant
-      index = jax.lax.optimization_barrier(jnp.arange(max_depth(params), dtype=jnp.int32))
-      return unstack_layers(params, index)
-    return unstack_layers(params) if self.stack_args else params
+    """The params as the model reads them (inside the program: packed small leaves,
+    Policy(pack_args=), sliced out of their buffers)."""
+    return params.unpack() if isinstance(params, PackedParams) else params
 
   def router_weight(self, params, images, tokens, token_mask):
     """sigmoid(router logit) float32[B], no action head (and, with dual latents, no LLM layer
@@ -439,19 +429,18 @@ _FNS: dict[str, InferenceFn] = {}
 _FNS_LOCK = threading.Lock()
 
 
-def inference_fn(config, unroll: bool = False, compiler_options: Mapping[str, Any] | None = None,
-                 stack_args: bool | str = False) -> InferenceFn:
+def inference_fn(config, unroll: bool = False,
+                 compiler_options: Mapping[str, Any] | None = None) -> InferenceFn:
   """The InferenceFn of this config, cached by what inference reads (the model and the
   ablations that change it, and the XLA compiler options), so training variants that differ
   only in losses share it."""
   ab = config.ablation
   key = json.dumps({"model": config.model.to_dict(), "vt": ab.vt, "dam": ab.dam, "dl": ab.dl,
-                    "unroll": bool(unroll), "stack_args": check_stack_args(stack_args),
-                    "xla": dict(compiler_options or {})},
+                    "unroll": bool(unroll), "xla": dict(compiler_options or {})},
                    sort_keys=True, default=str)
   with _FNS_LOCK:
     if key not in _FNS:
-      _FNS[key] = InferenceFn(config, unroll, compiler_options, stack_args)
+      _FNS[key] = InferenceFn(config, unroll, compiler_options)
     return _FNS[key]
 
 
@@ -501,11 +490,9 @@ def _is_stack(k, v) -> bool:
   return k == "layers" and isinstance(v, Mapping) and "layers" not in v
 
 
-def unstack_layers(params, index=None):
+def unstack_layers(params):
   """Scanned-layout params (each stack's `layers` subtree stacked on a leading axis) -> the
-  unrolled layout (`layers_0`, `layers_1`, ...) that model.scan_layers=False builds. With
-  `index` (int32[>= depth], traced), layer i is a dynamic slice at index[i] instead of a
-  static one."""
+  unrolled layout (`layers_0`, `layers_1`, ...) that model.scan_layers=False builds."""
   if not isinstance(params, Mapping):
     return params
   out = {}
@@ -513,31 +500,10 @@ def unstack_layers(params, index=None):
     if _is_stack(k, v):
       depth = jax.tree.leaves(v)[0].shape[0]
       for i in range(depth):
-        take = ((lambda x, i=i: x[i]) if index is None else
-                (lambda x, i=i: jax.lax.dynamic_index_in_dim(x, index[i], keepdims=False)))
-        out[f"layers_{i}"] = jax.tree.map(take, v)
+        out[f"layers_{i}"] = jax.tree.map(lambda x, i=i: x[i], v)
     else:
-      out[k] = unstack_layers(v, index)
+      out[k] = unstack_layers(v)
   return out
-
-
-def max_depth(params) -> int:
-  """The deepest layer stack of scanned-layout params (0 if none)."""
-  if not isinstance(params, Mapping):
-    return 0
-  return max([jax.tree.leaves(v)[0].shape[0] if _is_stack(k, v) else max_depth(v)
-              for k, v in params.items()] + [0])
-
-
-def check_stack_args(value) -> bool | str:
-  """Policy(stack_args=) normalised: False, True (static slices) or "dynamic"."""
-  if value in (False, None, "", "off"):
-    return False
-  if value in (True, "static"):
-    return True
-  if value == "dynamic":
-    return "dynamic"
-  raise ValueError(f"stack_args={value!r}; expected False, True ('static') or 'dynamic'")
 
 
 # Leaves of at most this many elements (biases, norm scales, layer scales, fp8 column scales,
@@ -626,14 +592,6 @@ class Policy:
     compiler_options: XLA debug options for the inference programs only, e.g.
       {"xla_gpu_command_buffer_update_mode": ...} (docs/inference.md); a bad name or value
       fails at the first call, naming the option.
-    stack_args: with the unrolled program and scanned-layout params, pass each layer stack's
-      params as its stacked arrays (one program argument per weight kind: 115 for `bridge`
-      instead of 1,454) and slice the layers inside the program. The host handles each
-      argument on every call (~2 us each); whether XLA then reads the slices in place or copies
-      them is what docs/benchmarks.md measures (default: off). "dynamic": the same with each
-      layer read by a dynamic slice at a run-time index, so every layer's fusions are the same
-      computation (one autotuning for all, the guess being that per-layer slice offsets are
-      what made the static form's GPU compile slow).
     text_buckets: e.g. (16, 32): cut the text field to the smallest of these sizes that holds
       the batch's longest prompt (`trim_tokens`), so the LLM skips padded positions. The same
       chunks; one compiled program per bucket used instead of one in all (default: off).
@@ -651,8 +609,8 @@ class Policy:
                ensemble_horizon: int | str | None = None, ensemble_alpha: float = 0.1, seed: int = 0,
                device: jax.Device | None = None, unroll: bool | None = None,
                compiler_options: Mapping[str, Any] | None = None,
-               text_buckets: Sequence[int] | None = None, stack_args: bool | str = False,
-               pack_args: bool = False, staged: bool = False):
+               text_buckets: Sequence[int] | None = None, pack_args: bool = False,
+               staged: bool = False):
     self.config = as_config(config)
     m = self.config.model
     self.image_size, self.horizon, self.action_dim = int(m.image_size), int(m.horizon), int(m.action_dim)
@@ -664,13 +622,12 @@ class Policy:
     # Unrolled layer stacks + DDIM loop: the fast inference program on accelerators; on CPU
     # the scanned one compiles faster and runs the same.
     self.unroll = (self.device.platform != "cpu") if unroll is None else bool(unroll)
-    self.stack_args = check_stack_args(stack_args) if self.unroll and m.scan_layers else False
-    self._fn = inference_fn(self.config, self.unroll, compiler_options, self.stack_args)
+    self._fn = inference_fn(self.config, self.unroll, compiler_options)
     self.model = self._fn.model
     # One canonical placement, so every Policy of a config hits the same compiled program.
     self.params = program_params(
         self.config, self._fn.config, nn.meta.unbox(params), param_dtype,
-        unstack=self.unroll and m.scan_layers and not self.stack_args,
+        unstack=self.unroll and m.scan_layers,
         put=lambda t: jax.device_put(t, jax.sharding.SingleDeviceSharding(self.device)))
     self.pack_args = bool(pack_args)
     self.staged = bool(staged)

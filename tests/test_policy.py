@@ -140,34 +140,9 @@ def test_unrolled_inference_equals_scanned(setup):
     np.testing.assert_allclose(got["normalized_actions"], want["normalized_actions"], atol=2e-5)
     np.testing.assert_allclose(got["router_weight"], want["router_weight"], atol=1e-6)
     assert list(got["head"]) == list(want["head"])
-  # stack_args: the same unrolled program fed the stacked arrays (one argument per weight kind
-  # of a stack, the layers sliced inside it): fewer arguments, the same chunks.
-  stacked = P.Policy(cfg, params, STATS, pol.tokenizer, unroll=True, stack_args=True)
-  assert stacked.stack_args and stacked.unroll
-  # the scanned layout, with the heads' q / k / v fused (the unrolled program's layout)
-  fused = P.fused_subtrees(stacked._fn.config)
-  assert fused == P.HEAD_SUBTREES + ("vision",)  # the debug LLM has grouped-query attention
-  want_stacked = {k: layers.fuse_qkv(v) if k in fused else v for k, v in pol.params.items()}
-  assert jax.tree.structure(stacked.params) == jax.tree.structure(want_stacked)
-  n_stacked, n_unrolled = len(jax.tree.leaves(stacked.params)), len(jax.tree.leaves(fast.params))
-  assert n_stacked == len(jax.tree.leaves(want_stacked)) < n_unrolled, (n_stacked, n_unrolled)
-  want = fast.act_batch(images[:1], list(INSTRUCTIONS[:1]), keys=keys[:1])
-  got = stacked.act_batch(images[:1], list(INSTRUCTIONS[:1]), keys=keys[:1])
-  np.testing.assert_array_equal(got["normalized_actions"], want["normalized_actions"])
-  np.testing.assert_array_equal(got["router_weight"], want["router_weight"])
-  # "dynamic": each layer a dynamic slice at an index XLA cannot fold (one fusion shape for
-  # every layer); the same chunks again.
-  dyn = P.Policy(cfg, params, STATS, pol.tokenizer, unroll=True, stack_args="dynamic")
-  got = dyn.act_batch(images[:1], list(INSTRUCTIONS[:1]), keys=keys[:1])
-  np.testing.assert_array_equal(got["normalized_actions"], want["normalized_actions"])
-  jaxpr = str(jax.make_jaxpr(dyn._fn.model_params)(dyn.params))
-  assert "optimization_barrier" in jaxpr and jaxpr.count("dynamic_slice") >= P.max_depth(dyn.params)
-  assert "dynamic_slice" not in str(jax.make_jaxpr(stacked._fn.model_params)(stacked.params))
-  with pytest.raises(ValueError, match="stack_args='sideways'"):
-    P.Policy(cfg, params, STATS, pol.tokenizer, unroll=True, stack_args="sideways")
-  toks, mask = stacked.tokenize(list(INSTRUCTIONS[:1]))
-  np.testing.assert_allclose(stacked.router_weight(images[:1], toks, mask), want["router_weight"],
-                             atol=1e-6)
+  toks, mask = fast.tokenize(list(INSTRUCTIONS[:1]))
+  np.testing.assert_allclose(fast.router_weight(images[:1], toks, mask),
+                             pol.router_weight(images[:1], toks, mask), atol=1e-6)
 
 
 def test_adaptive_ensemble_hand_values():
