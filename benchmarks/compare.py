@@ -34,9 +34,8 @@ SCRIPTS = {"jax": os.path.join(HERE, "train_throughput.py"), "torch": os.path.jo
 NOT_SHAPE = ("--config.model.remat=", "--config.model.attention=", "--config.model.dtype=",
              "--config.model.scan_layers=", "--config.model.cast_kernels_once=",
              "--config.model.kernel_shadow=", "--config.optim.mu_dtype=",
-             # how the same work is compiled (unrolled scans, the pruned tail's form)
-             "--config.model.scan_unroll=", "--config.model.llm.scan_unroll=",
-             "--config.model.llm.prune_tail=")
+             # how the same work is compiled (unrolled scans)
+             "--config.model.scan_unroll=", "--config.model.llm.scan_unroll=")
 ENV_RE = re.compile(r"^([A-Z_][A-Z0-9_]*)(\+?=)(.*)$")
 
 

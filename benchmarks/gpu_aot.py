@@ -294,8 +294,8 @@ def _new_acc() -> dict:
 
 
 def _cost(acc: dict) -> float:
-  """A branch's weight for picking the heavy one: GB moved + TFLOP (any fixed mix ranks the
-  two branches of a row tail the same way)."""
+  """A branch's weight for picking the heavy one: GB moved + TFLOP (any fixed mix ranks a
+  full branch and a lighter special-case branch the same way)."""
   return sum(acc["gb"].values()) + sum(acc["tflop"].values()) + 1e-6 * sum(acc["kernels"].values())
 
 
@@ -312,8 +312,8 @@ def launch_stats(text: str) -> dict:
   and attention, copies, loops and conditionals.
 
   A loop counts its body `known_trip_count` times. A conditional inside a loop of n trips is
-  counted as a row tail (layers.Stack's, the only conditional the model puts in a loop): its
-  heavier branch n - 1 times and the lighter once. Outside a loop, the heavier branch (an upper
+  counted as a last-iteration special case (a loop whose last trip does less): its heavier
+  branch n - 1 times and the lighter once. Outside a loop, the heavier branch (an upper
   bound: which branch runs is data)."""
   entry, comps = parse_hlo(text)
   shapes = {c: {i["name"]: i["shape"] for i in ins} for c, ins in comps.items()}

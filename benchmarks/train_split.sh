@@ -21,7 +21,6 @@
 #  jax_dan_shadow_prune every scan kept (session 24: 304.7 / 344.1);
 #  jax_dots            remat `dots`, no pruning: session 10's best (375.8 ms synced, 349.4
 #                      busy on an H100);
-#  jax_dan_shadow_prune_cond   llm.prune_tail=cond: deviceless est. 38 ms behind slice;
 #  jax_dan_shadow      no pruning; jax_dots_cast_once / jax_dan_cast_once (sessions 10-18).
 #   OUT=/tmp/out [BATCH=64] bash benchmarks/train_split.sh
 set -u
@@ -47,7 +46,6 @@ python3 benchmarks/compare.py --env-check --log "$OUT/log.txt" --json "$OUT/resu
   --run "jax_llm_unroll=jax:$S $U" \
   --run "jax_dan_shadow_prune=jax:$S" \
   --run "jax_dots=jax:--config.model.remat=dots $P" \
-  --run "jax_dan_shadow_prune_cond=jax:$S --config.model.llm.prune_tail=cond" \
   --run "jax_dan_shadow=jax:$S $P" \
   --run "jax_dots_cast_once=jax:--config.model.remat=dots --config.model.cast_kernels_once=true $P" \
   --run "jax_dan_cast_once=jax:--config.model.remat=dots_attention_norms --config.model.cast_kernels_once=true $P"

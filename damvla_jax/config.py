@@ -55,10 +55,8 @@ def llama(size: str = "7B") -> dict:
 
   prune_last_layer: the last decoder layer computes only the two rows the latents read (f_rea's
   and f_cog's) past its keys and values. Same latents; 7.2% fewer train-step FLOPs at 8 layers.
-  prune_tail: how a scanned stack runs that layer (layers.Stack.row_tail): "slice" (the default:
-  a scan over the stacks' first depth - 1 slices, then the last layer apart) or "cond" (one
-  scan over every layer, a lax.cond in the last iteration; the GPU compiler copies its
-  branches' buffers: docs/design.md).
+  A scanned stack runs the first depth - 1 layers as a scan and that layer apart
+  (layers.Stack._scan_then_row_tail).
 
   scan_unroll: unroll the LLM's layer scan alone into a straight-line program over the same
   stacked params (model.scan_unroll does it for every stack): no per-layer loop, slicing or
@@ -77,7 +75,7 @@ def llama(size: str = "7B") -> dict:
   }[size]
   return dict(vocab_size=32064, width=width, depth=depth, heads=heads, kv_heads=kv_heads,
               mlp_dim=mlp, rope_theta=10000.0, norm_eps=1e-5, reasoning_layer=2, matmul="",
-              prune_last_layer=True, prune_tail="slice", scan_unroll=False, fused_gate_up=False)
+              prune_last_layer=True, scan_unroll=False, fused_gate_up=False)
 
 
 def dit(size: str = "B") -> dict:
@@ -146,9 +144,6 @@ def base_config() -> ConfigDict:
   # anything else, CPU included, runs the XLA path bit for bit). On an H100 it made the 7B-width
   # train step 12% faster and batch-1 inference 1.7 ms faster (docs/benchmarks.md, session 10).
   m.attention = "cudnn"
-  # Batch-1 inference runs only the routed head: "select" picks its weights and runs one
-  # straight-line DDIM program; "cond" a lax.cond over the two heads' programs (damvla.predict).
-  m.routed_head = "cond"
   m.diffusion = ConfigDict(dict(
       train_steps=100, schedule="squaredcos_cap_v2", repeated_steps=4, cfg_dropout=0.1,
       cfg_scale=1.5, ddim_steps=10, clip_denoised=False,

@@ -154,13 +154,10 @@ def _dot_flops(eqn) -> float:
   return 2.0 * size * k
 
 
-def _jaxpr_flops(jaxpr, in_scan: bool = False) -> tuple[float, float]:
-  """(FLOPs counting every cond's dearer branch, what a row tail's cheaper branch saves once).
-
-  A cond inside a scan body is a row tail (layers.Stack with out_rows, the only cond the model
-  puts in a scan): its cheaper branch runs in one iteration (the last layer), the dearer one in
-  the others. A cond anywhere else is counted at its dearer branch."""
-  total, saved = 0.0, 0.0
+def _jaxpr_flops(jaxpr) -> float:
+  """FLOPs of the dot_generals in `jaxpr`: scan bodies times their length, each cond at its
+  dearer branch."""
+  total = 0.0
   for eqn in jaxpr.eqns:
     name = eqn.primitive.name
     if name == "dot_general":
@@ -168,30 +165,23 @@ def _jaxpr_flops(jaxpr, in_scan: bool = False) -> tuple[float, float]:
       continue
     if name == "while":
       raise ValueError("jaxpr_matmul_flops: a while loop has no static trip count")
-    subs = [_jaxpr_flops(j, in_scan or name == "scan") for j in jcore.jaxprs_in_params(eqn.params)]
+    subs = [_jaxpr_flops(j) for j in jcore.jaxprs_in_params(eqn.params)]
     if not subs:
       continue
     if name == "cond":
-      branch = [t - s for t, s in subs]  # one branch runs
-      total += max(branch)
-      if in_scan:
-        saved += max(branch) - min(branch)
+      total += max(subs)  # one branch runs
     elif name == "scan":
-      t, s = (sum(x) for x in zip(*subs))
-      if s and in_scan:
-        raise ValueError("jaxpr_matmul_flops: a row tail (cond) in a nested scan")
-      total, saved = total + eqn.params["length"] * t, saved + s
+      total += eqn.params["length"] * sum(subs)
     else:
-      total, saved = total + sum(t for t, _ in subs), saved + sum(s for _, s in subs)
-  return total, saved
+      total += sum(subs)
+  return total
 
 
 def jaxpr_matmul_flops(fn: Callable, *args: Any) -> float:
-  """Sum of 2*m*n*k over every dot_general `fn(*args)` traces to (scan bodies x length; a
-  layers.Stack row tail, the cond in its scan, at its pruned branch once: _jaxpr_flops).
+  """Sum of 2*m*n*k over every dot_general `fn(*args)` traces to (scan bodies x length, each
+  cond at its dearer branch: _jaxpr_flops).
 
   args may be abstract (jax.ShapeDtypeStruct). Fused kernels (cuDNN attention) are not dots
   and are not counted: trace with model.attention = "xla".
   """
-  total, saved = _jaxpr_flops(jax.make_jaxpr(fn)(*args).jaxpr)
-  return total - saved
+  return _jaxpr_flops(jax.make_jaxpr(fn)(*args).jaxpr)

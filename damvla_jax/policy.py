@@ -352,12 +352,11 @@ class InferenceFn:
     self.trace_count += 1  # Python side effect: runs once per trace, never per call
     if not jnp.issubdtype(keys.dtype, jax.dtypes.prng_key):
       keys = jax.random.wrap_key_data(keys)
-    run = lambda l, k, **kw: damvla.predict_from_latents(self.model, params, l, k, self.config, **kw)
+    run = lambda l, k: damvla.predict_from_latents(self.model, params, l, k, self.config)
     if keys.shape[0] == 1:
       out = run(lat, keys[0])
-    else:  # vmapped: a cond over examples runs both heads (select would batch the weights)
-      one = lambda l, k: jax.tree.map(lambda v: v[0], run(jax.tree.map(lambda v: v[None], l), k,
-                                                          routed_head="cond"))
+    else:  # vmapped: a cond over examples runs both heads
+      one = lambda l, k: jax.tree.map(lambda v: v[0], run(jax.tree.map(lambda v: v[None], l), k))
       out = jax.vmap(one)(lat, keys)
     return dict(actions=postprocess_actions(out["actions"], q01, q99, identity),
                 normalized_actions=out["actions"], router_weight=out["router_weight"], head=out["head"])

@@ -15,7 +15,7 @@ CPU-only machine with the gpu-aot extra (jax-cuda12-plugin 0.10.2), metadata str
     jax.jit(f).lower(x, w).compile().as_text()
 
 so a 4-trip loop whose body is a conditional: the GEMM branch in three trips, the light one
-in the last (the shape of layers.Stack's row tail)."""
+in the last (a last-iteration special case inside a loop)."""
 
 import importlib.util
 import os
@@ -35,7 +35,7 @@ def stats():
     return gpu_aot.launch_stats(f.read())
 
 
-def test_loops_and_the_row_tail_conditional_are_counted_per_trip(stats):
+def test_loops_and_a_conditional_inside_are_counted_per_trip(stats):
   assert [(l["trips"], l["known"], l["times"]) for l in stats["loops"]] == [(4, True, 1.0)]
   assert stats["conditional_executions"] == 4
   # The heavy branch (the GEMM) runs in 3 of the 4 trips: 3 GEMMs of 2 * 64 * 256 * 256 FLOPs.

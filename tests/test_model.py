@@ -482,9 +482,6 @@ def test_remat_dots_attention_runs_the_cudnn_attention_forward_once(monkeypatch)
 @pytest.mark.parametrize("overrides", [
     # scanned and rematerialised, f_rea from the pruned layer itself
     ["--config.model.llm.reasoning_layer=3", "--config.model.remat=dots"],
-    # the same through one scan with a cond in its last iteration (model.llm.prune_tail=cond)
-    ["--config.model.llm.reasoning_layer=3", "--config.model.remat=dots",
-     "--config.model.llm.prune_tail=cond"],
     ["--config.model.scan_layers=false"],  # unrolled, f_rea from layer 2
     ["--config.model.scan_unroll=true", "--config.model.remat=dots_attention_norms",
      "--config.model.fused_qkv=true", "--config.model.llm.kv_heads=4"],
@@ -518,33 +515,3 @@ def test_pruned_last_llm_layer_gives_the_same_latents_and_gradients(overrides):
   rel = jax.tree.map(lambda a, c: float(jnp.max(jnp.abs(a - c)) / (jnp.max(jnp.abs(c)) + 1e-12)), ga, gb)
   assert max(jax.tree.leaves(rel)) < 1e-5, rel
   assert fa < fb
-
-
-def test_prune_tail_cond_reads_and_writes_the_stacked_params_in_place():
-  """With prune_tail=cond the scanned pruned LLM runs every layer in one scan over the stacked
-  params: the compiled gradient program holds no [depth - 1, ...] slice of a stack (a trunk
-  copied out of the params each step, or a trunk gradient concatenated with the last
-  layer's), only the depth-long stacks themselves. The default (slice) holds such slices."""
-  import re
-  base = ["--config.model.llm.depth=4", "--config.model.remat=dots"]
-  cfg = C.load_config("debug", base + ["--config.model.llm.prune_tail=cond"])
-  m, l = llm.make_llm(cfg.model), cfg.model.llm
-  b, n = 2, 6
-  vis = jnp.ones((b, 5, l.width))
-  tokens = jnp.ones((b, n), jnp.int32)
-  mask = jnp.arange(n)[None] < jnp.array([[6], [3]])
-  params = jax.jit(lambda k: m.init(k, vis, tokens, mask, method=llm.Llama.latents))(
-      jax.random.key(0))["params"]
-  loss = lambda p: sum(jnp.sum(x) for x in m.apply({"params": p}, vis, tokens, mask,
-                                                   method=llm.Llama.latents))
-  hlo = jax.jit(jax.grad(loss)).lower(params).compile().as_text()
-  stack = lambda d: re.compile(rf"\[{d},({l.width}|{l.mlp_dim}),")
-  assert stack(l.depth).search(hlo)
-  assert not stack(l.depth - 1).search(hlo), stack(l.depth - 1).search(hlo).group(0)
-  sliced = llm.make_llm(C.load_config("debug", base).model)
-  loss_s = lambda p: sum(jnp.sum(x) for x in sliced.apply({"params": p}, vis, tokens, mask,
-                                                          method=llm.Llama.latents))
-  assert stack(l.depth - 1).search(jax.jit(jax.grad(loss_s)).lower(params).compile().as_text())
-  bad = llm.make_llm(C.load_config("debug", ["--config.model.llm.prune_tail=scan"]).model)
-  with pytest.raises(ValueError, match=r"row_tail='scan' \(model.llm.prune_tail\); expected cond or slice"):
-    bad.init(jax.random.key(0), vis, tokens, mask, method=llm.Llama.latents)

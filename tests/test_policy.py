@@ -325,34 +325,6 @@ def test_bf16_policy_casts_bf16_heads_without_changing_a_bit(tokenizer_path):
         "normalized_actions"]).max() > 1e-3  # the chunk depends on the noise: not a constant
 
 
-@pytest.mark.parametrize("vt", [True, False])
-def test_select_routed_head_equals_the_cond_program(tokenizer_path, vt):
-  """model.routed_head=select (one straight-line DDIM program on the routed head's weights; the
-  arm head padded to the gripper head's length with masked keys) gives the chunk of the
-  lax.cond program for both routed heads, and a batch of two (vmapped, both heads) agrees with
-  it example by example."""
-  over = [] if vt else ["--config.ablation.vt=false"]
-  cond = C.load_config("debug", over)
-  select = C.load_config("debug", over + ["--config.model.routed_head=select"])
-  params = P.init_params(cond, jax.random.key(1))
-  for name, seed in (("arm_head", 2), ("gripper_head", 3)):
-    proj = params[name]["final_proj"]["dense"]
-    proj["kernel"] = 0.05 * jax.random.normal(jax.random.key(seed), proj["kernel"].shape)
-  for bias in (-4.0, 4.0):
-    p = _with_router_bias(params, bias)
-    a = P.Policy(cond, p, STATS, tokenizer_path).act(_image(2), INSTRUCTIONS[0], key=jax.random.key(4))
-    pol = P.Policy(select, p, STATS, tokenizer_path)
-    b = pol.act(_image(2), INSTRUCTIONS[0], key=jax.random.key(4))
-    assert a["head"] == b["head"] == ("gripper" if bias > 0 else "arm")
-    assert np.abs(a["normalized_actions"]).max() > 1e-2
-    np.testing.assert_allclose(b["normalized_actions"], a["normalized_actions"], atol=1e-5)
-    if vt and bias < 0:
-      keys = jnp.stack([jax.random.key(4), jax.random.key(5)])
-      tokens, mask = pol.tokenize(INSTRUCTIONS[:1] * 2)
-      batch = pol.act_tokens(np.stack([_image(2)] * 2), tokens, mask, keys=keys)
-      np.testing.assert_allclose(batch["normalized_actions"][0], b["normalized_actions"], atol=1e-5)
-
-
 def test_study_sample_predictions_average_fresh_noise(setup):
   """study.sample_predictions: the first pass is one draw, the second output the mean of
   `samples` draws with fresh diffusion noise (a second Policy of the same seed replays them)."""

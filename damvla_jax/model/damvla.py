@@ -64,9 +64,9 @@ class DAMVLA(nn.Module):
     """§1.1 alone: VisionBackbone's dict(f_vis, f_cls, f_reg); dino as VisionBackbone's."""
     return self.vision(image, dino)
 
-  def denoise(self, head: str, x_t, t, f_cog, vis, drop=None, key_mask=None):
+  def denoise(self, head: str, x_t, t, f_cog, vis, drop=None):
     """eps prediction of one head: x_t [B, H, A], t int[B] -> [B, H, A]."""
-    return self.heads[head](x_t, t, f_cog, vis, drop, key_mask)
+    return self.heads[head](x_t, t, f_cog, vis, drop)
 
   def __call__(self, image, tokens, token_mask):
     """Touches every parameter (used for init): latents + each head at t = 0."""
@@ -89,19 +89,16 @@ def init_inputs(config, batch_size: int = 1):
           jnp.ones((batch_size, L), bool))
 
 
-def sample_head(model: DAMVLA, params, head: str, latents: dict, key, config, x_init=None, *,
-                vis=None, key_mask=None):
-  """DDIM (10 steps, eta 0) with CFG for one head over the whole batch -> [B, H, A] in [-1, 1].
-  vis / key_mask override the head's visual tokens and mask its keys (routed_head_inputs)."""
+def sample_head(model: DAMVLA, params, head: str, latents: dict, key, config, x_init=None):
+  """DDIM (10 steps, eta 0) with CFG for one head over the whole batch -> [B, H, A] in [-1, 1]."""
   m = config.model
   d = m.diffusion
   sched = diffusion.make_schedule(d.train_steps, d.schedule)
   f_cog = latents["f_cog"]
-  if vis is None:
-    vis = head_visual_tokens(head, latents, config.ablation)
+  vis = head_visual_tokens(head, latents, config.ablation)
   pair = lambda v: None if v is None else jnp.concatenate([v, v])  # CFG: cond + null rows
-  f_cog2, vis2, mask2 = pair(f_cog), pair(vis), pair(key_mask)
-  eps_cd = lambda x, t, drop: model.apply({"params": params}, head, x, t, f_cog2, vis2, drop, mask2,
+  f_cog2, vis2 = pair(f_cog), pair(vis)
+  eps_cd = lambda x, t, drop: model.apply({"params": params}, head, x, t, f_cog2, vis2, drop,
                                           method=DAMVLA.denoise)
   eps_fn = diffusion.cfg_eps(eps_cd, d.cfg_scale)
   b = f_cog.shape[0]
@@ -111,50 +108,19 @@ def sample_head(model: DAMVLA, params, head: str, latents: dict, key, config, x_
                                unroll=bool(d.get("ddim_unroll", False)))
 
 
-def routed_head_inputs(params, latents: dict, is_gripper, ablation):
-  """Batch 1, model.routed_head=select: the routed head as one program of the gripper head's
-  shape. Returns (params, vis, key_mask) for the gripper module: the routed head's weights
-  (picked by the traced is_gripper, materialised once behind an optimisation barrier) and, with
-  VT on, its visual tokens and a key mask. The arm head's sequence [c, f_cls, a_1..a_16] is laid
-  out as [c, f_cls, pad x (R - 1), a_1..a_16]: its position embedding gets zero rows at the
-  pads and the pads are masked as keys, so its real tokens compute what the 18-token arm head
-  computes (LayerNorm and MLP are per token)."""
-  arm, grip = params[ARM_HEAD + "_head"], params[GRIPPER_HEAD + "_head"]
-  vis = key_mask = None
-  if ablation.vt:
-    f_cls, f_reg = latents["f_cls"], latents["f_reg"]
-    b, n_reg = f_reg.shape[:2]
-    pad = n_reg - f_cls.shape[1]
-    lead = 1 + f_cls.shape[1]  # c and f_cls: the arm tokens before the pads
-    pos = arm["pos_embed"]  # [1, lead + H, W]
-    arm = dict(arm, pos_embed=jnp.concatenate(
-        [pos[:, :lead], jnp.zeros((1, pad, pos.shape[2]), pos.dtype), pos[:, lead:]], axis=1))
-    arm_vis = jnp.concatenate([f_cls, jnp.zeros((b, pad, f_cls.shape[2]), f_cls.dtype)], axis=1)
-    vis = jnp.where(is_gripper, f_reg, arm_vis)
-    length = grip["pos_embed"].shape[1]
-    arm_mask = (jnp.arange(length) < lead) | (jnp.arange(length) >= lead + pad)
-    key_mask = jnp.broadcast_to(jnp.where(is_gripper, True, arm_mask), (b, length))
-  picked = jax.tree.map(lambda a, g: jnp.where(is_gripper, g, a.astype(g.dtype)), arm, grip)
-  return jax.lax.optimization_barrier(picked), vis, key_mask
-
-
-def predict(model: DAMVLA, params, image, tokens, token_mask, key, config, *,
-            routed_head: str | None = None):
+def predict(model: DAMVLA, params, image, tokens, token_mask, key, config):
   """Inference (SPEC §1.7): one VLM forward, then only the routed head's DDIM loop.
 
   Returns dict(actions [B, H, A] normalised in [-1, 1], router_weight [B], head int[B]
-  (0 arm, 1 gripper)). With batch 1 the unrouted head is never run: routed_head (default
-  config.model.routed_head) "select" runs one straight-line DDIM program on the routed head's
-  weights (routed_head_inputs), "cond" a lax.cond over the two heads' programs. With larger
-  batches both heads run and each example takes its routed head's output (as a vmapped batch-1
-  cond does).
+  (0 arm, 1 gripper)). With batch 1 the unrouted head is never run: a lax.cond picks the
+  routed head's program. With larger batches both heads run and each example takes its routed
+  head's output (as a vmapped batch-1 cond does).
   """
   lat = model.apply({"params": params}, image, tokens, token_mask, method=DAMVLA.encode)
-  return predict_from_latents(model, params, lat, key, config, routed_head=routed_head)
+  return predict_from_latents(model, params, lat, key, config)
 
 
-def predict_from_latents(model: DAMVLA, params, lat: dict, key, config, *,
-                         routed_head: str | None = None):
+def predict_from_latents(model: DAMVLA, params, lat: dict, key, config):
   """`predict` after the VLM: the route and the routed head's DDIM loop from `encode`'s
   latents (params: the heads' subtrees suffice)."""
   w = jax.nn.sigmoid(lat["router_logit"])
@@ -165,15 +131,8 @@ def predict_from_latents(model: DAMVLA, params, lat: dict, key, config, *,
   route = router.route(lat["router_logit"])
   x_init = jax.random.normal(key, (b, config.model.horizon, config.model.action_dim))
   run = lambda h: sample_head(model, params, h, lat, key, config, x_init=x_init)
-  routed_head = routed_head or config.model.get("routed_head", "cond")
-  if b == 1 and routed_head == "select":
-    picked, vis, key_mask = routed_head_inputs(params, lat, route[0] == router.GRIPPER, config.ablation)
-    actions = sample_head(model, {**params, GRIPPER_HEAD + "_head": picked}, GRIPPER_HEAD, lat, key,
-                          config, x_init=x_init, vis=vis, key_mask=key_mask)
-  elif b == 1 and routed_head == "cond":
+  if b == 1:
     actions = jax.lax.cond(route[0] == router.GRIPPER, lambda: run(GRIPPER_HEAD), lambda: run(ARM_HEAD))
-  elif b == 1:
-    raise ValueError(f"model.routed_head={routed_head!r}; expected 'select' or 'cond'")
   else:
     actions = jnp.where((route == router.GRIPPER)[:, None, None], run(GRIPPER_HEAD), run(ARM_HEAD))
   return dict(actions=actions, router_weight=w, head=route)

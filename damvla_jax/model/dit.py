@@ -33,10 +33,9 @@ def timestep_embedding(t: jax.Array, dim: int = 256, max_period: float = 10000.0
 class DiT(nn.Module):
   """Predicts the noise of a noisy action chunk.
 
-  __call__(x_t [B, H, A], t int[B], f_cog [B, Dc], vis [B, V, Dv] | None, drop bool[B],
-           key_mask bool[B, 1 + V + H] | None) -> eps [B, H, A] float32.
-  `drop` replaces f_cog by the null vector (CFG); `key_mask` hides tokens from attention
-  (padding: damvla.routed_head_inputs runs the arm head at the gripper head's length).
+  __call__(x_t [B, H, A], t int[B], f_cog [B, Dc], vis [B, V, Dv] | None, drop bool[B])
+    -> eps [B, H, A] float32.
+  `drop` replaces f_cog by the null vector (CFG).
   """
   width: int
   depth: int
@@ -53,7 +52,7 @@ class DiT(nn.Module):
   fused_qkv: bool = False
 
   @nn.compact
-  def __call__(self, x_t, t, f_cog, vis=None, drop=None, key_mask=None):
+  def __call__(self, x_t, t, f_cog, vis=None, drop=None):
     dense = lambda f, name, **kw: Dense(f, kernel_axes=("act_in", "act_out"), dtype=self.dtype,
                                         name=name, **kw)
     null = self.param("null_cond", partitioned(nn.initializers.normal(0.02), (None,)), (f_cog.shape[-1],))
@@ -77,7 +76,7 @@ class DiT(nn.Module):
                  norm="layernorm_noaffine", norm_eps=1e-6, mlp="gelu_tanh", use_bias=True,
                  attention=self.attention, fused_qkv=self.fused_qkv, dtype=self.dtype)
     x, _ = Stack(self.depth, block, scan=self.scan, remat="none", scan_unroll=self.scan_unroll,
-                 name="blocks")(x, key_mask=key_mask)
+                 name="blocks")(x)
     x = Norm("layernorm_noaffine", eps=1e-6, dtype=self.dtype, name="final_norm")(x)
     out = dense(self.action_dim, "final_proj", kernel_init=nn.initializers.zeros_init())(x)
     return out[:, -self.horizon:].astype(jnp.float32)

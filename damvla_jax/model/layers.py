@@ -286,10 +286,9 @@ def even_length_attention(q, k, v, *, causal: bool, implementation: str):
   return out[:, :t]
 
 
-def attention_op(q, k, v, *, causal: bool, implementation: str | None, key_mask=None):
-  """[B, T, N, H] x [B, S, K, H] -> [B, T, N, H]; GQA when K < N. key_mask: bool [B, S], the
-  keys every query may attend to, or [B, T, S], per query (None: all); a masked call runs XLA's
-  attention.
+def attention_op(q, k, v, *, causal: bool, implementation: str | None, mask=None):
+  """[B, T, N, H] x [B, S, K, H] -> [B, T, N, H]; GQA when K < N. mask: bool [B, T, S], the
+  keys each query may attend to (None: all); a masked call runs XLA's attention.
 
   implementation "cudnn" runs cuDNN
   flash attention where it supports the call (bf16/fp16 on
@@ -297,9 +296,9 @@ def attention_op(q, k, v, *, causal: bool, implementation: str | None, key_mask=
   einsum-softmax-einsum per call otherwise (logged once per shape), so float32 and CPU runs
   are the XLA path, bit for bit.
   """
-  if key_mask is not None:
-    mask = key_mask[:, None, None, :] if key_mask.ndim == 2 else key_mask[:, None]
-    return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=causal, implementation="xla")
+  if mask is not None:
+    return jax.nn.dot_product_attention(q, k, v, mask=mask[:, None], is_causal=causal,
+                                        implementation="xla")
   if implementation == "cudnn":
     reason = cudnn_unsupported(q, k, causal)
     if reason is None:
@@ -334,7 +333,7 @@ class Attention(nn.Module):
   dtype: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x, positions=None, key_mask=None, rows=None):
+  def __call__(self, x, positions=None, rows=None):
     """x [B, S, D] -> [B, S, D], or [B, R, D] with `rows` (int [B, R]): only those rows' queries
     (keys and values still cover all S positions; causal means key j <= row)."""
     d = x.shape[-1]
@@ -355,15 +354,11 @@ class Attention(nn.Module):
     if self.use_rope:
       q, k = rope(q, take(positions), self.rope_theta), rope(k, positions, self.rope_theta)
     q = sharding.constrain(q, ("batch", "length", "act_heads", None))
-    causal = self.causal
-    if rows is not None:  # the row queries' mask, written out: causal by row index, per example
-      mask = jnp.ones(rows.shape + (x.shape[1],), bool) if key_mask is None else (
-          key_mask[:, None, :] if key_mask.ndim == 2 else key_mask)
-      if causal:
-        mask = mask & (jnp.arange(x.shape[1])[None, None, :] <= rows[:, :, None])
-      key_mask, causal = mask, False
-    out = attention_op(q, k, v, causal=causal, implementation=self.implementation,
-                       key_mask=key_mask)
+    causal, mask = self.causal, None
+    if rows is not None and causal:  # the row queries' causal mask, by row index, per example
+      mask = jnp.arange(x.shape[1])[None, None, :] <= rows[:, :, None]
+      causal = False
+    out = attention_op(q, k, v, causal=causal, implementation=self.implementation, mask=mask)
     out = dense(d, axis=(-2, -1), kernel_axes=("heads", "head_dim", "embed"), name="o")(out)
     return checkpoint_name(out, "attn_out")
 
@@ -416,7 +411,7 @@ class Block(nn.Module):
   dtype: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x, positions=None, key_mask=None, rows=None):
+  def __call__(self, x, positions=None, rows=None):
     """x [B, S, D] -> [B, S, D]; with `rows` (int [B, R]) only those rows are computed past the
     keys and values (Attention), and [B, R, D] comes back."""
     d = x.shape[-1]
@@ -426,7 +421,7 @@ class Block(nn.Module):
                   head_dim=d // self.num_heads, use_bias=self.use_bias, use_rope=self.use_rope,
                   rope_theta=self.rope_theta, causal=self.causal, implementation=self.attention,
                   fused_qkv=self.fused_qkv, matmul=self.matmul, dtype=self.dtype, name="attn")(
-                      checkpoint_name(norm(name="norm1")(x), "norm_out"), positions, key_mask, rows)
+                      checkpoint_name(norm(name="norm1")(x), "norm_out"), positions, rows)
     x = take_rows(x, rows)
     if self.layerscale:
       h = h * self.param("ls1", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
@@ -596,8 +591,8 @@ class _ScanBody(nn.Module):
   block: dict
 
   @nn.compact
-  def __call__(self, x, positions, collect_at, key_mask=None, rows=None):
-    x = Block(**self.block, name="block")(x, positions, key_mask, rows)
+  def __call__(self, x, positions, collect_at, rows=None):
+    x = Block(**self.block, name="block")(x, positions, rows)
     return x, (None if collect_at is None else _gather_at(x, collect_at, rows))
 
 
@@ -605,8 +600,7 @@ class Stack(nn.Module):
   """`depth` Blocks, scanned (params stacked on a leading `layers` axis) or unrolled.
 
   Returns (x, per_layer) where per_layer[l] = output of layer l gathered at `collect_at`
-  ([depth, B, D]) when `collect_at` ([B] positions) is given, else None. key_mask: bool [B, S],
-  the keys attention may read (attention_op).
+  ([depth, B, D]) when `collect_at` ([B] positions) is given, else None.
 
   out_rows (int [B, R]): the last layer computes only these rows past its keys and values, and
   x comes back as [B, R, D] (the LLM's latents read two rows of its last layer: the rest of that
@@ -619,13 +613,9 @@ class Stack(nn.Module):
   # With scan: unroll the scan fully (a straight-line program over the stacked params: one
   # argument per weight kind instead of one per layer; model.scan_unroll, docs/inference.md).
   scan_unroll: bool = False
-  # With scan and out_rows: "slice" (_scan_then_row_tail) or "cond" (_scan_with_row_tail).
-  row_tail: str = "slice"
 
   @nn.compact
-  def __call__(self, x, positions=None, collect_at=None, key_mask=None, out_rows=None):
-    if self.row_tail not in ("cond", "slice"):
-      raise ValueError(f"Stack.row_tail={self.row_tail!r} (model.llm.prune_tail); expected cond or slice")
+  def __call__(self, x, positions=None, collect_at=None, out_rows=None):
     body = _ScanBody
     policy = None
     if self.remat != "none":
@@ -634,11 +624,10 @@ class Stack(nn.Module):
       policy = REMAT_POLICIES[self.remat]
       body = nn.remat(body, policy=policy, prevent_cse=not self.scan)
     if self.scan and out_rows is not None and not self.is_initializing():
-      tail = self._scan_with_row_tail if self.row_tail == "cond" else self._scan_then_row_tail
-      return tail(x, positions, collect_at, key_mask, out_rows, policy)
+      return self._scan_then_row_tail(x, positions, collect_at, out_rows, policy)
     if self.scan:
       def step(module, carry, _):
-        y, g = module(carry, positions, collect_at, key_mask)
+        y, g = module(carry, positions, collect_at)
         return y, g
       scanned = nn.scan(step, variable_axes={"params": 0}, split_rngs={"params": True},
                         length=self.depth, unroll=self.depth if self.scan_unroll else 1,
@@ -649,48 +638,20 @@ class Stack(nn.Module):
     outs = []
     for i in range(self.depth):
       rows = out_rows if i == self.depth - 1 else None
-      x, g = body(self.block, name=f"layers_{i}")(x, positions, collect_at, key_mask, rows)
+      x, g = body(self.block, name=f"layers_{i}")(x, positions, collect_at, rows)
       outs.append(g)
     return x, (jnp.stack(outs) if collect_at is not None else None)
 
-  def _scan_with_row_tail(self, x, positions, collect_at, key_mask, out_rows, policy):
-    """The scanned stack with out_rows: one lax.scan over every layer's slice of the stacked
-    params, whose last iteration (a lax.cond on the layer index) computes only out_rows and
-    writes them back into the carry; the rows are gathered after the loop. The params keep the
+  def _scan_then_row_tail(self, x, positions, collect_at, out_rows, policy):
+    """The scanned stack with out_rows: a lax.scan over the first depth - 1 slices of the stacked
+    params, then the last layer on its own slice (rows `out_rows` only). The params keep the
     layout nn.scan made at init (`layers/block/...`, stacked), so nothing else sees a
-    difference. Scanning the whole stack reads each layer's params in place and writes their
-    gradients in place, as nn.scan does; row_tail="slice" copies a slice of every stacked
-    param each step and sums the gradient pieces back after. The cond's price: the branches'
-    saved residuals are joined (each branch returns zeros for the other's), and the GPU
-    compiler copies the conditional's operands and results: at the benchmark's shapes ~25 GB
-    more copies, ~40 GB more update-slice traffic and 2.2 GiB more temp memory per step than
-    "slice" (docs/design.md), so "slice" is the default."""
+    difference. The slices are copied out of the stacks and the two gradient pieces summed back
+    into them every step; one scan over every layer with a lax.cond in its last iteration
+    avoids that, but the GPU compiler copies a conditional's operands and results, which cost
+    more (docs/design.md)."""
     stacked = self.variables["params"]["layers"]
-    last = self.depth - 1
-    batch_index = jnp.arange(x.shape[0])[:, None]
-    apply = self._layer_fn(positions, collect_at, key_mask)
-
-    def tail(p, h):
-      y, g = apply(p, h, out_rows)
-      return h.at[batch_index, out_rows].set(y.astype(h.dtype)), g
-
-    def layer(h, p_and_index):
-      p, index = p_and_index
-      return jax.lax.cond(index == last, tail, lambda p, h: apply(p, h, None), p, h)
-
-    if policy is not None:
-      layer = jax.checkpoint(layer, policy=policy, prevent_cse=False)
-    x, per_layer = jax.lax.scan(layer, x, (stacked, jnp.arange(self.depth)),
-                                unroll=self.depth if self.scan_unroll else 1)
-    return take_rows(x, out_rows), per_layer
-
-  def _scan_then_row_tail(self, x, positions, collect_at, key_mask, out_rows, policy):
-    """row_tail="slice" (the default): a lax.scan over the first depth - 1 slices of the stacked
-    params, then the last layer on its own slice. No cond; the slices are copied out of the
-    stacks and the two gradient pieces summed back into them every step, which on the GPU
-    compiler costs less than the cond's copies (docs/design.md)."""
-    stacked = self.variables["params"]["layers"]
-    layer = self._layer_fn(positions, collect_at, key_mask)
+    layer = self._layer_fn(positions, collect_at)
     if policy is not None:
       layer = jax.checkpoint(layer, policy=policy, prevent_cse=False)
     n = self.depth - 1
@@ -704,10 +665,9 @@ class Stack(nn.Module):
       return x, None
     return x, jnp.concatenate(per_layer + [g[None]], axis=0)
 
-  def _layer_fn(self, positions, collect_at, key_mask):
-    """One layer as a pure function (params slice p, x, rows) -> (x, gathered): the row tails
-    run the layers on slices of the stacks nn.scan made at init."""
+  def _layer_fn(self, positions, collect_at):
+    """One layer as a pure function (params slice p, x, rows) -> (x, gathered): the row tail
+    runs the layers on slices of the stacks nn.scan made at init."""
     def apply(p, h, rows):
-      return _ScanBody(self.block, parent=None).apply({"params": p}, h, positions, collect_at,
-                                                      key_mask, rows)
+      return _ScanBody(self.block, parent=None).apply({"params": p}, h, positions, collect_at, rows)
     return apply

@@ -63,7 +63,6 @@ class Llama(nn.Module):
   fused_qkv: bool = False  # one q/k/v projection per layer (needs kv_heads == heads)
   fused_gate_up: bool = False  # one gate/up projection per layer (layers.Mlp.fused_gate_up)
   prune_last_layer: bool = True  # latents(): the last layer computes only the latent rows
-  prune_tail: str = "slice"  # how a scanned stack runs that layer: layers.Stack.row_tail
 
   def setup(self):
     self.embed = nn.Embed(self.vocab_size, self.width, dtype=self.dtype, param_dtype=jnp.float32,
@@ -73,8 +72,7 @@ class Llama(nn.Module):
                  use_rope=True, rope_theta=self.rope_theta, causal=True,
                  attention=self.attention, matmul=self.matmul, fused_qkv=self.fused_qkv,
                  fused_gate_up=self.fused_gate_up, dtype=self.dtype)
-    self.layers = Stack(self.depth, block, scan=self.scan, remat=self.remat, scan_unroll=self.scan_unroll,
-                        row_tail=self.prune_tail)
+    self.layers = Stack(self.depth, block, scan=self.scan, remat=self.remat, scan_unroll=self.scan_unroll)
     self.final_norm = Norm("rmsnorm", eps=self.norm_eps, dtype=self.dtype)
     if self.lm_head:
       self.head = Dense(self.vocab_size, kernel_axes=("embed", "vocab"), use_bias=False, dtype=self.dtype)
@@ -131,5 +129,4 @@ def make_llm(model_cfg, lm_head: bool = False) -> Llama:
                matmul=l.get("matmul", ""),
                fused_qkv=fuses_qkv(m), fused_gate_up=bool(l.get("fused_gate_up", False)),
                prune_last_layer=bool(l.get("prune_last_layer", True)),
-               prune_tail=l.get("prune_tail", "slice"),
                name="llm")
