@@ -35,7 +35,7 @@ NOT_SHAPE = ("--config.model.remat=", "--config.model.attention=", "--config.mod
              "--config.model.scan_layers=", "--config.model.cast_kernels_once=",
              "--config.model.kernel_shadow=", "--config.optim.mu_dtype=",
              # how the same work is compiled (unrolled scans)
-             "--config.model.scan_unroll=", "--config.model.llm.scan_unroll=")
+             "--config.model.scan_unroll=")
 ENV_RE = re.compile(r"^([A-Z_][A-Z0-9_]*)(\+?=)(.*)$")
 
 

@@ -1,10 +1,7 @@
 #!/usr/bin/env bash
 # Issue 8, one device call (up to 10 min): the 7B-shaped train step (8 LLM layers, batch
 # $BATCH, default 32) in JAX variants and the PyTorch references, one process each, same card
-# (compare.py). Rows, in order of value: ~6 fit in one call. Session 24 (H200,
-# docs/benchmarks.md) measured jax_llm_unroll_mubf16 at 291.9 ms pipelined (56.0% MFU, 1.03x
-# torch.compile, 1.51x eager + ckpt) and 335.4 ms waiting on every step: the host's per-step
-# Thunks::Initialize (48 ms, CUDA-graph updates) is exposed then.
+# (compare.py). Rows, in order of value: ~6 fit in one call.
 #  jax_unroll_mubf16   remat `dots_attention_norms`, kernel shadow, pruned last layer (slice),
 #                      every scan unrolled (model.scan_unroll: towers, LLM, heads), Adam's first
 #                      moment in bf16 (optim.mu_dtype): profiled. Session 25 (H200): 276.9 ms
@@ -15,9 +12,7 @@
 #  jax_unroll_mubf16_nocmdbuf  the first row with no CUDA graphs (command buffers off): no
 #                      per-step graph update on the host, each kernel launched instead.
 #                      Session 25, BATCH=64: 522.8 ms synced, 516.3 pipelined;
-#  jax_llm_unroll_mubf16  the towers' and heads' scans kept (session 24's best row);
 #  torch_compile_regional_ckpt  the torch.compile reference that fits an 80 GB card;
-#  jax_llm_unroll      fp32 first moment (session 24: 293.7 ms pipelined, 340.2 synced);
 #  jax_dan_shadow_prune every scan kept (session 24: 304.7 / 344.1);
 #  jax_dots            remat `dots`, no pruning: session 10's best (375.8 ms synced, 349.4
 #                      busy on an H100);
@@ -29,7 +24,6 @@ mkdir -p "$OUT"
 C="--config=bridge --config.model.llm.depth=8 --batch ${BATCH:-32} --steps 20 --warmup 2"
 P="--config.model.llm.prune_last_layer=false"
 S="--config.model.remat=dots_attention_norms --config.model.kernel_shadow=true"
-U="--config.model.llm.scan_unroll=true"
 A="--config.model.scan_unroll=true --config.optim.mu_dtype=bfloat16"
 EXTRA=()
 if [ "${TORCH_NOCKPT:-0}" = 1 ]; then
@@ -41,9 +35,7 @@ python3 benchmarks/compare.py --env-check --log "$OUT/log.txt" --json "$OUT/resu
   "${EXTRA[@]}" \
   --run "torch_eager_ckpt=torch:--mode eager_ckpt" \
   --run "jax_unroll_mubf16_nocmdbuf=jax:$S $A XLA_FLAGS+=--xla_gpu_enable_command_buffer=" \
-  --run "jax_llm_unroll_mubf16=jax:$S $U --config.optim.mu_dtype=bfloat16" \
   --run "torch_compile_regional_ckpt=torch:--mode compile_regional_ckpt" \
-  --run "jax_llm_unroll=jax:$S $U" \
   --run "jax_dan_shadow_prune=jax:$S" \
   --run "jax_dots=jax:--config.model.remat=dots $P" \
   --run "jax_dan_shadow=jax:$S $P" \

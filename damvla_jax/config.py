@@ -58,11 +58,6 @@ def llama(size: str = "7B") -> dict:
   A scanned stack runs the first depth - 1 layers as a scan and that layer apart
   (layers.Stack._scan_then_row_tail).
 
-  scan_unroll: unroll the LLM's layer scan alone into a straight-line program over the same
-  stacked params (model.scan_unroll does it for every stack): no per-layer loop, slicing or
-  zero-filled residual stacks in the train step, at the price of a longer compile
-  (docs/benchmarks.md, session 23).
-
   fused_gate_up: the SwiGLU gate and up projections as one [D, 2, F] projection per layer
   (layers.fuse_gate_up's layout). Inference with fp8 GEMMs turns it on (with model.fused_qkv)
   and Policy fuses the trained params at load: otherwise XLA's dot merger joins the two fp8
@@ -75,7 +70,7 @@ def llama(size: str = "7B") -> dict:
   }[size]
   return dict(vocab_size=32064, width=width, depth=depth, heads=heads, kv_heads=kv_heads,
               mlp_dim=mlp, rope_theta=10000.0, norm_eps=1e-5, reasoning_layer=2, matmul="",
-              prune_last_layer=True, scan_unroll=False, fused_gate_up=False)
+              prune_last_layer=True, fused_gate_up=False)
 
 
 def dit(size: str = "B") -> dict:

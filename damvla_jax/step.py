@@ -143,15 +143,14 @@ def make_optimizer(config) -> optax.GradientTransformation:
 
 
 def rolled_config(config):
-  """`config` with every layer scan rolled (model.scan_unroll, model.llm.scan_unroll off):
+  """`config` with every layer scan rolled (model.scan_unroll off):
   the same param tree and values, a small program. `config` itself when nothing is unrolled."""
   m = config.model
-  if not (m.get("scan_unroll", False) or m.llm.get("scan_unroll", False)):
+  if not m.get("scan_unroll", False):
     return config
   rolled = config.copy_and_resolve_references()
   with rolled.unlocked():
     rolled.model.scan_unroll = False
-    rolled.model.llm.scan_unroll = False
   return rolled
 
 

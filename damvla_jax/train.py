@@ -34,7 +34,7 @@ from damvla_jax import step as step_lib
 # "another experiment".
 MAY_DIFFER = ("num_steps", "log_every", "checkpoint_every", "keep_checkpoints", "eval_every",
               "eval_episodes", "eval_max_steps", "mesh", "data.num_workers", "init_from",
-              "model.remat", "model.scan_unroll", "model.llm.scan_unroll")
+              "model.remat", "model.scan_unroll")
 
 
 STOP_CHECK_EVERY = 10  # steps between looks at the clock (train(stop_at=...))

@@ -485,8 +485,6 @@ def test_remat_dots_attention_runs_the_cudnn_attention_forward_once(monkeypatch)
     ["--config.model.scan_layers=false"],  # unrolled, f_rea from layer 2
     ["--config.model.scan_unroll=true", "--config.model.remat=dots_attention_norms",
      "--config.model.fused_qkv=true", "--config.model.llm.kv_heads=4"],
-    # the LLM's scan alone unrolled (model.llm.scan_unroll), the slice tail unrolled with it
-    ["--config.model.llm.scan_unroll=true", "--config.model.remat=dots_attention_norms"],
 ])
 def test_pruned_last_llm_layer_gives_the_same_latents_and_gradients(overrides):
   """llm.prune_last_layer (the default): the last decoder layer computes only f_rea's and f_cog's

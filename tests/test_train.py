@@ -102,7 +102,6 @@ def test_lowering_choices_may_differ_on_resume_and_the_experiment_may_not():
   old = json.loads(json.dumps(config_lib.load_config("debug").to_dict()))
   fast = config_lib.load_config("debug", ["--config.model.remat=dots_attention_norms",
                                           "--config.model.scan_unroll=true",
-                                          "--config.model.llm.scan_unroll=true",
                                           "--config.num_steps=9"])
   assert train.config_differences(old, json.loads(json.dumps(fast.to_dict()))) == []
   other = config_lib.load_config("debug", ["--config.model.scan_unroll=true",

@@ -125,7 +125,7 @@ def make_llm(model_cfg, lm_head: bool = False) -> Llama:
                kv_heads=l.kv_heads, mlp_dim=l.mlp_dim, rope_theta=l.rope_theta,
                norm_eps=l.norm_eps, reasoning_layer=l.reasoning_layer, lm_head=lm_head,
                dtype=_dtype(m.dtype), scan=m.scan_layers, remat=m.remat, attention=m.attention,
-               scan_unroll=bool(m.get("scan_unroll", False) or l.get("scan_unroll", False)),
+               scan_unroll=bool(m.get("scan_unroll", False)),
                matmul=l.get("matmul", ""),
                fused_qkv=fuses_qkv(m), fused_gate_up=bool(l.get("fused_gate_up", False)),
                prune_last_layer=bool(l.get("prune_last_layer", True)),
