@@ -32,8 +32,7 @@ from damvla_jax import fileio
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCRIPTS = {"jax": os.path.join(HERE, "train_throughput.py"), "torch": os.path.join(HERE, "torch_reference.py")}
 NOT_SHAPE = ("--config.model.remat=", "--config.model.attention=", "--config.model.dtype=",
-             "--config.model.scan_layers=", "--config.model.cast_kernels_once=",
-             "--config.model.kernel_shadow=", "--config.optim.mu_dtype=",
+             "--config.model.scan_layers=", "--config.optim.mu_dtype=",
              # how the same work is compiled (unrolled scans)
              "--config.model.scan_unroll=")
 ENV_RE = re.compile(r"^([A-Z_][A-Z0-9_]*)(\+?=)(.*)$")

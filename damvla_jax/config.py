@@ -111,21 +111,13 @@ def base_config() -> ConfigDict:
   m.action_dim = 7
   m.horizon = 16  # current action + 15 future ones
   m.router_layernorm = False
-  m.dtype = "bfloat16"  # compute dtype; params and optimizer state stay float32
+  # Compute dtype; params and Adam's second moment stay float32. With a low-precision dtype the
+  # optimizer state also holds the layer kernels in it, cast by the update (step.kernel_shadow).
+  m.dtype = "bfloat16"
   m.scan_layers = True
   # With scan_layers: unroll each scan fully. Same params (stacked), a straight-line program;
   # the unrolled inference program without one argument per layer (docs/inference.md).
   m.scan_unroll = False
-  # Train step: cast the scanned layers' float32 kernels to model.dtype once per step, outside
-  # the scans, instead of in every layer of the forward and again in the rematerialised
-  # backward (the same values and gradients; one bf16 copy of those kernels lives during the
-  # step). Issue 8's profile: 1,150 such casts, 14 ms of a 376 ms step (docs/benchmarks.md).
-  m.cast_kernels_once = False
-  # Train step: keep that bf16 copy in the optimizer state instead, cast from the new params in
-  # the optimizer update (step.kernel_shadow), so no pass reads the float32 stacks only to cast
-  # them. Same loss, gradients and params as cast_kernels_once, bit for bit; the copy persists
-  # between steps and is checkpointed with the state (+2 bytes per stacked kernel parameter).
-  m.kernel_shadow = False
   # The towers' and the LLM's q/k/v as one [D, 3, N, H] projection per layer (layers.fuse_qkv's
   # layout); the LLM's only where it has as many kv heads as heads (llm.fuses_qkv). The
   # unrolled inference program and fp8 inference turn it on and Policy fuses the trained

@@ -88,14 +88,15 @@ class KernelShadowState(NamedTuple):
 
 
 def kernel_shadow(inner: optax.GradientTransformation, dtype) -> optax.GradientTransformation:
-  """`inner`, whose state also carries the bf16 copy of the params' stacked layer kernels that
-  the next forward reads (model.kernel_shadow).
+  """`inner`, whose state also carries the params' stacked layer kernels cast to `dtype` (the
+  model's compute dtype), which the next forward reads instead of casting the float32 ones.
 
-  The copy is cast from the updated params inside the update, where the new values are already
-  being written, so the train step has no separate pass that reads the float32 stacks only to
-  cast them (model.cast_kernels_once's pass). The values the forward sees are the same, so loss,
-  gradients and params are bit for bit cast_kernels_once's. The copy is part of the checkpointed
-  state: a restored run continues exactly."""
+  Without it every layer casts its float32 kernels in the forward and again in the
+  rematerialised backward (~1,150 casts per 7B-shaped step). The copy is cast from the updated
+  params inside the update, where the new values are already being written, so no pass reads
+  the float32 stacks only to cast them. The forward sees the values its own casts would give, so
+  loss, gradients and params are those of casting in every layer. The copy is part of the
+  checkpointed state (+2 bytes per stacked kernel parameter): a restored run continues exactly."""
   def init(params):
     return KernelShadowState(inner.init(params), layers.stacked_kernel_shadow(params, dtype))
 
@@ -109,18 +110,14 @@ def kernel_shadow(inner: optax.GradientTransformation, dtype) -> optax.GradientT
 
 
 def uses_kernel_shadow(config) -> bool:
-  if not config.model.get("kernel_shadow", False):
-    return False
-  if jnp.dtype(config.model.dtype) == jnp.float32:
-    raise ValueError("config.model.kernel_shadow keeps a copy of the layer kernels in "
-                     f"model.dtype; it needs a low-precision model.dtype, got {config.model.dtype!r}")
-  return True
+  """The kernel shadow is on exactly when the model computes in a low-precision dtype: the
+  params are always float32, so a bf16 model.dtype means every layer kernel is cast per use."""
+  return jnp.dtype(config.model.dtype) != jnp.float32
 
 
-def make_optimizer(config) -> optax.GradientTransformation:
+def adamw(config) -> optax.GradientTransformation:
   """AdamW (constant lr 2e-5, wd 0) after global-norm clipping at 1.0; frozen params get 0.
-  optim.mu_dtype stores the first moment in that dtype (big_vision's bf16 option); with
-  model.kernel_shadow the state also holds the bf16 layer kernels (kernel_shadow)."""
+  optim.mu_dtype stores the first moment in that dtype (big_vision's bf16 option)."""
   o = config.optim
   mu_dtype = o.get("mu_dtype", "") or None
   if mu_dtype is not None:
@@ -137,16 +134,20 @@ def make_optimizer(config) -> optax.GradientTransformation:
     tx = optax.chain(optax.masked(optax.set_to_zero(),
                                   lambda p: jax.tree.map(lambda m: not m, trainable_mask(p, o.freeze))),
                      optax.masked(tx, lambda p: trainable_mask(p, o.freeze)))
-  if uses_kernel_shadow(config):
-    tx = kernel_shadow(tx, config.model.dtype)
   return tx
 
 
+def make_optimizer(config) -> optax.GradientTransformation:
+  """`adamw`, with the kernel shadow in its state when the model computes in low precision
+  (uses_kernel_shadow)."""
+  tx = adamw(config)
+  return kernel_shadow(tx, config.model.dtype) if uses_kernel_shadow(config) else tx
+
+
 def rolled_config(config):
-  """`config` with every layer scan rolled (model.scan_unroll off):
-  the same param tree and values, a small program. `config` itself when nothing is unrolled."""
-  m = config.model
-  if not m.get("scan_unroll", False):
+  """`config` with every layer scan rolled (model.scan_unroll off): the same param tree and
+  values, a small program. `config` itself when nothing is unrolled."""
+  if not config.model.scan_unroll:
     return config
   rolled = config.copy_and_resolve_references()
   with rolled.unlocked():
@@ -189,6 +190,14 @@ class Trainer:
     with sharding.use_mesh(self.mesh):
       return nn.meta.unbox(self._init_boxed(rng))
 
+  def with_kernel_shadow(self, state):
+    """`state` whose optimizer state lacks the kernel shadow (saved before it was automatic),
+    with the shadow of its params: the values the update would have written."""
+    dtype = self.config.model.dtype
+    add = lambda s: s.replace(opt_state=KernelShadowState(
+        s.opt_state, layers.stacked_kernel_shadow(s.params, dtype)))
+    return jax.jit(add, out_shardings=self.state_shardings)(state)
+
   def init_from_params(self, params):
     """A fresh state (step 0, new optimiser state) around given params (e.g. converted weights)."""
     return jax.jit(self._new_state, in_shardings=(self.state_shardings.params,),
@@ -196,16 +205,14 @@ class Trainer:
 
   # -- step -------------------------------------------------------------------------------
   def loss_and_grads(self, params, batch, rng, kernels=None):
-    """(metrics, float32 grads of params). `kernels`: the optimizer state's bf16 stacked
-    kernels (model.kernel_shadow), read by the forward in place of params' own."""
-    def loss(p, *args):
-      if kernels is None and self.config.model.get("cast_kernels_once", False):
-        p = layers.cast_stacked_kernels(p, self.config.model.dtype)  # bf16 layer kernels, cast once
-      return losses.compute_loss(self.model, p, *args)
+    """(metrics, float32 grads of params). `kernels`: the optimizer state's stacked kernels in
+    model.dtype (kernel_shadow), read by the forward in place of params' own; without them each
+    layer casts its float32 kernels where it uses them."""
+    loss = lambda p, *args: losses.compute_loss(self.model, p, *args)
     grad_fn = jax.value_and_grad(loss, has_aux=True)
     p = params if kernels is None else layers.with_stacked_kernels(params, kernels)
     (_, metrics), grads = grad_fn(p, batch, rng, self.config)
-    if kernels is not None:  # d/d(bf16 kernel), exactly as cast_kernels_once's transpose gives it
+    if kernels is not None:  # d/d(bf16 kernel) upcast: what the per-layer cast's transpose gives
       grads = jax.tree.map(lambda g, q: g.astype(q.dtype), grads, params)
     return metrics, grads
 

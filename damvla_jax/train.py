@@ -137,7 +137,7 @@ def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | Non
   log.info(f"damvla_jax.train: config={config.name} workdir={workdir} mesh={dict(mesh.shape)} "
            f"{distributed.describe()}")
   if start is not None:
-    state, data_state = ckpt.restore(start, abstract_state)
+    state, data_state = restore_state(ckpt, start, trainer, abstract_state)
     data_iter.set_state(data_state)
     log.info(f"resumed from {ckpt.directory}/{start} (data iterator at {_short(data_state)})")
   elif config.init_from:
@@ -243,6 +243,23 @@ def prepare_workdir(workdir: str, config, *, overwrite: bool, is_main: bool) -> 
           os.remove(os.path.join(workdir, name))
   if is_main:
     fileio.atomic_write_json(path, new, indent=2, sort_keys=True)
+
+
+def restore_state(ckpt, step: int, trainer, abstract_state):
+  """(state, data_state) of checkpoint `step`. A low-precision run's state saved before the
+  kernel shadow was automatic has none: it is restored without it and given the shadow of its
+  params, which is what the update would have written (step.Trainer.with_kernel_shadow)."""
+  try:
+    return ckpt.restore(step, abstract_state)
+  except (ValueError, KeyError, TypeError) as error:
+    if not isinstance(abstract_state.opt_state, step_lib.KernelShadowState):
+      raise
+    legacy = abstract_state.replace(opt_state=abstract_state.opt_state.inner)
+    try:
+      state, data_state = ckpt.restore(step, legacy)
+    except (ValueError, KeyError, TypeError):
+      raise error from None
+    return trainer.with_kernel_shadow(state), data_state
 
 
 def local_rows(batch_sharding, batch_size: int) -> np.ndarray:

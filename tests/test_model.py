@@ -379,50 +379,6 @@ def test_fused_projections_equal_separate_ones_float_and_fp8():
     layers.fuse_qkv(gqa)
 
 
-def test_cast_kernels_once_gives_the_same_loss_and_gradients_with_bf16_layer_stacks():
-  """model.cast_kernels_once: the scanned stacks' kernels enter the model as bf16 (cast once,
-  outside the scans) and the output and every gradient are bit for bit those of casting inside
-  each layer (the scanned, rematerialised bf16 LLM; the full model's tree for the structure)."""
-  from damvla_jax.model import layers
-  cfg = C.load_config("debug", ["--config.model.dtype=bfloat16", "--config.model.remat=dots"])
-  model = damvla.build_model(cfg)
-  abstract = jax.eval_shape(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(cfg, 1))["params"]),
-                            jax.random.key(0))
-  cast = jax.eval_shape(lambda q: layers.cast_stacked_kernels(q, "bfloat16"), abstract)
-  assert cast["llm"]["layers"]["layers"]["block"]["mlp"]["up"]["dense"]["kernel"].dtype == jnp.bfloat16
-  assert cast["vision"]["dino"]["blocks"]["layers"]["block"]["attn"]["q"]["dense"]["kernel"].dtype == jnp.bfloat16
-  assert cast["llm"]["layers"]["layers"]["block"]["norm1"]["scale"].dtype == jnp.float32  # norms stay
-  assert cast["llm"]["embed"]["embedding"].dtype == jnp.float32  # outside the stacks: as is
-  assert cast["router"]["fc"]["dense"]["kernel"].dtype == jnp.float32
-  # model.scan_layers=False: the unrolled layers (layers_<i>) are stacks too
-  flat = C.load_config("debug", ["--config.model.dtype=bfloat16", "--config.model.scan_layers=false"])
-  fm = damvla.build_model(flat)
-  fcast = jax.eval_shape(lambda r: layers.cast_stacked_kernels(nn.meta.unbox(
-      fm.init(r, *damvla.init_inputs(flat, 1))["params"]), "bfloat16"), jax.random.key(0))
-  assert fcast["vision"]["dino"]["blocks"]["layers_1"]["block"]["attn"]["q"]["dense"]["kernel"].dtype == jnp.bfloat16
-  assert fcast["llm"]["layers"]["layers_0"]["block"]["mlp"]["up"]["dense"]["kernel"].dtype == jnp.bfloat16
-  assert fcast["llm"]["layers"]["layers_0"]["block"]["norm1"]["scale"].dtype == jnp.float32
-  assert fcast["llm"]["embed"]["embedding"].dtype == jnp.float32
-  lm = llm.make_llm(cfg.model)
-  tok = jax.random.randint(jax.random.key(1), (2, 12), 0, 1000)
-  p = nn.meta.unbox(lm.init(jax.random.key(0), tok)["params"])
-
-  def run(cast_once):
-    f = lambda q: jnp.sum(jnp.square(lm.apply(
-        {"params": layers.cast_stacked_kernels(q, "bfloat16") if cast_once else q}, tok)[0].astype(jnp.float32)))
-    return jax.jit(jax.value_and_grad(f))(p)
-  (loss_a, grads_a), (loss_b, grads_b) = run(False), run(True)
-  assert float(loss_a) == float(loss_b)
-  jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), grads_a, grads_b)
-  assert jax.tree.map(lambda g: g.dtype, grads_b) == jax.tree.map(lambda q: q.dtype, p)
-  # the scanned layers' loop now closes over bf16 kernel stacks: no float32 [L, D, F] enters it
-  jaxpr = jax.make_jaxpr(lambda q: lm.apply({"params": layers.cast_stacked_kernels(q, "bfloat16")}, tok))(p)
-  stacked_in = [v.aval for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan" for v in e.invars
-                if getattr(v.aval, "ndim", 0) == 3]
-  assert any(a.dtype == jnp.bfloat16 for a in stacked_in)
-  assert not any(a.dtype == jnp.float32 and a.shape[0] == cfg.model.llm.depth for a in stacked_in)
-
-
 def _count_eqns(jaxpr, pred) -> int:
   """Equations satisfying `pred` in a closed jaxpr and every jaxpr nested in it."""
   n = 0

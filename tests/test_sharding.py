@@ -69,12 +69,12 @@ def test_train_step_on_mesh_matches_single_device(reference):
 
 def test_fast_settings_give_the_reference_loss_and_grads_on_a_mesh(reference):
   """The fastest measured single-GPU settings (docs/training.md: bf16, remat
-  dots_attention_norms, every scan unrolled, the bf16 kernel shadow), sharded over
+  dots_attention_norms, every scan unrolled, the automatic bf16 kernel shadow), sharded over
   (data=2, fsdp=4): the loss and gradients, through the kernels the optimizer state holds, are
   the float32 single-device reference's to bf16 precision."""
   _, params, batch, (ref_metrics, ref_grads) = reference
   fast = ["--config.model.dtype=bfloat16", "--config.model.remat=dots_attention_norms",
-          "--config.model.scan_unroll=true", "--config.model.kernel_shadow=true",
+          "--config.model.scan_unroll=true",
           "--config.optim.mu_dtype=bfloat16"]
   t = step.Trainer(C.load_config("debug", fast), sharding.make_mesh(MESHES[0]))
   state = t.init_from_params(jax.device_put(params, t.state_shardings.params))

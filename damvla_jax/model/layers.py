@@ -490,26 +490,13 @@ def _is_stacked_kernel(path) -> bool:
       k == "layers" or k.startswith("layers_") for k in keys[:-1])
 
 
-def cast_stacked_kernels(params, dtype):
-  """Every float32 `kernel` inside a layer stack (a `layers` subtree, scanned, or `layers_<i>`
-  with model.scan_layers=False) -> `dtype`; all else as is.
-
-  The train step applies this to the float32 params once, outside the scans
-  (model.cast_kernels_once), so the scanned forward and its rematerialised backward read bf16
-  slices instead of casting each layer's weights on every pass. The values are the ones the
-  layers' Dense would cast to, and each slice is used once per forward, so the gradients are
-  the same too (the cast's transpose converts each layer's cotangent back to float32)."""
-  if jnp.dtype(dtype) == jnp.float32:
-    return params
-  return with_stacked_kernels(params, stacked_kernel_shadow(params, dtype))
-
-
 def stacked_kernel_shadow(params, dtype):
-  """The float32 stacked kernels of `params` (as in cast_stacked_kernels) cast to `dtype`, in
-  a tree of params' structure with `optax.MaskedNode()` at every other leaf (an empty pytree:
-  it holds no memory and checkpoints as nothing). Boxed (nn.Partitioned) leaves stay boxed, so
-  the shadow's logical sharding is its kernels'. model.kernel_shadow keeps this in the
-  optimizer state (step.kernel_shadow)."""
+  """Every float32 `kernel` inside a layer stack of `params` (a `layers` subtree, scanned, or
+  `layers_<i>` with model.scan_layers=False) cast to `dtype`, in a tree of params' structure
+  with `optax.MaskedNode()` at every other leaf (an empty pytree: it holds no memory and
+  checkpoints as nothing). Boxed (nn.Partitioned) leaves stay boxed, so the shadow's logical
+  sharding is its kernels'. The optimizer state keeps this for a low-precision model
+  (step.kernel_shadow)."""
   dt = jnp.dtype(dtype)
   is_box = lambda x: isinstance(x, nn.meta.AxisMetadata)
 
