@@ -115,8 +115,9 @@ def base_config() -> ConfigDict:
   # optimizer state also holds the layer kernels in it, cast by the update (step.kernel_shadow).
   m.dtype = "bfloat16"
   m.scan_layers = True
-  # With scan_layers: unroll each scan fully. Same params (stacked), a straight-line program;
-  # the unrolled inference program without one argument per layer (docs/inference.md).
+  # With scan_layers: unroll each scan of the train step fully. The same params (stacked) and
+  # math as a straight-line program: no per-layer loop, slicing or zero-filled residual stacks,
+  # at the price of a longer compile. Trainer.init runs the rolled model (step.rolled_config).
   m.scan_unroll = False
   # The towers' and the LLM's q/k/v as one [D, 3, N, H] projection per layer (layers.fuse_qkv's
   # layout); the LLM's only where it has as many kv heads as heads (llm.fuses_qkv). The
@@ -153,7 +154,10 @@ def base_config() -> ConfigDict:
   c.optim = ConfigDict(dict(lr=2e-5, weight_decay=0.0, b1=0.9, b2=0.999, eps=1e-8,
                             grad_clip=1.0, warmup_steps=0, freeze="",
                             decay="constant", final_lr_ratio=0.1,
-                            mu_dtype="",  # "" = the params' dtype; "bfloat16": big_vision's option
+                            # Adam's first moment: "" = the params' dtype (float32, the paper's
+                            # recipe); "bfloat16" halves its bytes (big_vision's option; the
+                            # bridge and vla_1b configs' default, docs/training.md)
+                            mu_dtype="",
                             # > 0: keep an exponential moving average of the params (float32,
                             # warmed up: step.ema_decay); checkpoints' params/ item, which
                             # policies and init_from read, is then the EMA.

@@ -35,6 +35,13 @@ def test_unknown_key_is_an_error_naming_it():
     C.get_config("nope")
 
 
+def test_the_big_configs_default_to_the_measured_best_train_step():
+  for name in ("bridge", "vla_1b"):
+    c = C.get_config(name)
+    assert (c.model.remat, c.model.scan_unroll, c.optim.mu_dtype) == (
+        "dots_attention_norms", True, "bfloat16"), name
+
+
 def test_split_argv():
   name, ov, rest = C.split_argv(["--config=debug", "--config.seed=3", "--workdir=/tmp/x"])
   assert name == "debug" and ov == ["--config.seed=3"] and rest == ["--workdir=/tmp/x"]

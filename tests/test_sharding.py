@@ -68,14 +68,15 @@ def test_train_step_on_mesh_matches_single_device(reference):
 
 
 def test_fast_settings_give_the_reference_loss_and_grads_on_a_mesh(reference):
-  """The fastest measured single-GPU settings (docs/training.md: bf16, remat
-  dots_attention_norms, every scan unrolled, the automatic bf16 kernel shadow), sharded over
+  """The bridge config's train-step settings (docs/training.md: bf16 with the automatic kernel
+  shadow, remat dots_attention_norms, every scan unrolled, bf16 first moments), sharded over
   (data=2, fsdp=4): the loss and gradients, through the kernels the optimizer state holds, are
   the float32 single-device reference's to bf16 precision."""
   _, params, batch, (ref_metrics, ref_grads) = reference
-  fast = ["--config.model.dtype=bfloat16", "--config.model.remat=dots_attention_norms",
-          "--config.model.scan_unroll=true",
-          "--config.optim.mu_dtype=bfloat16"]
+  bridge = C.load_config("bridge")
+  fast = ["--config.model.dtype=bfloat16", f"--config.model.remat={bridge.model.remat}",
+          f"--config.model.scan_unroll={bridge.model.scan_unroll}",
+          f"--config.optim.mu_dtype={bridge.optim.mu_dtype}"]
   t = step.Trainer(C.load_config("debug", fast), sharding.make_mesh(MESHES[0]))
   state = t.init_from_params(jax.device_put(params, t.state_shardings.params))
   fn = jax.jit(lambda p, k, b: t.loss_and_grads(p, b, jax.random.key(7), k))
