@@ -15,7 +15,7 @@ import importlib
 import importlib.util
 import os
 import sys
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import ml_collections
 
@@ -276,6 +276,43 @@ def apply_overrides(config: ConfigDict, overrides: Sequence[str]) -> ConfigDict:
 
 def load_config(name: str, overrides: Sequence[str] = ()) -> ConfigDict:
   return apply_overrides(get_config(name), overrides)
+
+
+# Fields older checkpoints' config.json may hold that this code no longer has. Each chose how the
+# same model was lowered (now fixed or automatic), so a stored config that holds one is read
+# without it.
+REMOVED_KEYS = frozenset({
+    "model.cast_kernels_once", "model.kernel_shadow", "model.routed_head", "model.head.kernel",
+    "model.head.attention", "model.llm.prune_tail", "model.llm.scan_unroll"})
+
+
+def drop_removed_keys(stored: Mapping) -> dict:
+  """A stored config dict (config.json) without the REMOVED_KEYS it holds."""
+  def walk(d, prefix):
+    return {k: walk(v, f"{prefix}{k}.") if isinstance(v, Mapping) else v
+            for k, v in d.items() if f"{prefix}{k}" not in REMOVED_KEYS}
+  return walk(stored, "")
+
+
+def stored_config(stored: Mapping) -> ConfigDict:
+  """The ConfigDict of a stored config dict (a checkpoint's or workdir's config.json): its
+  values over base_config()'s, so fields added since it was written take their defaults and
+  REMOVED_KEYS are dropped. Lists come back as tuples where the field is a tuple."""
+  c = base_config()
+
+  def merge(node: ConfigDict, d: Mapping):
+    for k, v in d.items():
+      if isinstance(v, Mapping):
+        if k in node and isinstance(node[k], ConfigDict):
+          merge(node[k], v)
+        else:
+          node[k] = ConfigDict(dict(v))
+      elif k in node and isinstance(node[k], tuple) and isinstance(v, list):
+        node[k] = tuple(v)
+      else:
+        node[k] = v
+  merge(c, drop_removed_keys(stored))
+  return c
 
 
 def split_argv(argv: Sequence[str]) -> tuple[str | None, list[str], list[str]]:

@@ -221,12 +221,13 @@ def check_text_buckets(buckets: Sequence[int] | None, max_text_len: int) -> tupl
 
 
 def as_config(config):
-  """A ConfigDict from a ConfigDict or the dict in a checkpoint's assets/config.json."""
+  """A ConfigDict from a ConfigDict or the dict in a checkpoint's assets/config.json (read by
+  config.stored_config: fields this code removed are dropped, fields added since get defaults)."""
   import ml_collections
   if isinstance(config, ml_collections.ConfigDict):
     return config
   if isinstance(config, Mapping):
-    return ml_collections.ConfigDict(json.loads(json.dumps(dict(config))))
+    return config_lib.stored_config(json.loads(json.dumps(dict(config))))
   raise TypeError(f"config must be a ConfigDict or a dict, got {type(config).__name__}")
 
 

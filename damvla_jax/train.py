@@ -227,7 +227,7 @@ def prepare_workdir(workdir: str, config, *, overwrite: bool, is_main: bool) -> 
   new = json.loads(json.dumps(config.to_dict()))
   if os.path.exists(path):
     with open(path) as f:
-      old = json.load(f)
+      old = config_lib.drop_removed_keys(json.load(f))
     diff = config_differences(old, new)
     if diff and not overwrite:
       shown = ", ".join(f"{k}: {_flat(old).get(k, '<absent>')!r} -> {_flat(new).get(k, '<absent>')!r}"

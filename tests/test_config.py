@@ -42,6 +42,30 @@ def test_the_big_configs_default_to_the_measured_best_train_step():
         "dots_attention_norms", True, "bfloat16"), name
 
 
+def test_a_stored_config_loads_without_removed_fields_and_with_new_ones():
+  """A checkpoint's config.json from before fields were removed (REMOVED_KEYS) or added:
+  removed ones are dropped, missing ones take base_config()'s defaults, JSON lists of tuple
+  fields come back as tuples."""
+  import json
+  c = C.load_config("debug")
+  stored = json.loads(json.dumps(c.to_dict()))
+  stored["model"].update(kernel_shadow=True, cast_kernels_once=False, routed_head="select")
+  stored["model"]["llm"].update(prune_tail="cond", scan_unroll=True)
+  stored["model"]["head"].update(kernel="pallas", attention="reduce")
+  del stored["model"]["scan_unroll"], stored["optim"]["ema_decay"]  # added after it was written
+  got = C.stored_config(stored)
+  assert json.dumps(got.to_dict(), sort_keys=True) == json.dumps(c.to_dict(), sort_keys=True)
+  assert got.model.projector_hidden == (96, 64) and got.model.scan_unroll is False
+  for key in C.REMOVED_KEYS:
+    node = got
+    *path, leaf = key.split(".")
+    for part in path:
+      node = node[part]
+    assert leaf not in node, key
+  assert C.drop_removed_keys({"model": {"routed_head": "cond", "dtype": "float32"}}) == {
+      "model": {"dtype": "float32"}}
+
+
 def test_split_argv():
   name, ov, rest = C.split_argv(["--config=debug", "--config.seed=3", "--workdir=/tmp/x"])
   assert name == "debug" and ov == ["--config.seed=3"] and rest == ["--workdir=/tmp/x"]

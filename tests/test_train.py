@@ -209,3 +209,16 @@ def test_inference_only_layouts_refuse_to_train(tmp_path, override, match):
   with pytest.raises(ValueError, match=match):
     train.train(config, str(tmp_path / "wd"))
   assert not (tmp_path / "wd").exists()
+
+
+def test_a_workdir_written_before_fields_were_removed_resumes(tmp_path):
+  """config.json of a run from before REMOVED_KEYS went (lowering switches now fixed or
+  automatic) is not "another experiment"."""
+  from damvla_jax import config as config_lib, train
+  config = config_lib.load_config("debug")
+  old = json.loads(json.dumps(config.to_dict()))
+  old["model"].update(kernel_shadow=False, cast_kernels_once=False, routed_head="cond")
+  old["model"]["llm"].update(matmul="", prune_tail="slice", scan_unroll=False)
+  (tmp_path / "config.json").write_text(json.dumps(old))
+  train.prepare_workdir(str(tmp_path), config, overwrite=False, is_main=True)
+  assert "kernel_shadow" not in json.loads((tmp_path / "config.json").read_text())["model"]
