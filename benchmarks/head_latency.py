@@ -5,7 +5,8 @@ steps with CFG are ~4 ms (docs/benchmarks.md, session 8: the ~14 ms once put on 
 mostly LLM layers). The loop is launch bound (~1,900 kernels of ~2 us), although its weights
 (90M, fp32) take ~0.1 ms per step to read. This benchmark isolates that loop, with
 random weights and random conditioning (f_cog, f_cls / f_reg), and reports per program
-(scanned or unrolled, as `policy.inference_config` builds them) and head param dtype:
+(scanned or unrolled, laid out as `policy.inference_layout` derives them for the CPU and the
+accelerator programs) and head param dtype:
 
   forward_ms   one DiT call on the CFG pair (batch 2B): the floor of one DDIM step
   ddim_ms      damvla.sample_head: 10 DDIM steps with CFG, the code inference runs
@@ -155,8 +156,9 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
                iters: int, head: str = damvla.ARM_HEAD, seed: int = 0, profile_dir: str = "",
                profile_calls: int = 5, dump_hlo: str = "") -> dict:
   base = config_lib.load_config(name, overrides)
-  config = policy_lib.inference_config(base, unroll)
-  model = damvla.build_model(config)
+  config = base
+  layout = policy_lib.inference_layout(base, policy_lib.ACCELERATED if unroll else policy_lib.SCANNED)
+  model = damvla.build_model(config, layout)
   m = config.model
   rng = np.random.default_rng(seed)
   n_reg = int(m.dino.num_registers)
@@ -173,8 +175,8 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
   dtype = jnp.dtype(param_dtype)
   # Params in the training (scanned) layout, re-laid out for the unrolled program as Policy does,
   # so both programs run the same weights.
-  init = lambda k: damvla.build_model(base).init(k, head, x, t, f2, v2, drop,
-                                                 method=damvla.DAMVLA.denoise)["params"]
+  init = lambda k: policy_lib.checkpoint_model(base).init(k, head, x, t, f2, v2, drop,
+                                                          method=damvla.DAMVLA.denoise)["params"]
 
   def random_params(k):
     # The zero-initialised leaves (the final projection) get small random values, so the
@@ -187,9 +189,9 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
               for p, kk in zip(leaves, ks)]
     return jax.tree.unflatten(treedef, leaves)
   params = jax.jit(random_params)(jax.random.key(seed))
-  if m.head.fused_qkv and not base.model.head.fused_qkv:  # the unrolled program: as Policy does
+  if layout.fused_qkv:  # as Policy converts them (program_params)
     params = {k: layers.fuse_qkv(v) for k, v in params.items()}
-  if unroll and base.model.scan_layers:
+  if base.model.scan_layers and not layout.scan_layers:
     params = policy_lib.unstack_layers(params)
   n_params = sum(int(p.size) for p in jax.tree.leaves(params))
 

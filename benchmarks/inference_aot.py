@@ -3,11 +3,12 @@ without one (issue 7; benchmarks/gpu_aot.py): its memory, what it launches per c
 and FLOPs behind it and an estimate per kind of kernel. Nothing runs.
 
   python benchmarks/inference_aot.py --config=bridge --gpu-target=h100 [--batch 1] \\
-      [--config.model.llm.matmul=fp8] [--compiler-option NAME=VALUE] [--hlo-out f.hlo] [--json f]
+      [--quantize=fp8] [--compiler-option NAME=VALUE] [--hlo-out f.hlo] [--json f]
 
-The program is Policy's on an accelerator: unrolled stacks and DDIM loop, the params cast to
---param-dtype (heads and router kept in float32 as Policy keeps them), q/k/v fused, fp8 layers
-quantized, built from abstract params (jax.eval_shape: no weights are made).
+The program is Policy's on an accelerator (policy.ACCELERATED's layout) in one piece: unrolled
+stacks and DDIM loop, the params cast to --param-dtype (heads and router kept in float32 as
+Policy keeps them), q/k/v fused, fp8 layers quantized with --quantize, built from abstract
+params (jax.eval_shape: no weights are made). The text field is the full data.max_text_len.
 Needs the gpu-aot extra (see gpu_aot.py).
 """
 
@@ -35,13 +36,13 @@ from damvla_jax.model import layers  # noqa: E402
 GIB = 1024 ** 3
 
 
-def program_args(config, batch: int, param_dtype: str | None, device):
+def program_args(config, batch: int, param_dtype: str | None, device, quantize: str | None = None):
   """Abstract (params, images, tokens, token_mask, keys, q01, q99, identity) of Policy's
   unrolled program, on `device`."""
-  fn = policy_lib.inference_fn(config, unroll=True)
-  prepare = lambda p: policy_lib.program_params(config, fn.config, p, param_dtype,
-                                                unstack=bool(config.model.scan_layers))
-  params = jax.eval_shape(prepare, policy_lib.abstract_params(policy_lib.trained_config(config)))
+  fn = policy_lib.inference_fn(config, policy_lib.inference_layout(config, policy_lib.ACCELERATED,
+                                                                   quantize))
+  prepare = lambda p: policy_lib.program_params(config, fn.layout, p, param_dtype)
+  params = jax.eval_shape(prepare, policy_lib.abstract_params(config))
   s = jax.sharding.SingleDeviceSharding(device)
   put = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s)
   m, t = config.model, int(config.data.max_text_len)
@@ -64,6 +65,7 @@ def main(argv=None):
   p.add_argument("--batch", type=int, default=1)
   p.add_argument("--param-dtype", default="bfloat16", help="bfloat16 | float32")
   p.add_argument("--compiler-option", action="append", default=[], metavar="NAME=VALUE")
+  p.add_argument("--quantize", default=None, choices=("fp8",))
   p.add_argument("--hlo-out", default="")
   p.add_argument("--json", default="")
   a = p.parse_args(rest)
@@ -72,7 +74,7 @@ def main(argv=None):
   config = config_lib.load_config(name, overrides)
   param_dtype = None if a.param_dtype in ("float32", "fp32", "none", "") else a.param_dtype
   dev = gpu_aot.devices(a.gpu_target)[0]
-  fn, args = program_args(config, a.batch, param_dtype, dev)
+  fn, args = program_args(config, a.batch, param_dtype, dev, a.quantize)
   with layers.target_platform("gpu"):
     compiled = jax.jit(fn.__call__).lower(*args).compile(
         compiler_options=compiler_options(a.compiler_option) or None)

@@ -24,6 +24,7 @@ keeps the rows it finished.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import json
 import os
@@ -91,11 +92,10 @@ def init(config, param_dtype: str | None):
 
 
 def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters: int, warmup: int,
-                 param_dtype: str | None, image_hw: tuple[int, int] | None,
-                 unroll: bool | None = None, profile_dir: str = "",
+                 param_dtype: str | None, image_hw: tuple[int, int] | None, profile_dir: str = "",
                  compiler_options: dict | None = None, vlm_only: bool = False,
-                 on_row=None, text_buckets: tuple[int, ...] = (), params=None, label: str = "", policy_only: bool = False,
-                 init_s: float = 0.0, pack_args: bool = False, staged: bool = False) -> list[dict]:
+                 on_row=None, params=None, label: str = "", policy_only: bool = False,
+                 init_s: float = 0.0, quantize: str | None = None) -> list[dict]:
   """Rows per batch size. `vlm_only`: the router and whole-VLM programs alone (the policy
   program is not compiled), timed and, with `profile_dir`, profiled. `on_row(row)` after each
   row. `params`: already initialised ones (a --variant run shares one init)."""
@@ -105,9 +105,8 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
     params, init_s = init(config, param_dtype)
   n_params = sum(int(x.size) for x in jax.tree.leaves(params))
   n_bytes = sum(int(x.size) * x.dtype.itemsize for x in jax.tree.leaves(params))
-  pol = policy_lib.Policy(config, params, None, None, unroll=unroll, compiler_options=compiler_options,
-                          text_buckets=text_buckets, pack_args=pack_args,
-                          staged=staged)
+  pol = policy_lib.Policy(config, params, None, None, compiler_options=compiler_options,
+                          quantize=quantize)
   del params
   s = int(config.model.image_size)
   h, w = image_hw or (s, s)
@@ -124,13 +123,13 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
     run = lambda k: pol._infer(pol.program_params, images, tokens, mask, k, pol.q01, pol.q99,
                                pol.identity)
     profiling = bool(profile_dir) and b == 1
-    d = os.path.join(profile_dir, f"{name}_{label or 'base'}_b{b}_unroll{pol.unroll}")
-    row = dict(config=name, label=label, overrides=list(overrides), batch=b, unroll=pol.unroll,
-               pack_args=pol.pack_args, staged=pol.staged,
+    d = os.path.join(profile_dir, f"{name}_{label or 'base'}_b{b}")
+    row = dict(config=name, label=label, overrides=list(overrides), batch=b,
+               program=dataclasses.asdict(pol.program), quantize=pol.quantize,
                n_args=len(jax.tree.leaves(pol.program_params)),
-               first_program_args=len(jax.tree.leaves(pol.program_params[0] if pol.staged
+               first_program_args=len(jax.tree.leaves(pol.program_params[0] if pol.program.staged
                                                       else pol.program_params)),
-               text_buckets=list(pol.text_buckets), vlm_only=vlm_only, params=n_params,
+               vlm_only=vlm_only, params=n_params,
                param_gb=n_bytes / 1e9, param_dtype=param_dtype or "float32", image=f"{h}x{w}",
                text_len=int(tokens_host.shape[1]), init_s=init_s, iters=iters)
     if not vlm_only:
@@ -189,7 +188,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
 
 
 def table(rows: list[dict]) -> str:
-  head = (f"{'config':<16} {'unroll':>6} {'batch':>5} {'params':>8} {'dtype':>8} {'compile s':>9} "
+  head = (f"{'config':<16} {'staged':>6} {'batch':>5} {'params':>8} {'dtype':>8} {'compile s':>9} "
           f"{'median ms':>9} {'p99 ms':>8} {'same in':>7} {'e2e ms':>7} {'router ms':>9} "
           f"{'VLM ms':>7} {'chunks/s':>9}")
   lines = [head, "-" * len(head)]
@@ -198,7 +197,7 @@ def table(rows: list[dict]) -> str:
   for r in rows:
     compile_s = r.get("compile_s", r.get("vlm_compile_s", nan))  # a VLM-only row: the VLM's
     name = r["config"] + (f"/{r['label']}" if r.get("label") else "")
-    lines.append(f"{name:<16} {str(r['unroll']):>6} {r['batch']:>5} {r['params'] / 1e9:>7.2f}B "
+    lines.append(f"{name:<16} {str(r['program']['staged']):>6} {r['batch']:>5} {r['params'] / 1e9:>7.2f}B "
                  f"{r['param_dtype']:>8} {compile_s:>9.1f} {r.get('median_ms', nan):>9.2f} "
                  f"{r.get('p99_ms', nan):>8.2f} {r.get('same_inputs_median_ms', nan):>7.2f} "
                  f"{ms(r, 'e2e_median_ms', 7)} {ms(r, 'router_ms', 9)} {ms(r, 'vlm_ms', 7)} "
@@ -221,15 +220,8 @@ def parser() -> argparse.ArgumentParser:
   p.add_argument("--compiler-option", action="append", default=[], metavar="NAME=VALUE",
                  help="an XLA option of the inference programs alone (Policy(compiler_options=)), "
                       "e.g. xla_gpu_command_buffer_update_mode=NEVER_UPDATE; repeatable")
-  p.add_argument("--unroll", default="auto", choices=("auto", "on", "off", "both"),
-                 help="inference program: unrolled stacks + DDIM (on), scanned (off), the "
-                      "Policy default for the device (auto), or each in turn (both)")
-  p.add_argument("--text-buckets", default="", help="e.g. 16,32: Policy(text_buckets=), the "
-                 "text field cut to the smallest bucket that holds the prompt (24 tokens)")
-  p.add_argument("--pack-args", action="store_true", help="Policy(pack_args=True): the small "
-                 "leaves (biases, norms) passed as one buffer per dtype (fewer program arguments)")
-  p.add_argument("--staged", action="store_true", help="Policy(staged=True): four programs "
-                 "dispatched back to back, the host preparing each while the device runs the last")
+  p.add_argument("--quantize", default=None, choices=("fp8",),
+                 help="Policy(quantize=): fp8 LLM GEMMs, the weights quantized at load")
   p.add_argument("--vlm-only", action="store_true",
                  help="time (and with --profile, profile) the router and whole-VLM programs "
                       "alone; the policy program is not compiled")
@@ -238,8 +230,8 @@ def parser() -> argparse.ArgumentParser:
   p.add_argument("--variant", action="append", default=[], metavar="LABEL=ARGS",
                  help="repeatable: after the main row, one row per variant with the same params "
                       "(one init for all): ARGS are this script's options and --config.* "
-                      "overrides added to the command line's, e.g. 'cudnn=--config.model."
-                      "attention=cudnn' or 'packed=--pack-args'. A variant may not change "
+                      "overrides added to the command line's, e.g. 'xla=--config.model."
+                      "attention=xla' or 'fp8=--quantize=fp8'. A variant may not change "
                       "the params' shapes")
   return p
 
@@ -278,7 +270,6 @@ def main(argv=None) -> list[dict]:
                                            jax=jax.__version__, date=time.strftime("%Y-%m-%d"),
                                            rows=rows), indent=2)
 
-  unrolls = {"auto": [None], "on": [True], "off": [False], "both": [False, True]}
   for name in [c.strip() for c in a.configs.split(",") if c.strip()]:
     params, init_s = None, 0.0
     if len(variants) > 1:  # one init serves every variant (its time is in the first row)
@@ -288,24 +279,21 @@ def main(argv=None) -> list[dict]:
     for label, v_over, va in variants:
       if params is not None and v_over != overrides:  # only --config.* can change the shapes
         cfg = config_lib.load_config(name, v_over)
-        trained = policy_lib.trained_config(cfg)  # an fp8 variant converts the shared params
-        if jax.tree.map(lambda x: x.shape, policy_lib.abstract_params(trained)) != shapes:
+        if jax.tree.map(lambda x: x.shape, policy_lib.abstract_params(cfg)) != shapes:
           raise SystemExit(f"--variant {label}: {' '.join(v_over)} changes the params' shapes; "
                            "run it as its own command")
-      for u in unrolls[va.unroll]:
-        try:
-          bench_config(name, v_over, [int(b) for b in va.batch_sizes.split(",")], va.iters,
-                       max(va.warmup, 1), param_dtype, image_hw, u, va.profile,
-                       compiler_options(va.compiler_option), vlm_only=va.vlm_only,
-                       on_row=add, params=params, label=label,
-                       policy_only=va.policy_only, init_s=0.0 if label else init_s,
-                       pack_args=va.pack_args, staged=va.staged,
-                       text_buckets=tuple(int(k) for k in va.text_buckets.split(",") if k.strip()))
-        except Exception as e:  # noqa: BLE001  (a failed variant must not lose the others)
-          if not label:
-            raise
-          log(f"{name}/{label}: failed: {type(e).__name__}: {e}")
-          add(dict(config=name, label=label, overrides=v_over, error=f"{type(e).__name__}: {e}"[:2000]))
+      try:
+        bench_config(name, v_over, [int(b) for b in va.batch_sizes.split(",")], va.iters,
+                     max(va.warmup, 1), param_dtype, image_hw, va.profile,
+                     compiler_options(va.compiler_option), vlm_only=va.vlm_only,
+                     on_row=add, params=params, label=label,
+                     policy_only=va.policy_only, init_s=0.0 if label else init_s,
+                     quantize=va.quantize)
+      except Exception as e:  # noqa: BLE001  (a failed variant must not lose the others)
+        if not label:
+          raise
+        log(f"{name}/{label}: failed: {type(e).__name__}: {e}")
+        add(dict(config=name, label=label, overrides=v_over, error=f"{type(e).__name__}: {e}"[:2000]))
     del params
     gc.collect()
   print()

@@ -23,7 +23,7 @@ print(next((m for m in ("SKIP_PROFILED", "NEVER_UPDATE", "FULL_UPDATE_FREE") if 
 PY
 )
 echo "command buffer update mode picked: '${MODE}'"
-I="python3 benchmarks/inference_latency.py --configs=bridge --batch-sizes=1 --iters=30 --unroll=on"
+I="python3 benchmarks/inference_latency.py --configs=bridge --batch-sizes=1 --iters=30"
 timeout 200 $I --out="$OUT/inf_cond_profile.json" --profile=/tmp/prof 2>&1 | tail -3
 [ -n "$MODE" ] && timeout 150 $I --compiler-option=xla_gpu_command_buffer_update_mode=$MODE \
   --out="$OUT/inf_cond_update_${MODE}.json" 2>&1 | tail -3

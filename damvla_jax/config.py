@@ -48,38 +48,24 @@ def vit_siglip(size: str = "So400m") -> dict:
 def llama(size: str = "7B") -> dict:
   """LLaMA-2 decoder sizes (vocab padded to 32064 for <PAD>).
 
-  matmul: the decoder layers' projections. "" computes them in model.dtype; "fp8" (inference
-  only) runs each as one FP8 GEMM, with per-token activation and per-column weight scales
-  (layers.fp8_matmul), on params that `Policy` converts from the trained ones
-  (layers.quantize_fp8).
-
   prune_last_layer: the last decoder layer computes only the two rows the latents read (f_rea's
   and f_cog's) past its keys and values. Same latents; 7.2% fewer train-step FLOPs at 8 layers.
   A scanned stack runs the first depth - 1 layers as a scan and that layer apart
-  (layers.Stack._scan_then_row_tail).
-
-  fused_gate_up: the SwiGLU gate and up projections as one [D, 2, F] projection per layer
-  (layers.fuse_gate_up's layout). Inference with fp8 GEMMs turns it on (with model.fused_qkv)
-  and Policy fuses the trained params at load: otherwise XLA's dot merger joins the two fp8
-  GEMMs by concatenating their weights on every call (docs/benchmarks.md, session 24).
-  Training keeps separate projections (the checkpoint layout)."""
+  (layers.Stack._scan_then_row_tail)."""
   width, depth, heads, kv_heads, mlp = {
       "7B": (4096, 32, 32, 32, 11008),
       "13B": (5120, 40, 40, 40, 13824),
       "1B": (2048, 16, 16, 16, 5632),  # TinyLlama-like width, MHA
   }[size]
   return dict(vocab_size=32064, width=width, depth=depth, heads=heads, kv_heads=kv_heads,
-              mlp_dim=mlp, rope_theta=10000.0, norm_eps=1e-5, reasoning_layer=2, matmul="",
-              prune_last_layer=True, fused_gate_up=False)
+              mlp_dim=mlp, rope_theta=10000.0, norm_eps=1e-5, reasoning_layer=2,
+              prune_last_layer=True)
 
 
 def dit(size: str = "B") -> dict:
   """CogACT DiT action-head sizes (SPEC §1.4)."""
   width, depth, heads = {"S": (384, 6, 4), "B": (768, 12, 12), "L": (1024, 24, 16)}[size]
-  # fused_qkv: one q/k/v projection per layer (one GEMM launch instead of three; the layout
-  # layers.fuse_qkv converts separate-projection params to). The unrolled inference program
-  # always uses it: Policy fuses the trained params at load (policy.inference_config).
-  return dict(width=width, depth=depth, heads=heads, mlp_ratio=4, fused_qkv=False)
+  return dict(width=width, depth=depth, heads=heads, mlp_ratio=4)
 
 
 def base_config() -> ConfigDict:
@@ -119,11 +105,6 @@ def base_config() -> ConfigDict:
   # math as a straight-line program: no per-layer loop, slicing or zero-filled residual stacks,
   # at the price of a longer compile. Trainer.init runs the rolled model (step.rolled_config).
   m.scan_unroll = False
-  # The towers' and the LLM's q/k/v as one [D, 3, N, H] projection per layer (layers.fuse_qkv's
-  # layout); the LLM's only where it has as many kv heads as heads (llm.fuses_qkv). The
-  # unrolled inference program and fp8 inference turn it on and Policy fuses the trained
-  # params at load; training keeps separate projections (the checkpoint layout).
-  m.fused_qkv = False
   # none | nothing_saveable | dots | dots_attention | dots_attention_norms | qkv_proj_out |
   # everything_saveable (layers.REMAT_POLICIES: dots_attention also keeps cuDNN attention's
   # forward outputs, dots_attention_norms the pre-norm outputs too)
@@ -134,8 +115,7 @@ def base_config() -> ConfigDict:
   m.attention = "cudnn"
   m.diffusion = ConfigDict(dict(
       train_steps=100, schedule="squaredcos_cap_v2", repeated_steps=4, cfg_dropout=0.1,
-      cfg_scale=1.5, ddim_steps=10, clip_denoised=False,
-      ddim_unroll=False))  # inference unrolls the DDIM loop (damvla_jax.policy.inference_config)
+      cfg_scale=1.5, ddim_steps=10, clip_denoised=False))
 
   # Ablation switches (the paper's Table 6).
   c.ablation = ConfigDict(dict(
@@ -279,11 +259,13 @@ def load_config(name: str, overrides: Sequence[str] = ()) -> ConfigDict:
 
 
 # Fields older checkpoints' config.json may hold that this code no longer has. Each chose how the
-# same model was lowered (now fixed or automatic), so a stored config that holds one is read
-# without it.
+# same model was lowered (now fixed, automatic or derived by policy.inference_layout), so a stored
+# config that holds one is read without it.
 REMOVED_KEYS = frozenset({
-    "model.cast_kernels_once", "model.kernel_shadow", "model.routed_head", "model.head.kernel",
-    "model.head.attention", "model.llm.prune_tail", "model.llm.scan_unroll"})
+    "model.cast_kernels_once", "model.kernel_shadow", "model.routed_head", "model.fused_qkv",
+    "model.head.kernel", "model.head.attention", "model.head.fused_qkv", "model.llm.matmul",
+    "model.llm.prune_tail", "model.llm.scan_unroll", "model.llm.fused_gate_up",
+    "model.diffusion.ddim_unroll"})
 
 
 def drop_removed_keys(stored: Mapping) -> dict:

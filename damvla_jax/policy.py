@@ -4,9 +4,11 @@
     --router--> w --(only the routed head; lax.cond at batch 1)--> DDIM 10 steps with CFG 1.5
     --> a in [-1, 1]^{16x7} --gripper binarised (< 0.5 -> 0), arm dims un-normalised--> actions
 
-Everything after tokenisation is ONE jitted function (`Policy._infer`), compiled once per
-(batch size, input image shape); the sampler is `damvla.predict` / `damvla.sample_head`, not a
-copy. Tokenisation (strings) happens on the host, memoised per instruction.
+Everything after tokenisation is one jitted function (`InferenceFn`), run on accelerators as
+four programs back to back (`Program`, chosen per backend by `program_for`) and compiled once per
+(batch size, input image shape, text width); the sampler is `damvla.predict` /
+`damvla.sample_head`, not a copy. Tokenisation (strings) happens on the host, memoised per
+instruction.
 
 Three front ends share that function:
   * `Policy.act` / `Policy.act_batch`: numpy in, numpy out (serving, SimplerEnv, scripts);
@@ -21,6 +23,7 @@ GPU benchmark image (no grain / tfds) can use it.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
@@ -36,6 +39,7 @@ import flax.linen as nn
 
 from damvla_jax import config as config_lib
 from damvla_jax.model import damvla, layers, llm as llm_lib, vision as vision_lib
+from damvla_jax.model.layout import Layout
 
 HEAD_NAMES = {0: damvla.ARM_HEAD, 1: damvla.GRIPPER_HEAD}
 # Parameter subtrees kept in float32 when the rest is cast to bf16: the router (its fp32 logit
@@ -155,21 +159,22 @@ def fp32_subtrees(config, dtype: str | None) -> tuple[str, ...]:
 _CASTABLE = tuple(jnp.dtype(d) for d in ("float64", "float32", "bfloat16", "float16"))
 
 
-def trained_config(config):
-  """The config of the params training writes. model.llm.matmul "fp8" is an
-  inference layout (Policy converts trained params to it), so it is turned off here."""
-  if config.model.llm.get("matmul", "") != "fp8":
-    return config
-  c = as_config(config.to_dict())
-  c.model.llm.matmul = ""
-  return c
+QUANTIZE = (None, "fp8")  # Policy(quantize=): the opt-in weight formats of the LLM's GEMMs
 
 
-def quantize_params(config, params):
-  """Trained params -> the params `config` reads: with model.llm.matmul=fp8 the LLM layers'
-  kernels become float8 with per-column scales (layers.quantize_fp8; params already in that
-  layout pass through). Other configs: unchanged."""
-  if config.model.llm.get("matmul", "") != "fp8":
+def check_quantize(quantize: str | None) -> str | None:
+  """Policy(quantize=) normalised: None (model.dtype GEMMs) or "fp8"."""
+  q = None if quantize in (None, "", "none") else quantize
+  if q not in QUANTIZE:
+    raise ValueError(f"quantize={quantize!r}; expected None or 'fp8'")
+  return q
+
+
+def quantize_params(config, params, layout: Layout):
+  """Trained params -> the params a program of `layout` reads: with layout.llm_matmul "fp8" the
+  LLM layers' kernels become float8 with per-column scales (layers.quantize_fp8; params already
+  in that layout pass through). Otherwise unchanged."""
+  if layout.llm_matmul != "fp8":
     return params
   llm = params.get("llm", {}).get("layers") if isinstance(params, Mapping) else None
   if llm is not None and any(getattr(p[-1], "key", None) == "kernel_fp8"
@@ -177,9 +182,8 @@ def quantize_params(config, params):
     return params
   # the fp8 LLM's param shapes in the checkpoint layout (separate projections: program_params
   # fuses them after quantizing): an abstract init of the LLM alone (not the towers and heads)
-  m = as_config(config.model.to_dict())
-  m.fused_qkv, m.llm.fused_gate_up = False, False
-  lm = llm_lib.make_llm(m)
+  m = config.model
+  lm = llm_lib.make_llm(m, layout=Layout(scan_layers=bool(m.scan_layers), llm_matmul="fp8"))
   target = jax.eval_shape(lambda r: nn.meta.unbox(lm.init(r, jnp.zeros((1, 2), jnp.int32))["params"]),
                           jax.random.key(0))
   out = dict(params)
@@ -197,7 +201,7 @@ def cast_params(params, dtype: str | None, keep_fp32: Sequence[str] = FP32_SUBTR
   def cast(path, x):
     top = str(getattr(path[0], "key", path[0])) if path else ""
     last = str(getattr(path[-1], "key", path[-1])) if path else ""
-    # float8 kernels and their float32 scales (model.llm.matmul=fp8) keep their dtypes
+    # float8 kernels and their float32 scales (quantize="fp8") keep their dtypes
     if top in keep_fp32 or x.dtype not in _CASTABLE or last == "kernel_scale":
       return x
     if isinstance(x, jax.ShapeDtypeStruct):
@@ -209,17 +213,6 @@ def cast_params(params, dtype: str | None, keep_fp32: Sequence[str] = FP32_SUBTR
 # ----------------------------------------------------------------------------------------
 # Config, statistics, tokenizer resolution.
 # ----------------------------------------------------------------------------------------
-def check_text_buckets(buckets: Sequence[int] | None, max_text_len: int) -> tuple[int, ...]:
-  """Sorted text-field sizes for Policy(text_buckets=): each in 1..max_text_len."""
-  if not buckets:
-    return ()
-  out = tuple(sorted({int(k) for k in buckets}))
-  if out[0] < 1 or out[-1] > max_text_len:
-    raise ValueError(f"text_buckets: expected sizes in 1..{max_text_len} (data.max_text_len), "
-                     f"got {list(buckets)}")
-  return out
-
-
 def as_config(config):
   """A ConfigDict from a ConfigDict or the dict in a checkpoint's assets/config.json (read by
   config.stored_config: fields this code removed are dropped, fields added since get defaults)."""
@@ -296,22 +289,67 @@ def check_images(images: Any, *, batched: bool, where: str = "image") -> np.ndar
 
 
 # ----------------------------------------------------------------------------------------
-# The one jitted inference function (shared by every Policy of the same config).
+# The inference program: one path per backend, its layout derived from the trained config.
 # ----------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Program:
+  """How the inference path runs (program_for chooses it per backend)."""
+  unrolled: bool  # layer stacks as per-layer params (unstack_layers), the DDIM loop unrolled
+  staged: bool  # four programs dispatched back to back (InferenceFn.staged_call)
+  packed: bool  # small leaves passed as one buffer per dtype (PackedParams)
+
+
+# Accelerators. A scanned stack is a device while loop with a host round trip per iteration and
+# no fusion across layers: at batch 1 the ~150 iterations of towers + LLM + 10 DDIM steps x DiT
+# layers dominated the latency (7B, H100: 32.6 ms scanned, 21.4 unrolled). The host handles
+# each program argument on every call: packing cuts `bridge`'s 1,098 arrays to 470, and staging
+# lets the host prepare each of the four programs while the device runs the one before (H200:
+# 15.38 ms staged and packed against 17.62 for the one unrolled program; staged alone was slower).
+ACCELERATED = Program(unrolled=True, staged=True, packed=True)
+# CPU: the scanned program in one piece. It gives the same chunks, compiles in a fraction of the
+# unrolled program's time and, with no kernel launches to hide, runs as fast.
+SCANNED = Program(unrolled=False, staged=False, packed=False)
+
+
+def program_for(platform: str) -> Program:
+  """The one inference path of a backend ("cpu", "gpu", "tpu"...)."""
+  return SCANNED if platform == "cpu" else ACCELERATED
+
+
+def inference_layout(config, program: Program, quantize: str | None = None) -> Layout:
+  """How the inference program of `program` lays out the trained model of `config`; Policy
+  converts the trained params to it at load (program_params).
+
+  - Unrolled: layer stacks as per-layer params (scan_layers off) and the DDIM loop unrolled, with
+    one q/k/v projection per layer in the towers, the heads and (without grouped-query attention)
+    the LLM: XLA merges the three GEMMs anyway, so what goes is a slicing fusion per layer
+    (-0.3 ms for the heads' 120 on an H100) and 2-4 program arguments per layer.
+  - Scanned: every scan rolled, whatever model.scan_unroll says for training.
+  - quantize "fp8": FP8 LLM GEMMs, with q/k/v and gate/up fused whether unrolled or not: XLA's
+    dot merger otherwise joins GEMMs that share an input by concatenating their fp8 weights, which
+    are program arguments, on every call (~8.9 GB per call at 7B). Fused at load, each column
+    keeps its own scale, so the values are the separate projections'.
+  """
+  fp8 = check_quantize(quantize) == "fp8"
+  return Layout(scan_layers=bool(config.model.scan_layers) and not program.unrolled,
+                scan_unroll=False, fused_qkv=program.unrolled or fp8, fused_gate_up=fp8,
+                llm_matmul="fp8" if fp8 else "", ddim_unroll=program.unrolled)
+
+
 class InferenceFn:
   """preprocess -> vision -> LLM -> router -> routed head's DDIM with CFG -> un-normalise.
 
-  One instance (and one jit cache) per config, so Policies rebuilt around new params (in-loop
-  validation, a reloaded checkpoint) reuse the compiled program; `trace_count` counts traces.
+  One instance (and one jit cache) per config and layout, so Policies rebuilt around new params
+  (in-loop validation, a reloaded checkpoint) reuse the compiled program; `trace_count` counts
+  traces.
   """
 
-  def __init__(self, config, unroll: bool = False, compiler_options: Mapping[str, Any] | None = None):
-    self.config = inference_config(config, unroll)
-    self.unroll = bool(unroll)
+  def __init__(self, config, layout: Layout, compiler_options: Mapping[str, Any] | None = None):
+    self.config, self.layout = config, layout
     # XLA options of these programs alone (e.g. {"xla_gpu_command_buffer_update_mode": ...}):
     # per executable, unlike XLA_FLAGS, which must be set before the backend starts.
     self.compiler_options = dict(compiler_options or {})
-    self.model = damvla.build_model(self.config)
+    self.model = damvla.build_model(config, layout)
     self.image_size = int(config.model.image_size)
     self.trace_count = 0
     opts = self.compiler_options or None
@@ -321,8 +359,8 @@ class InferenceFn:
         self._stage_dino, self._stage_vision, self._stage_llm, self._stage_act))
 
   def model_params(self, params):
-    """The params as the model reads them (inside the program: packed small leaves,
-    Policy(pack_args=), sliced out of their buffers)."""
+    """The params as the model reads them (inside the program: packed small leaves sliced out
+    of their buffers)."""
     return params.unpack() if isinstance(params, PackedParams) else params
 
   def router_weight(self, params, images, tokens, token_mask):
@@ -362,15 +400,15 @@ class InferenceFn:
     return dict(actions=postprocess_actions(out["actions"], q01, q99, identity),
                 normalized_actions=out["actions"], router_weight=out["router_weight"], head=out["head"])
 
-  # -- Policy(staged=True): the same path as four programs, dispatched back to back --------
+  # -- Program.staged: the same path as four programs, dispatched back to back ---------------
   # The host prepares each program's arguments (per array, before its launch) while the
   # device still runs the previous program, so only the first program's preparation is not
   # hidden: STAGES' first holds the DINOv2 tower alone (327 of `bridge`'s 1,098 unrolled
-  # arrays). docs/inference.md, "Unrolled program on accelerators".
+  # arrays, 96 packed). The cut points are the towers' outputs and the latents.
   def _stage_dino(self, params, images):
     x = resize_images(images, self.image_size)
     p = self.model_params(params)["vision"]["dino"]
-    return x, vision_lib.dino_features(self.config.model, p, x)
+    return x, vision_lib.dino_features(self.config.model, p, x, self.layout)
 
   def _stage_vision(self, params, x, dino):
     return self.model.apply({"params": self.model_params(params)}, x, dino, method=damvla.DAMVLA.see)
@@ -396,20 +434,22 @@ class InferenceFn:
 STAGES = ("dino", "vision", "llm", "act")
 
 
-def program_params(config, fn_config, params, param_dtype: str | None, *, unstack: bool,
-                   put=lambda t: t):
-  """Trained params -> what the inference program of `fn_config` (InferenceFn.config) takes:
-  fp8 LLM layers (model.llm.matmul=fp8) quantized from the trained weights, cast to
-  `param_dtype` (heads and router kept float32), `put` (Policy: onto its device), separate
-  q / k / v fused where the program reads them fused, and with `unstack` the stacked layers
-  split into `layers_<i>`. Pure jnp: also runs under jax.eval_shape (benchmarks/inference_aot.py)."""
-  params = put(cast_params(quantize_params(config, params), param_dtype,
+def program_params(config, layout: Layout, params, param_dtype: str | None, put=lambda t: t):
+  """Trained params -> what the inference program of `layout` takes: fp8 LLM layers quantized
+  from the trained weights (layout.llm_matmul), cast to `param_dtype` (heads and router kept
+  float32 unless they compute in it: fp32_subtrees), `put` (Policy: onto its device), q / k / v
+  and gate / up fused where the program reads them fused, and stacked layers split into
+  `layers_<i>` where it runs them unrolled. Pure jnp: also runs under jax.eval_shape
+  (benchmarks/inference_aot.py)."""
+  params = put(cast_params(quantize_params(config, params, layout), param_dtype,
                            fp32_subtrees(config, param_dtype)))
-  fused = fused_subtrees(fn_config)  # separate q / k / v -> one projection per layer
+  fused = fused_subtrees(config, layout)  # separate q / k / v -> one projection per layer
   params = {k: layers.fuse_qkv(v) if k in fused else v for k, v in params.items()}
-  if fn_config.model.llm.get("fused_gate_up", False) and "llm" in params:
+  if layout.fused_gate_up and "llm" in params:
     params["llm"] = layers.fuse_gate_up(params["llm"])
-  return unstack_layers(params) if unstack else params
+  if config.model.scan_layers and not layout.scan_layers:
+    params = unstack_layers(params)
+  return params
 
 
 def split_stages(params) -> tuple[dict, dict, dict, dict]:
@@ -429,59 +469,27 @@ _FNS: dict[str, InferenceFn] = {}
 _FNS_LOCK = threading.Lock()
 
 
-def inference_fn(config, unroll: bool = False,
+def inference_fn(config, layout: Layout,
                  compiler_options: Mapping[str, Any] | None = None) -> InferenceFn:
-  """The InferenceFn of this config, cached by what inference reads (the model and the
-  ablations that change it, and the XLA compiler options), so training variants that differ
-  only in losses share it."""
+  """The InferenceFn of this config and layout, cached by what inference reads (the model and
+  the ablations that change it, the layout and the XLA compiler options), so training variants
+  that differ only in losses share it."""
   ab = config.ablation
   key = json.dumps({"model": config.model.to_dict(), "vt": ab.vt, "dam": ab.dam, "dl": ab.dl,
-                    "unroll": bool(unroll), "xla": dict(compiler_options or {})},
+                    "layout": dataclasses.asdict(layout), "xla": dict(compiler_options or {})},
                    sort_keys=True, default=str)
   with _FNS_LOCK:
     if key not in _FNS:
-      _FNS[key] = InferenceFn(config, unroll, compiler_options)
+      _FNS[key] = InferenceFn(config, layout, compiler_options)
     return _FNS[key]
 
 
-def inference_config(config, unroll: bool):
-  """The config inference runs: with `unroll`, every layer stack and the DDIM loop are
-  unrolled (model.scan_layers=False, diffusion.ddim_unroll=True). On a GPU a scanned stack is
-  a while loop (a host round trip per iteration and no fusion across layers): at batch 1 the
-  ~150 loop iterations of towers + LLM + 10 DDIM steps x DiT layers dominate the latency.
-  The unrolled program also implies head.fused_qkv and model.fused_qkv (the towers' and, without GQA, the LLM's): one q/k/v
-  projection per layer, whose params Policy fuses at load (fused_subtrees). XLA merges the
-  three GEMMs anyway; what goes is one slicing fusion per layer (-0.3 ms for the heads' 120
-  on an H100, docs/benchmarks.md session 6) and 2-4 program arguments per layer.
-  model.llm.matmul=fp8 implies model.fused_qkv and llm.fused_gate_up, scanned or not: XLA's
-  merge of fp8 GEMMs concatenates their weights on every call."""
-  fp8 = config.model.llm.get("matmul", "") == "fp8"
-  if not unroll and not fp8:
-    return config
-  c = as_config(config.to_dict())
-  if unroll:
-    c.model.scan_layers = False
-    c.model.diffusion.ddim_unroll = True
-    c.model.fused_qkv = True
-  if fp8:
-    # Fused fp8 projections (q/k/v, gate/up), joined at load: else XLA's dot merger, which
-    # joins GEMMs that share an input, concatenates their fp8 weights on every call (~8.9 GB
-    # per call at 7B, docs/benchmarks.md session 23). Same values: one column scale each.
-    c.model.fused_qkv = True
-    c.model.llm.fused_gate_up = True
-  if unroll:
-    c.model.head.fused_qkv = True  # one [D, 3, N, H] q/k/v matrix: Policy fuses the heads' params
-  return c
-
-
-def fused_subtrees(config) -> tuple[str, ...]:
-  """The top-level param subtrees whose q / k / v projections `config` (an inference config)
-  reads fused (layers.fuse_qkv's layout), so Policy fuses the trained params there."""
-  m = config.model
-  out = HEAD_SUBTREES if m.head.fused_qkv else ()
-  if m.get("fused_qkv", False):
-    out += ("vision",) + (("llm",) if llm_lib.fuses_qkv(m) else ())
-  return out
+def fused_subtrees(config, layout: Layout) -> tuple[str, ...]:
+  """The top-level param subtrees whose q / k / v projections a program of `layout` reads fused
+  (layers.fuse_qkv's layout), so Policy fuses the trained params there."""
+  if not layout.fused_qkv:
+    return ()
+  return HEAD_SUBTREES + ("vision",) + (("llm",) if llm_lib.fuses_qkv(config.model, layout) else ())
 
 
 def _is_stack(k, v) -> bool:
@@ -507,7 +515,7 @@ def unstack_layers(params):
 
 
 # Leaves of at most this many elements (biases, norm scales, layer scales, fp8 column scales,
-# the cognition token) are what Policy(pack_args=True) packs into one buffer per dtype.
+# the cognition token) are what a packed program (Program.packed) takes as one buffer per dtype.
 PACK_MAX_SIZE = 1 << 16
 
 
@@ -516,13 +524,12 @@ class PackedParams:
   """Params with their small leaves concatenated into one 1-D buffer per dtype.
 
   A jitted call costs host time per array argument (argument parsing, buffer preparation,
-  input events; 0.52-0.55 us each on a CPU client, benchmarks/dispatch_overhead.py, not yet
-  measured on a GPU): for `bridge` the unrolled bf16 params are 1,098 arrays
-  (q/k/v fused), 630 of them of at most PACK_MAX_SIZE elements (~2.5 MB in all). Packed, the
-  program takes 470 arrays and slices the small leaves back out at static offsets. Each slice
-  is read only by elementwise fusions (a bias add, a norm) or a GEMM epilogue's bias, never as
-  a GEMM's matrix, so XLA can fuse each slice into its reader instead of copying it (to be
-  measured: docs/benchmarks.md, session 11). `unpack()` (inside the program) gives the
+  input events; 0.52-0.55 us each on a CPU client, benchmarks/dispatch_overhead.py): for
+  `bridge` the unrolled bf16 params are 1,098 arrays (q/k/v fused), 630 of them of at most
+  PACK_MAX_SIZE elements (~2.5 MB in all). Packed, the program takes 470 arrays and slices the
+  small leaves back out at static offsets. Each slice is read only by elementwise fusions (a
+  bias add, a norm) or a GEMM epilogue's bias, never as a GEMM's matrix, so XLA fuses each
+  slice into its reader instead of copying it. `unpack()` (inside the program) gives the
   original tree, leaf for leaf.
   """
 
@@ -592,51 +599,44 @@ class Policy:
     compiler_options: XLA debug options for the inference programs only, e.g.
       {"xla_gpu_command_buffer_update_mode": ...} (docs/inference.md); a bad name or value
       fails at the first call, naming the option.
-    text_buckets: e.g. (16, 32): cut the text field to the smallest of these sizes that holds
-      the batch's longest prompt (`trim_tokens`), so the LLM skips padded positions. The same
-      chunks; one compiled program per bucket used instead of one in all (default: off).
-    pack_args: pass the small leaves (<= PACK_MAX_SIZE elements: biases, norms, layer scales)
-      as one buffer per dtype (PackedParams): `bridge` unrolled takes 470 arrays instead of
-      1,098, each costing host time per call. The same program otherwise (default: off).
-    staged: run the path as four programs dispatched back to back (InferenceFn.staged_call:
-      DINOv2; SigLIP + projector; LLM + router; the routed head), so the host prepares each
-      program's arguments while the device runs the one before and only the first (327 of
-      `bridge`'s 1,098 arrays) is not hidden. The same chunks (default: off).
+    quantize: None, or "fp8": the LLM's projections as FP8 GEMMs on float8 weights quantized
+      from the trained ones at load (per-column scales; activations per token). Opt-in: its
+      effect on task success is unmeasured (docs/inference.md).
+
+  The program is the device's backend's one path (program_for: on accelerators unrolled,
+  staged and packed; on CPU the scanned program), laid out as inference_layout derives it from
+  the trained config. Each call's text field is cut (or padded) to the width that makes the
+  LLM's sequence the next multiple of 16 holding the batch's longest prompt (text_width).
   """
 
   def __init__(self, config, params, stats: Mapping | None = None, tokenizer=None, *,
                unnorm_key: str | None = None, param_dtype: str | None = None,
-               ensemble_horizon: int | str | None = None, ensemble_alpha: float = 0.1, seed: int = 0,
-               device: jax.Device | None = None, unroll: bool | None = None,
-               compiler_options: Mapping[str, Any] | None = None,
-               text_buckets: Sequence[int] | None = None, pack_args: bool = False,
-               staged: bool = False):
+               quantize: str | None = None, ensemble_horizon: int | str | None = None,
+               ensemble_alpha: float = 0.1, seed: int = 0, device: jax.Device | None = None,
+               compiler_options: Mapping[str, Any] | None = None):
     self.config = as_config(config)
     m = self.config.model
     self.image_size, self.horizon, self.action_dim = int(m.image_size), int(m.horizon), int(m.action_dim)
     self.max_text_len = int(self.config.data.max_text_len)
-    self.text_buckets = check_text_buckets(text_buckets, self.max_text_len)
-    # every text-field width a call can run at (one program each): the buckets and the field
-    self.text_sizes = tuple(sorted(set(self.text_buckets) | {self.max_text_len}))
+    # LLM positions besides the text field: BOS's slot is the field's first, then the vision
+    # tokens, then <rea> and <cog> (llm.multimodal_sequence)
+    self._llm_extra = (self.image_size // int(m.dino.patch_size)) ** 2 + 2
     self.device = device or jax.local_devices()[0]
-    # Unrolled layer stacks + DDIM loop: the fast inference program on accelerators; on CPU
-    # the scanned one compiles faster and runs the same.
-    self.unroll = (self.device.platform != "cpu") if unroll is None else bool(unroll)
-    self._fn = inference_fn(self.config, self.unroll, compiler_options)
+    self.program = program_for(self.device.platform)
+    self.quantize = check_quantize(quantize)
+    self._fn = inference_fn(self.config, inference_layout(self.config, self.program, self.quantize),
+                            compiler_options)
     self.model = self._fn.model
     # One canonical placement, so every Policy of a config hits the same compiled program.
-    self.params = program_params(
-        self.config, self._fn.config, nn.meta.unbox(params), param_dtype,
-        unstack=self.unroll and m.scan_layers,
+    params = program_params(
+        self.config, self._fn.layout, nn.meta.unbox(params), param_dtype,
         put=lambda t: jax.device_put(t, jax.sharding.SingleDeviceSharding(self.device)))
-    self.pack_args = bool(pack_args)
-    self.staged = bool(staged)
-    # What the inference program(s) take: the params tree, or with `staged` one subtree per
-    # program (the same device arrays), each packed on its own with pack_args.
-    pack = pack_params if self.pack_args else (lambda t: t)
-    stages = tuple(pack(t) for t in split_stages(self.params)) if self.staged else None
-    self.params = pack(self.params)
-    self.program_params = self.params if stages is None else stages
+    # What the program(s) take: the params tree, or staged one subtree per program (the same
+    # device arrays), each packed on its own when packed.
+    pack = pack_params if self.program.packed else (lambda t: t)
+    self.params = pack(params)
+    self.program_params = (tuple(pack(t) for t in split_stages(params)) if self.program.staged
+                           else self.params)
     self.statistics = None if stats is None else dict(stats)
     self.unnorm_key, q01, q99, identity = resolve_stats(stats, unnorm_key, self.action_dim)
     self.q01, self.q99 = jnp.asarray(q01), jnp.asarray(q99)
@@ -647,7 +647,7 @@ class Policy:
     self._key_shape = tuple(jax.random.key_data(jax.random.key(0)).shape)
     self._calls = 0
     self._lock = threading.Lock()
-    self._infer = self._fn.staged_call if self.staged else self._fn.jitted
+    self._infer = self._fn.staged_call if self.program.staged else self._fn.jitted
     if ensemble_horizon == "auto":
       ensemble_horizon = ENSEMBLE_HORIZON.get(self.unnorm_key or "", 7)
     self.ensemble_alpha = float(ensemble_alpha)
@@ -669,18 +669,16 @@ class Policy:
     path: WORKDIR, WORKDIR/checkpoints or WORKDIR/checkpoints/<step>. `tokenizer` overrides
     the checkpoint's (synthetic-data checkpoints carry none). With param_dtype the params are
     restored directly in that dtype (no fp32 copy on device). `overrides` change the
-    checkpoint's config for inference, e.g. ["--config.model.llm.matmul=fp8"] (FP8 LLM GEMMs,
-    the weights quantized at load) or ["--config.model.attention=cudnn"].
+    checkpoint's config for inference, e.g. ["--config.model.attention=xla"]; kwargs go to
+    Policy (quantize="fp8", unnorm_key, ensemble_horizon, ...). A config.json written before
+    fields were removed loads without them (config.stored_config).
     """
     from damvla_jax import checkpoints as ckpt_lib
     assets = ckpt_lib.load_assets(path, step=step)
     config = as_config(assets["config"])
     if overrides:
-      if "matmul" not in config.model.llm:  # checkpoints from before the field existed
-        config.model.llm.matmul = ""
       config = config_lib.apply_overrides(config, list(overrides))
-    trained = trained_config(config)
-    abstract = cast_params(abstract_params(trained), param_dtype, fp32_subtrees(trained, param_dtype))
+    abstract = cast_params(abstract_params(config), param_dtype, fp32_subtrees(config, param_dtype))
     dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev), abstract)
     try:
@@ -703,8 +701,9 @@ class Policy:
     """sigmoid(router logit) float32[B] of images uint8[B, H, W, 3] and token ids (no action
     head), jitted once per config and batch size. The program runs the vision towers and the
     LLM only up to the layer the router reads (f_rea, llm.reasoning_layer): XLA drops the rest,
-    so it costs far less than a whole VLM forward."""
-    return self._fn.router_jitted(self.params, images, tokens, token_mask)
+    so it costs far less than a whole VLM forward. The text field is trimmed as in act_tokens."""
+    tokens, token_mask = self.trim_tokens(tokens, token_mask)
+    return self._fn.router_jitted(self.params, images, tokens.astype(np.int32), token_mask)
 
   def infer(self, params, images, tokens, token_mask, keys, q01, q99, identity):
     """The whole inference path, pure (see `InferenceFn.__call__`); for use inside other jits."""
@@ -755,19 +754,38 @@ class Policy:
                       keys, self.q01, self.q99, self.identity)
     return jax.tree.map(np.asarray, jax.device_get(out))
 
+  def text_width(self, longest: int) -> int:
+    """The text field's width for a batch whose longest prompt holds `longest` tokens (BOS
+    included): the smallest width >= longest that makes the LLM's sequence (vision tokens, the
+    field, <rea> and <cog>) a multiple of 16. For `bridge` (256 vision tokens) that is 14, 30,
+    46 or 62 tokens: 272, 288, 304 or 320 positions, against 306 for the full 48-token field.
+    Shorter GEMMs, and GEMM rows FP8 kernels take without padding (a 46-token field, 304
+    positions, was part of the fastest 7B setting measured)."""
+    return -(-(self._llm_extra + longest) // 16) * 16 - self._llm_extra
+
+  @property
+  def text_widths(self) -> dict[int, int]:
+    """{width: the longest prompt it holds} for every width a call can run at (one program
+    each: serve --warmup compiles them all)."""
+    out: dict[int, int] = {}
+    for n in range(1, self.max_text_len + 1):
+      out[self.text_width(n)] = n
+    return out
+
   def trim_tokens(self, tokens: np.ndarray, token_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """With `text_buckets`, the text field cut to the smallest bucket that holds the batch's
-    longest prompt (else unchanged). The padding sits after the latents and attention is
-    causal, so the result is the same; the LLM just skips the padded positions (24 of 306 at
-    batch 1 with a 24-token prompt and the 48-token field). One program per bucket used."""
-    if not self.text_buckets:
-      return tokens, token_mask
-    mask = np.asarray(token_mask)
-    size = next(k for k in self.text_sizes if k >= int(mask.sum(axis=1).max()))
-    if mask[:, size:].any():
+    """The text field cut (or padded with masked zeros) to text_width of the batch's longest
+    prompt. The padding sits after the latents and attention is causal, so the chunks are those
+    of any wider field; the LLM skips the padded positions. token_mask must be right padded."""
+    tokens, mask = np.asarray(tokens), np.asarray(token_mask, bool)
+    longest = int(mask.sum(axis=1).max()) if mask.size else 1
+    width = self.text_width(max(longest, 1))
+    if mask[:, width:].any() or (mask[:, 1:] & ~mask[:, :-1]).any():
       raise ValueError("token_mask: expected right padding (True then False per row), got a "
-                       f"True after column {size}")
-    return tokens[:, :size], token_mask[:, :size]
+                       "True after a False")
+    if width <= tokens.shape[1]:
+      return tokens[:, :width], mask[:, :width]
+    pad = ((0, 0), (0, width - tokens.shape[1]))
+    return np.pad(tokens, pad), np.pad(mask, pad)
 
   def head_name(self, index: int) -> str:
     return HEAD_NAMES[int(index)] if self.config.ablation.dam else damvla.SINGLE_HEAD
@@ -819,14 +837,19 @@ class Policy:
                 action_dim=self.action_dim, unnorm_key=self.unnorm_key,
                 heads=list(damvla.head_names(self.config.ablation)),
                 has_tokenizer=self.tokenizer is not None, max_text_len=self.max_text_len,
-                text_buckets=list(self.text_buckets), staged=self.staged, pack_args=self.pack_args,
-                llm_matmul=str(self.config.model.llm.get("matmul", "")),
-                checkpoint_step=getattr(self, "checkpoint_step", None))
+                text_widths=sorted(self.text_widths), program=dataclasses.asdict(self.program),
+                quantize=self.quantize, checkpoint_step=getattr(self, "checkpoint_step", None))
+
+
+def checkpoint_model(config):
+  """The model in the checkpoint layout with every scan rolled (the same params as any
+  model.scan_unroll; a small init program)."""
+  return damvla.build_model(config, Layout(scan_layers=bool(config.model.scan_layers)))
 
 
 def abstract_params(config, batch_size: int = 1):
-  """ShapeDtypeStructs of the model params (no memory)."""
-  model = damvla.build_model(config)
+  """ShapeDtypeStructs of the model params in the checkpoint layout (no memory)."""
+  model = checkpoint_model(config)
   return jax.eval_shape(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(config, batch_size))["params"]),
                         jax.random.key(0))
 
@@ -834,7 +857,7 @@ def abstract_params(config, batch_size: int = 1):
 def init_params(config, key: jax.Array, *, param_dtype: str | None = None, device=None):
   """Random params initialised directly on one device (jit with out_shardings: a 7B model never
   materialises on the host), optionally cast to `param_dtype` inside the same program."""
-  model = damvla.build_model(config)
+  model = checkpoint_model(config)
   dev = device or jax.local_devices()[0]
   keep = fp32_subtrees(config, param_dtype)
   abstract = cast_params(abstract_params(config), param_dtype, keep)
@@ -924,7 +947,7 @@ def make_sim_policy(policy: Policy, instructions: Sequence[str] | None = None, *
     instructions = sim_tasks.INSTRUCTIONS
   if ensemble_horizon == "auto":
     ensemble_horizon = ENSEMBLE_HORIZON.get(policy.unnorm_key or "", 7) if replan_every == 1 else None
-  tokens, mask = policy.tokenize(tuple(instructions))
+  tokens, mask = policy.trim_tokens(*policy.tokenize(tuple(instructions)))
   arrays = dict(params=policy.params, q01=policy.q01, q99=policy.q99, identity=policy.identity,
                 tokens=jnp.asarray(tokens), token_mask=jnp.asarray(mask))
   return SimPolicy(policy._fn, arrays, horizon=policy.horizon, action_dim=policy.action_dim,

@@ -5,7 +5,8 @@ for the wire format and protocol): a metadata handshake on connect, one reply pe
 HTTP GET /healthz. Requests from all connections go through a batching queue: the first
 request waits at most `--batch-wait-ms` for others, up to `--max-batch` are grouped (by image
 shape) into one `Policy.act_batch` call, padded to a power-of-two bucket so only
-log2(max_batch) + 1 programs are ever compiled. The model runs in a worker thread, so the
+log2(max_batch) + 1 batch sizes are ever compiled (each once per text width the policy cuts
+prompts to: --warmup compiles them all). The model runs in a worker thread, so the
 event loop keeps accepting connections and answering health checks meanwhile.
 
 Malformed requests (garbage bytes, text frames, wrong image shape / dtype, missing instruction,
@@ -13,7 +14,7 @@ payloads over --max-request-mb) get {"type": "error"} replies and the connection
 frames over the hard websocket limit (4x that) close only that connection (code 1009).
 
   python -m damvla_jax.serve --checkpoint=WORKDIR --port=8000 [--unnorm-key=bridge_orig]
-      [--param-dtype=bfloat16 --config.model.llm.matmul=fp8]    # inference overrides of its config
+      [--param-dtype=bfloat16] [--quantize=fp8] [--config.model.attention=xla]  # overrides of its config
   python -m damvla_jax.serve --config=debug --random-init --port=8000     # tests, benchmarks
 """
 
@@ -258,20 +259,16 @@ def start_in_thread(policy, **kwargs) -> tuple[PolicyServer, Any]:
 # ----------------------------------------------------------------------------------------
 def make_policy(args, overrides: Sequence[str]):
   from damvla_jax import policy as policy_lib
-  kw = dict(unnorm_key=args.unnorm_key, param_dtype=args.param_dtype,
-            text_buckets=tuple(int(k) for k in args.text_buckets.split(",") if k.strip()),
-            staged=args.staged, pack_args=args.pack_args)
+  kw = dict(unnorm_key=args.unnorm_key, param_dtype=args.param_dtype, quantize=args.quantize)
   if args.checkpoint:
-    # --config.* overrides change the checkpoint's config for inference, e.g.
-    # --config.model.llm.matmul=fp8 (FP8 LLM GEMMs, the weights quantized at load)
+    # --config.* overrides change the checkpoint's config for inference (e.g. the attention)
     return policy_lib.Policy.from_checkpoint(args.checkpoint, step=args.step, tokenizer=args.tokenizer,
                                              overrides=overrides, **kw)
   import jax
   from damvla_jax import config as config_lib
   config = config_lib.load_config(args.config, overrides)
-  # random weights in the layout training writes (fp8 overrides are quantized from them at load)
-  params = policy_lib.init_params(policy_lib.trained_config(config), jax.random.key(args.seed),
-                                  param_dtype=args.param_dtype)
+  # random weights in the layout training writes (quantized at load with --quantize)
+  params = policy_lib.init_params(config, jax.random.key(args.seed), param_dtype=args.param_dtype)
   tokenizer = args.tokenizer
   if tokenizer is None:  # a random model: any tokenizer will do; train one on the sim's strings
     import tempfile
@@ -284,12 +281,13 @@ def make_policy(args, overrides: Sequence[str]):
 
 def warmup(policy, buckets: Sequence[int], image_shape: tuple[int, int, int]) -> None:
   """Compiles every program a request can need before the first one arrives: each batch
-  bucket, times each text-field size with Policy(text_buckets=)."""
+  bucket, times each text width the policy cuts prompts to (Policy.text_widths; staged, only
+  the LLM's program depends on it)."""
   width = policy.max_text_len
   for b in buckets:
     images = np.zeros((b,) + tuple(image_shape), np.uint8)
-    for size in policy.text_sizes:
-      mask = np.broadcast_to(np.arange(width) < size, (b, width))
+    for longest in policy.text_widths.values():
+      mask = np.broadcast_to(np.arange(width) < longest, (b, width))
       policy.act_tokens(images, np.ones((b, width), np.int32), mask)
 
 
@@ -312,12 +310,8 @@ def main(argv: Sequence[str] | None = None) -> None:
   p.add_argument("--batch-wait-ms", type=float, default=2.0)
   p.add_argument("--max-request-mb", type=float, default=16.0)
   p.add_argument("--warmup", default="", help="HxW to compile every batch bucket for at start, e.g. 224x224")
-  p.add_argument("--text-buckets", default="", help="text-field sizes, e.g. 16,32: the LLM skips "
-                 "the padding of shorter prompts (Policy(text_buckets=); one program per size)")
-  p.add_argument("--staged", action="store_true", help="four programs dispatched back to back "
-                 "(Policy(staged=)); with --pack-args the fastest 7B path measured (docs/inference.md)")
-  p.add_argument("--pack-args", action="store_true", help="small params packed into one buffer per "
-                 "dtype (Policy(pack_args=)): fewer program arguments per call")
+  p.add_argument("--quantize", default=None, choices=("fp8",), help="fp8: the LLM's GEMMs in FP8, "
+                 "the weights quantized at load (Policy(quantize=); effect on task success unmeasured)")
   args = p.parse_args(rest)
   args.config = name
   if bool(args.checkpoint) == bool(args.random_init):

@@ -90,9 +90,6 @@ def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | Non
   run) and "finished" (False when stopped at the wall-clock time `stop_at`, time.time()'s
   clock, after checkpointing: running it again resumes there)."""
   workdir = os.path.abspath(os.path.expanduser(workdir))
-  if config.model.llm.get("matmul", ""):
-    raise ValueError(f"model.llm.matmul={config.model.llm.matmul!r} is an inference layout (float8 "
-                     "weights converted from trained ones); train with model.llm.matmul=''")
   is_main = jax.process_index() == 0
   prepare_workdir(workdir, config, overwrite=overwrite, is_main=is_main)
   if jax.process_count() > 1:

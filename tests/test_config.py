@@ -49,9 +49,11 @@ def test_a_stored_config_loads_without_removed_fields_and_with_new_ones():
   import json
   c = C.load_config("debug")
   stored = json.loads(json.dumps(c.to_dict()))
-  stored["model"].update(kernel_shadow=True, cast_kernels_once=False, routed_head="select")
-  stored["model"]["llm"].update(prune_tail="cond", scan_unroll=True)
-  stored["model"]["head"].update(kernel="pallas", attention="reduce")
+  stored["model"].update(kernel_shadow=True, cast_kernels_once=False, routed_head="select",
+                         fused_qkv=True)
+  stored["model"]["llm"].update(matmul="", prune_tail="cond", scan_unroll=True, fused_gate_up=False)
+  stored["model"]["head"].update(kernel="pallas", attention="reduce", fused_qkv=True)
+  stored["model"]["diffusion"]["ddim_unroll"] = True
   del stored["model"]["scan_unroll"], stored["optim"]["ema_decay"]  # added after it was written
   got = C.stored_config(stored)
   assert json.dumps(got.to_dict(), sort_keys=True) == json.dumps(c.to_dict(), sort_keys=True)

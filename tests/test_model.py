@@ -1,5 +1,7 @@
 """Model structure, latents, routing and the ablation switches (SPEC §1.1-1.4, §1.9)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -11,6 +13,7 @@ import flax.linen as nn
 
 from damvla_jax import batch as B, config as C, losses, step
 from damvla_jax.model import damvla, llm, router
+from damvla_jax.model.layout import Layout
 
 
 def make(overrides=()):
@@ -194,7 +197,7 @@ def test_cfg_dropout_uses_the_null_vector(debug):
 
 
 def test_fused_qkv_dit_equals_separate_projections():
-  """model.head.fused_qkv: one [E, 3, N, H] projection per layer; layers.fuse_qkv maps the
+  """Layout.fused_qkv in a head: one [E, 3, N, H] projection per layer; layers.fuse_qkv maps the
   separate q / k / v params onto it (here the scanned training layout, the one Policy converts
   before unstacking) and the output is the same."""
   from damvla_jax.model import dit, layers
@@ -218,25 +221,24 @@ def test_fused_qkv_dit_equals_separate_projections():
 
 
 def test_fused_qkv_llm_and_towers_equal_separate_projections():
-  """model.fused_qkv (the unrolled inference layout): the LLM without grouped-query attention
-  and the vision towers read one q/k/v projection per layer; fuse_qkv maps the trained
-  params onto it and the whole VLM's latents are the same. GQA LLMs keep theirs."""
+  """Layout.fused_qkv (the unrolled inference layout): the LLM without grouped-query attention,
+  the vision towers and the heads read one q/k/v projection per layer; fuse_qkv maps the
+  trained params onto it and the whole VLM's latents are the same. GQA LLMs keep theirs."""
   from damvla_jax.model import layers
-  over = ["--config.model.llm.kv_heads=4", "--config.model.scan_layers=false"]
-  cfg = C.load_config("debug", over)
-  fcfg = C.load_config("debug", over + ["--config.model.fused_qkv=true"])
-  assert llm.fuses_qkv(fcfg.model) and not llm.fuses_qkv(cfg.model)
-  assert not llm.fuses_qkv(C.load_config("debug", ["--config.model.fused_qkv=true"]).model)  # GQA
-  assert llm.fuses_qkv(C.load_config("debug", over + ["--config.model.fused_qkv=true",
-                                                      "--config.model.llm.matmul=fp8"]).model)
-  sep, fused = damvla.build_model(cfg), damvla.build_model(fcfg)
+  cfg = C.load_config("debug", ["--config.model.llm.kv_heads=4", "--config.model.scan_layers=false"])
+  flat, fused_layout = Layout(scan_layers=False), Layout(scan_layers=False, fused_qkv=True)
+  assert llm.fuses_qkv(cfg.model, fused_layout) and not llm.fuses_qkv(cfg.model, flat)
+  assert not llm.fuses_qkv(C.load_config("debug").model, fused_layout)  # GQA
+  assert llm.fuses_qkv(cfg.model, Layout(fused_qkv=True, llm_matmul="fp8"))
+  sep, fused = damvla.build_model(cfg), damvla.build_model(cfg, fused_layout)
   inputs = damvla.init_inputs(cfg, 2)
   params = nn.meta.unbox(sep.init(jax.random.key(0), *inputs)["params"])
-  converted = {k: layers.fuse_qkv(v) if k in ("vision", "llm") else v for k, v in params.items()}
+  converted = {k: layers.fuse_qkv(v) for k, v in params.items()}
   want = jax.tree.map(jnp.shape, nn.meta.unbox(jax.eval_shape(fused.init, jax.random.key(1), *inputs)["params"]))
   assert jax.tree.map(jnp.shape, converted) == want
   assert "qkv" in converted["llm"]["layers"]["layers_0"]["block"]["attn"]
   assert "qkv" in converted["vision"]["dino"]["blocks"]["layers_0"]["block"]["attn"]
+  assert "qkv" in converted["arm_head"]["blocks"]["layers_0"]["block"]["attn"]
   rng = np.random.default_rng(0)
   images = jnp.asarray(rng.integers(0, 256, inputs[0].shape), jnp.uint8)
   tokens = jnp.asarray(rng.integers(3, 500, inputs[1].shape), jnp.int32)
@@ -305,12 +307,11 @@ def test_fp8_matmul_is_one_product_of_row_and_column_scaled_fp8_operands():
 
 
 def test_fp8_llm_runs_fp8_products_on_converted_params_and_fails_clearly_otherwise():
-  """model.llm.matmul=fp8: every decoder projection is a float8 x float8 dot_general on params
+  """Layout.llm_matmul=fp8: every decoder projection is a float8 x float8 dot_general on params
   layers.quantize_fp8 converts; outputs stay near the float model's; unconverted params fail."""
   from damvla_jax.model import layers
   cfg = C.load_config("debug")
-  cfg8 = C.load_config("debug", ["--config.model.llm.matmul=fp8"])
-  m, m8 = llm.make_llm(cfg.model), llm.make_llm(cfg8.model)
+  m, m8 = llm.make_llm(cfg.model), llm.make_llm(cfg.model, layout=Layout(llm_matmul="fp8"))
   tok = jax.random.randint(jax.random.key(1), (2, 12), 0, 1000)
   p = nn.meta.unbox(m.init(jax.random.key(0), tok)["params"])
   target = nn.meta.unbox(jax.eval_shape(lambda: m8.init(jax.random.key(0), tok)["params"]))
@@ -336,17 +337,16 @@ def test_fp8_llm_runs_fp8_products_on_converted_params_and_fails_clearly_otherwi
 
 
 def test_fused_projections_equal_separate_ones_float_and_fp8():
-  """llm.fused_gate_up and fused q/k/v, in float and fp8: layers.fuse_gate_up / fuse_qkv map
+  """Layout.fused_gate_up and fused q/k/v, in float and fp8: layers.fuse_gate_up / fuse_qkv map
   separate projections (fp8: quantized kernels and their column scales, joined without
   requantizing) onto one projection each, and the LLM's output is the same. The fp8 layer body
   then holds 4 fp8 products (qkv, o, gate_up, down), not 7: nothing left for XLA's dot merger
   to concatenate on every call. Projections of different shapes (GQA) do not fuse."""
   from damvla_jax.model import layers
-  mha = ["--config.model.llm.kv_heads=4"]
-  fuse = ["--config.model.fused_qkv=true", "--config.model.llm.fused_gate_up=true"]
-  fp8 = ["--config.model.llm.matmul=fp8"]
-  make = lambda over: llm.make_llm(C.load_config("debug", mha + over).model)
-  m, mf, m8, m8f = make([]), make(fuse), make(fp8), make(fp8 + fuse)
+  mha = C.load_config("debug", ["--config.model.llm.kv_heads=4"]).model
+  fuse = dict(fused_qkv=True, fused_gate_up=True)
+  make = lambda **kw: llm.make_llm(mha, layout=Layout(**kw))
+  m, mf, m8, m8f = make(), make(**fuse), make(llm_matmul="fp8"), make(llm_matmul="fp8", **fuse)
   tok = jax.random.randint(jax.random.key(1), (2, 12), 0, 1000)
   shapes = lambda mod: nn.meta.unbox(jax.eval_shape(lambda: mod.init(jax.random.key(0), tok)["params"]))
   p = nn.meta.unbox(m.init(jax.random.key(0), tok)["params"])
@@ -439,8 +439,9 @@ def test_remat_dots_attention_runs_the_cudnn_attention_forward_once(monkeypatch)
     # scanned and rematerialised, f_rea from the pruned layer itself
     ["--config.model.llm.reasoning_layer=3", "--config.model.remat=dots"],
     ["--config.model.scan_layers=false"],  # unrolled, f_rea from layer 2
+    # every scan unrolled and q / k / v fused (Layout.fused_qkv)
     ["--config.model.scan_unroll=true", "--config.model.remat=dots_attention_norms",
-     "--config.model.fused_qkv=true", "--config.model.llm.kv_heads=4"],
+     "--config.model.llm.kv_heads=4", "fused_qkv"],
 ])
 def test_pruned_last_llm_layer_gives_the_same_latents_and_gradients(overrides):
   """llm.prune_last_layer (the default): the last decoder layer computes only f_rea's and f_cog's
@@ -448,9 +449,13 @@ def test_pruned_last_llm_layer_gives_the_same_latents_and_gradients(overrides):
   scanned and unrolled layers, remat on and off, fused q/k/v: the latents and every gradient
   are those of the full last layer (to float32 reassociation), with fewer dot FLOPs."""
   from damvla_jax import flops
+  fused = "fused_qkv" in overrides
+  overrides = [o for o in overrides if o != "fused_qkv"]
   cfg = C.load_config("debug", overrides)
-  pruned = llm.make_llm(cfg.model)
-  full = llm.make_llm(C.load_config("debug", overrides + ["--config.model.llm.prune_last_layer=false"]).model)
+  layout = dataclasses.replace(Layout.of(cfg.model), fused_qkv=fused)
+  pruned = llm.make_llm(cfg.model, layout=layout)
+  full = llm.make_llm(C.load_config("debug", overrides + ["--config.model.llm.prune_last_layer=false"]).model,
+                      layout=layout)
   b, n, d = 3, 7, cfg.model.llm.width
   vis = jax.random.normal(jax.random.key(1), (b, 5, d))
   tokens = jax.random.randint(jax.random.key(2), (b, n), 0, 1000)

@@ -1,8 +1,9 @@
 """Policy inference (SPEC §1.7): shapes, un-normalisation, routing, batching, compile count,
 the adaptive action ensemble, the MJX policy interface and the checkpoint round trip.
 
-One debug config throughout, so the whole file compiles the inference program twice (batch 1
-and batch 3); every Policy of that config shares it (policy.inference_fn's cache).
+One debug config throughout; every Policy of that config shares its programs
+(policy.inference_fn's cache). The accelerator path (unrolled, staged, packed) is checked on
+this CPU by making program_for return it (`on_accelerator`).
 """
 
 import math
@@ -30,6 +31,12 @@ def tokenizer_path(tmp_path_factory):
   path = tmp_path_factory.mktemp("tok") / "tokenizer.model"
   tok_lib.Tokenizer.train_from_corpus(INSTRUCTIONS, 256, path)
   return path
+
+
+@pytest.fixture
+def on_accelerator(monkeypatch):
+  """Policies built in the test take the accelerator program (program_for's non-CPU path)."""
+  monkeypatch.setattr(P, "program_for", lambda platform: P.ACCELERATED)
 
 
 @pytest.fixture(scope="module")
@@ -118,31 +125,71 @@ def test_batched_equals_single(setup):
     assert batched["head"][i] == single["head"][0]
 
 
-def test_unrolled_inference_equals_scanned(setup):
-  """The accelerator path (layer stacks and DDIM unrolled, params re-laid out by
-  unstack_layers) gives the scanned program's chunks, router weight and head."""
+def test_one_program_per_backend():
+  assert P.program_for("cpu") == P.SCANNED == P.Program(unrolled=False, staged=False, packed=False)
+  for platform in ("gpu", "cuda", "tpu"):
+    assert P.program_for(platform) == P.ACCELERATED == P.Program(unrolled=True, staged=True, packed=True)
+
+
+def test_accelerator_program_acts_like_the_cpu_program(setup, on_accelerator):
+  """The accelerator path (program_for): layer stacks and DDIM unrolled with the params
+  re-laid out (unstack_layers) and q / k / v fused, four programs dispatched back to back on
+  disjoint param subtrees, small leaves packed into one buffer per dtype. It gives the CPU
+  program's chunks, router weights and heads at batch 1 and batched, compiled once per batch."""
+  from damvla_jax.model import damvla
+  import flax.linen as nn
   cfg, params, pol = setup
-  assert not pol.unroll  # CPU default: the scanned program
-  fast = P.Policy(cfg, params, STATS, pol.tokenizer, unroll=True)
-  stack = fast.params["llm"]["layers"]
-  assert fast.unroll and sorted(stack) == ["layers_0", "layers_1", "layers_2"]
-  np.testing.assert_array_equal(stack["layers_1"]["block"]["attn"]["q"]["dense"]["kernel"],
-                                np.asarray(pol.params["llm"]["layers"]["layers"]["block"]["attn"]["q"]
-                                           ["dense"]["kernel"][1]))
-  want_tree = jax.tree.structure(jax.eval_shape(lambda: P.init_params(P.inference_config(cfg, True),
-                                                                      jax.random.key(0))))
-  assert jax.tree.structure(fast.params) == want_tree
-  images = np.stack([_image(30 + i) for i in range(2)])
-  keys = jax.random.split(jax.random.key(11), 2)
-  for b in (1, 2):
+  assert pol.program == P.SCANNED  # this machine's own path (program_for("cpu"))
+  fast = P.Policy(cfg, params, STATS, pol.tokenizer)
+  assert fast.program == P.ACCELERATED
+  layout = fast._fn.layout
+  assert not layout.scan_layers and layout.ddim_unroll and layout.fused_qkv and not layout.scan_unroll
+  assert isinstance(fast.params, P.PackedParams)
+  tree = jax.jit(fast._fn.model_params)(fast.params)  # unpacked inside a program: leaf for leaf
+  want = jax.eval_shape(lambda r: nn.meta.unbox(fast.model.init(r, *damvla.init_inputs(cfg, 1))["params"]),
+                        jax.random.key(0))
+  assert jax.tree.structure(tree) == jax.tree.structure(want)
+  stack = tree["llm"]["layers"]
+  assert sorted(stack) == ["layers_0", "layers_1", "layers_2"]
+  np.testing.assert_array_equal(  # the debug LLM has grouped-query attention: q / k / v apart
+      stack["layers_1"]["block"]["attn"]["q"]["dense"]["kernel"],
+      np.asarray(pol.params["llm"]["layers"]["layers"]["block"]["attn"]["q"]["dense"]["kernel"][1]))
+  assert "qkv" in tree["arm_head"]["blocks"]["layers_0"]["block"]["attn"]
+  assert "qkv" in tree["vision"]["dino"]["blocks"]["layers_0"]["block"]["attn"]
+  # packed: the small leaves (biases, norm scales, ...) of each dtype in one 1-D buffer
+  leaves = jax.tree.leaves(tree)
+  n_small = sum(x.size <= P.PACK_MAX_SIZE for x in leaves)
+  dtypes = {x.dtype for x in leaves if x.size <= P.PACK_MAX_SIZE}
+  assert n_small > 50 and len(jax.tree.leaves(fast.params)) == len(leaves) - n_small + len(dtypes)
+  assert P.pack_params(fast.params) is fast.params  # packing twice is a no-op
+  # staged: the DINOv2 tower; SigLIP and the projector; the LLM and the router; the heads.
+  # Every big leaf in exactly one program, none copied.
+  stages = fast.program_params
+  assert len(stages) == len(P.STAGES) == 4 and all(isinstance(t, P.PackedParams) for t in stages)
+  parts = [jax.jit(fast._fn.model_params)(t) for t in stages]
+  assert list(parts[0]["vision"]) == ["dino"] and sorted(parts[1]["vision"]) == ["projector", "siglip"]
+  assert sorted(parts[2]) == ["llm", "router"] and sorted(parts[3]) == ["arm_head", "gripper_head"]
+  assert sorted(id(x) for t in stages for x in t.big) == sorted(id(x) for x in fast.params.big)
+  images = np.stack([_image(30 + i) for i in range(3)])
+  keys = jax.random.split(jax.random.key(11), 3)
+  for b in (1, 3):
     want = pol.act_batch(images[:b], list(INSTRUCTIONS[:b]), keys=keys[:b])
     got = fast.act_batch(images[:b], list(INSTRUCTIONS[:b]), keys=keys[:b])
     np.testing.assert_allclose(got["normalized_actions"], want["normalized_actions"], atol=2e-5)
+    np.testing.assert_allclose(got["actions"], want["actions"], atol=2e-5)
     np.testing.assert_allclose(got["router_weight"], want["router_weight"], atol=1e-6)
     assert list(got["head"]) == list(want["head"])
+  traces = fast.trace_count
+  fast.act(images[0], INSTRUCTIONS[0])
+  assert fast.trace_count == traces
   toks, mask = fast.tokenize(list(INSTRUCTIONS[:1]))
   np.testing.assert_allclose(fast.router_weight(images[:1], toks, mask),
                              pol.router_weight(images[:1], toks, mask), atol=1e-6)
+  with pytest.raises(ValueError, match="vision/dino"):
+    P.split_stages({"llm": {}})
+  # the bf16 inference layout keeps two dtypes (the router and heads stay fp32): two buffers
+  bf16 = P.pack_params(P.cast_params(params, "bfloat16"))
+  assert sorted(b.dtype.name for b in bf16.buffers.values()) == ["bfloat16", "float32"]
 
 
 def test_adaptive_ensemble_hand_values():
@@ -277,23 +324,41 @@ def test_from_checkpoint_round_trip(setup, tokenizer_path, tmp_path):
   with pytest.raises(FileNotFoundError, match="no checkpoint for step 7"):
     P.Policy.from_checkpoint(str(tmp_path), step=7)
   # FP8 LLM GEMMs for inference: the checkpoint's (float) params restored, quantized at load
-  fp8 = P.Policy.from_checkpoint(str(tmp_path), param_dtype="bfloat16",
-                                 overrides=["--config.model.llm.matmul=fp8"])
+  fp8 = P.Policy.from_checkpoint(str(tmp_path), param_dtype="bfloat16", quantize="fp8")
+  assert fp8.quantize == "fp8" and fp8._fn.layout.llm_matmul == "fp8"
   mlp = fp8.params["llm"]["layers"]["layers"]["block"]["mlp"]
   dense = mlp["down"]["dense"]
   assert dense["kernel_fp8"].dtype == jnp.float8_e4m3fn and dense["kernel_scale"].dtype == jnp.float32
   assert "kernel" not in dense and fp8.params["llm"]["embed"]["embedding"].dtype == jnp.bfloat16
-  # gate and up joined at load (inference_config: fp8 implies llm.fused_gate_up), so XLA's dot
-  # merger has no fp8 weights to concatenate per call; the debug LLM's GQA keeps q / k / v apart
-  assert sorted(mlp) == ["down", "gate_up"] and fp8._fn.config.model.llm.fused_gate_up
+  # gate and up joined at load (inference_layout: fp8 fuses them), so XLA's dot merger has no
+  # fp8 weights to concatenate per call; the debug LLM's GQA keeps q / k / v apart
+  assert sorted(mlp) == ["down", "gate_up"] and fp8._fn.layout.fused_gate_up
   assert mlp["gate_up"]["dense"]["kernel_fp8"].shape[1] == 2 * cfg.model.llm.mlp_dim
   assert "q" in fp8.params["llm"]["layers"]["layers"]["block"]["attn"]
   a8 = fp8.act(_image(6), INSTRUCTIONS[1], key=key)
   ab = bf16.act(_image(6), INSTRUCTIONS[1], key=key)
   assert a8["actions"].shape == (16, 7) and np.all(np.isfinite(a8["actions"]))
   assert abs(a8["router_weight"] - ab["router_weight"]) < 0.05  # f_rea after 2 fp8 layers
-  with pytest.raises(KeyError, match="Unknown config key 'model.llm.matmull'"):
-    P.Policy.from_checkpoint(str(tmp_path), overrides=["--config.model.llm.matmull=fp8"])
+  with pytest.raises(ValueError, match="quantize='int4'"):
+    P.Policy.from_checkpoint(str(tmp_path), quantize="int4")
+  with pytest.raises(KeyError, match="Unknown config key 'model.attentionn'"):
+    P.Policy.from_checkpoint(str(tmp_path), overrides=["--config.model.attentionn=xla"])
+  # a checkpoint whose config.json holds fields since removed (config.REMOVED_KEYS) still loads
+  old = cfg.to_dict()
+  old["model"].update(kernel_shadow=False, routed_head="select", fused_qkv=False)
+  old["model"]["llm"].update(matmul="", prune_tail="cond", scan_unroll=False, fused_gate_up=False)
+  old["model"]["head"].update(kernel="pallas", attention="reduce", fused_qkv=False)
+  old["model"]["diffusion"]["ddim_unroll"] = False
+  ckpt = ckpt_lib.Checkpointer(str(tmp_path), keep=2)
+  ckpt.save(6, state, data_state={"kind": "test"},
+            assets=ckpt_lib.make_assets(old, STATS, str(tokenizer_path)))
+  ckpt.close()
+  compiles = pol.trace_count
+  legacy = P.Policy.from_checkpoint(str(tmp_path), step=6)
+  assert "routed_head" not in legacy.config.model and "matmul" not in legacy.config.model.llm
+  c = legacy.act(_image(6), INSTRUCTIONS[1], key=key)
+  np.testing.assert_array_equal(c["actions"], a["actions"])
+  assert pol.trace_count == compiles  # the same config once the removed fields are gone
 
 
 def test_bf16_policy_casts_bf16_heads_without_changing_a_bit(tokenizer_path):
@@ -362,30 +427,29 @@ def test_compiler_options_reach_the_inference_program(setup, tokenizer_path):
   assert a["head"] == b["head"]
 
 
-def test_scan_unroll_is_the_scanned_model_as_a_straight_line_program(setup):
-  """model.scan_unroll keeps the stacked params (as many program arguments as the scanned
-  model, not one per layer) but unrolls every scan; with the DDIM loop unrolled too, the
-  program has no loop left that the scanned one has, and gives its chunks and routes."""
+def test_the_training_lowering_does_not_reach_the_inference_program(setup):
+  """A config trained with every scan unrolled (model.scan_unroll, bridge's default) runs the
+  same CPU program as the scanned one: inference_layout rolls the scans (the unrolled one is a
+  long compile for nothing on a CPU), and the chunks and routes are the same."""
   cfg, params, pol = setup
   c = P.as_config(cfg.to_dict())
   c.model.scan_unroll = True
-  c.model.diffusion.ddim_unroll = True
-  flat = P.Policy(c, params, STATS, pol.tokenizer, unroll=False)
-  assert jax.tree.structure(flat.params) == jax.tree.structure(pol.params)  # stacked
+  assert P.inference_layout(c, P.SCANNED) == P.inference_layout(cfg, P.SCANNED)
+  rolled = P.Policy(c, params, STATS, pol.tokenizer)
+  assert jax.tree.structure(rolled.params) == jax.tree.structure(pol.params)  # stacked
   images = np.stack([_image(40 + i) for i in range(2)])
   keys = jax.random.split(jax.random.key(12), 2)
-  tokens, mask = pol.tokenize(list(INSTRUCTIONS[:2]))
+  tokens, mask = pol.trim_tokens(*pol.tokenize(list(INSTRUCTIONS[:2])))
   args = lambda p: (p.params, images, tokens, mask, jax.random.key_data(keys), p.q01, p.q99, p.identity)
   whiles = lambda p: p._infer.lower(*args(p)).compile().as_text().count(" while(")
-  assert whiles(flat) < whiles(pol)
+  assert whiles(rolled) == whiles(pol) > 0
   want = pol.act_batch(images, list(INSTRUCTIONS[:2]), keys=keys)
-  got = flat.act_batch(images, list(INSTRUCTIONS[:2]), keys=keys)
-  np.testing.assert_allclose(got["normalized_actions"], want["normalized_actions"], atol=2e-5)
-  np.testing.assert_allclose(got["router_weight"], want["router_weight"], atol=1e-6)
+  got = rolled.act_batch(images, list(INSTRUCTIONS[:2]), keys=keys)
+  np.testing.assert_array_equal(got["normalized_actions"], want["normalized_actions"])
   assert list(got["head"]) == list(want["head"])
 
 
-def test_router_program_computes_only_the_llm_layers_up_to_f_rea(setup):
+def test_router_program_computes_only_the_llm_layers_up_to_f_rea(setup, on_accelerator):
   """Policy.router_weight's program (XLA drops what its output does not need) runs the LLM only
   up to llm.reasoning_layer, where the router reads f_rea: it is not the whole VLM. Timing it as
   "the VLM alone" missed 30 of the 7B LLM's 32 layers (docs/benchmarks.md, session 8)."""
@@ -393,15 +457,16 @@ def test_router_program_computes_only_the_llm_layers_up_to_f_rea(setup):
   import re
   cfg, params, pol = setup
   images = np.stack([_image(60)])
-  tokens, mask = pol.tokenize([INSTRUCTIONS[0]])
+  tokens, mask = pol.trim_tokens(*pol.tokenize([INSTRUCTIONS[0]]))
   dots = lambda compiled: len(re.findall(r"= \S+ dot\(", compiled.as_text()))
   missing = {}
   for layer in (1, 2):
     c = P.as_config(cfg.to_dict())
     c.model.llm.reasoning_layer = layer
-    p = P.Policy(c, params, STATS, pol.tokenizer, unroll=True)  # one dot per op and layer
+    p = P.Policy(c, params, STATS, pol.tokenizer)  # unrolled: one dot per op and layer
     vlm = jax.jit(lambda q, im, t, m: p.model.apply(
-        {"params": q}, P.resize_images(im, p.image_size), t, m, method=damvla.DAMVLA.encode))
+        {"params": p._fn.model_params(q)}, P.resize_images(im, p.image_size), t, m,
+        method=damvla.DAMVLA.encode))
     whole = dots(vlm.lower(p.params, images, tokens, mask).compile())
     router = dots(p._fn.router_jitted.lower(p.params, images, tokens, mask).compile())
     missing[layer] = whole - router
@@ -414,101 +479,31 @@ def test_router_program_computes_only_the_llm_layers_up_to_f_rea(setup):
   assert missing == {1: (depth - 1) * per_layer, 2: (depth - 2) * per_layer}
 
 
-def test_text_buckets_skip_the_padding_and_act_the_same(setup):
-  """Policy(text_buckets=) cuts the text field to the smallest bucket holding the longest
-  prompt. The padding sits after the latents under causal attention, so chunks and routes are
-  those of the full field; each bucket used compiles once."""
+def test_text_field_is_cut_to_a_multiple_of_16_llm_positions(setup):
+  """act_tokens cuts (or pads) the text field to the width that makes the LLM's sequence the
+  next multiple of 16 holding the batch's longest prompt (debug: 16 vision tokens + 2 latents).
+  The padding sits after the latents under causal attention, so chunks and routes are those of
+  the full field; each width compiles once."""
   cfg, params, pol = setup
-  cut = P.Policy(cfg, params, STATS, pol.tokenizer, text_buckets=(24, 20))  # of 32
-  assert cut.text_buckets == (20, 24)
+  assert pol.max_text_len == 32 and pol.text_widths == {14: 14, 30: 30, 46: 32}
+  assert all((w + 16 + 2) % 16 == 0 for w in pol.text_widths)
   images = np.stack([_image(70 + i) for i in range(2)])
   keys = jax.random.split(jax.random.key(21), 2)
-  short, longer = INSTRUCTIONS[1], INSTRUCTIONS[2]  # 19 and 23 tokens with this tokenizer
-  for pair, size in (([short, short], 20), ([short, longer], 24)):
-    tokens, mask = pol.tokenize(pair)
-    assert int(mask.sum(axis=1).max()) <= size < cut.max_text_len
-    got_tokens, got_mask = cut.trim_tokens(tokens, mask)
-    assert got_tokens.shape == got_mask.shape == (2, size)
-    want = pol.act_batch(images, pair, keys=keys)
-    got = cut.act_batch(images, pair, keys=keys)
+  full = lambda t, m: jax.tree.map(np.asarray, pol._infer(  # the untrimmed 32-token field
+      pol.program_params, images, t, m, jax.random.key_data(keys), pol.q01, pol.q99, pol.identity))
+  tokens, mask = pol.tokenize([INSTRUCTIONS[1], INSTRUCTIONS[2]])  # 19 and 23 tokens
+  short = mask & (np.arange(32) < 10)  # the same prompts cut to 10 tokens
+  every = np.ones_like(mask)  # 32 tokens: padded to 46
+  for m, width in ((mask, 30), (short, 14), (every, 46)):
+    got_tokens, got_mask = pol.trim_tokens(tokens, m)
+    assert got_tokens.shape == got_mask.shape == (2, width)
+    assert not got_mask[:, 32:].any() and not got_tokens[:, 32:].any()
+    got, want = pol.act_tokens(images, tokens, m, keys=keys), full(tokens, m)
     np.testing.assert_allclose(got["normalized_actions"], want["normalized_actions"], atol=1e-5)
     np.testing.assert_allclose(got["router_weight"], want["router_weight"], atol=1e-6)
-    assert got["head"] == want["head"]
-  traces = cut.trace_count
-  cut.act_batch(images, [short, short], keys=keys)  # a bucket already compiled
-  assert cut.trace_count == traces
-  with pytest.raises(ValueError, match="text_buckets"):
-    P.Policy(cfg, params, STATS, pol.tokenizer, text_buckets=(0, 8))
-  with pytest.raises(ValueError, match="text_buckets"):
-    P.Policy(cfg, params, STATS, pol.tokenizer, text_buckets=(cut.max_text_len + 1,))
-  tokens, mask = pol.tokenize([short])
+    np.testing.assert_array_equal(got["head"], want["head"])
+  traces = pol.trace_count
+  pol.act_tokens(images, tokens, short, keys=keys)  # a width already compiled
+  assert pol.trace_count == traces
   with pytest.raises(ValueError, match="right padding"):
-    cut.trim_tokens(tokens, np.roll(mask, 10, axis=1))  # 19 True at columns 10..28
-
-
-def test_pack_args_passes_small_leaves_as_one_buffer_and_acts_the_same(setup):
-  """Policy(pack_args=True): leaves of <= PACK_MAX_SIZE elements go into one 1-D buffer per
-  dtype (fewer program arguments, each costing host time per call); the program slices them
-  back out, so chunks and routes are bit for bit those of the unpacked policy."""
-  cfg, params, pol = setup
-  packed = P.Policy(cfg, params, STATS, pol.tokenizer, pack_args=True)
-  assert isinstance(packed.params, P.PackedParams) and packed.pack_args
-  leaves = jax.tree.leaves(pol.params)
-  n_small = sum(x.size <= P.PACK_MAX_SIZE for x in leaves)
-  assert n_small > 50  # biases, norm scales, layer scales ...
-  dtypes = {x.dtype for x in leaves if x.size <= P.PACK_MAX_SIZE}
-  assert len(jax.tree.leaves(packed.params)) == len(leaves) - n_small + len(dtypes)
-  assert [b.ndim for b in packed.params.buffers.values()] == [1] * len(dtypes)
-  # unpack() is the original tree, leaf for leaf (also as the jitted program sees it)
-  back = jax.jit(packed._fn.model_params)(packed.params)
-  assert jax.tree.structure(back) == jax.tree.structure(pol.params)
-  for a, b in zip(jax.tree.leaves(back), leaves):
-    assert a.shape == b.shape and a.dtype == b.dtype
-    np.testing.assert_array_equal(a, b)
-  assert P.pack_params(packed.params) is packed.params  # packing twice is a no-op
-  images = np.stack([_image(80 + i) for i in range(2)])
-  keys = jax.random.split(jax.random.key(5), 2)
-  want = pol.act_batch(images[:1], list(INSTRUCTIONS[:1]), keys=keys[:1])
-  got = packed.act_batch(images[:1], list(INSTRUCTIONS[:1]), keys=keys[:1])
-  np.testing.assert_array_equal(got["normalized_actions"], want["normalized_actions"])
-  np.testing.assert_array_equal(got["router_weight"], want["router_weight"])
-  assert got["head"] == want["head"]
-  toks, mask = pol.tokenize(list(INSTRUCTIONS[:1]))
-  np.testing.assert_array_equal(packed.router_weight(images[:1], toks, mask), want["router_weight"])
-  # the bf16 inference layout keeps two dtypes (the router and heads stay fp32): two buffers
-  bf16 = P.pack_params(P.cast_params(params, "bfloat16"))
-  assert sorted(b.dtype.name for b in bf16.buffers.values()) == ["bfloat16", "float32"]
-
-
-def test_staged_policy_splits_the_params_and_acts_the_same(setup):
-  """Policy(staged=True) runs the path as four programs (DINOv2; SigLIP + projector; LLM +
-  router; the routed head) on disjoint param subtrees, with or without pack_args: the chunks,
-  routes and heads of the one-program policy, at batch 1 and batched, compiled once per batch
-  size."""
-  cfg, params, pol = setup
-  staged = P.Policy(cfg, params, STATS, pol.tokenizer, staged=True)
-  stages = staged.program_params
-  assert len(stages) == len(P.STAGES) == 4
-  assert list(stages[0]["vision"]) == ["dino"]
-  assert sorted(stages[1]["vision"]) == ["projector", "siglip"]
-  assert sorted(stages[2]) == ["llm", "router"] and sorted(stages[3]) == ["arm_head", "gripper_head"]
-  # every leaf of the policy's params in exactly one program, none copied
-  ids = sorted(id(x) for t in stages for x in jax.tree.leaves(t))
-  assert ids == sorted(id(x) for x in jax.tree.leaves(staged.params))
-  images = np.stack([_image(90 + i) for i in range(3)])
-  keys = jax.random.split(jax.random.key(9), 3)
-  both = P.Policy(cfg, params, STATS, pol.tokenizer, staged=True, pack_args=True)
-  assert all(isinstance(t, P.PackedParams) for t in both.program_params)
-  for n in (1, 3):
-    want = pol.act_batch(images[:n], list(INSTRUCTIONS[:n]), keys=keys[:n])
-    for p in (staged, both):
-      got = p.act_batch(images[:n], list(INSTRUCTIONS[:n]), keys=keys[:n])
-      np.testing.assert_allclose(got["normalized_actions"], want["normalized_actions"], atol=1e-5)
-      np.testing.assert_allclose(got["actions"], want["actions"], atol=1e-5)
-      np.testing.assert_allclose(got["router_weight"], want["router_weight"], atol=1e-6)
-      assert got["head"] == want["head"]
-  traces = staged.trace_count
-  staged.act(images[0], INSTRUCTIONS[0])
-  assert staged.trace_count == traces
-  with pytest.raises(ValueError, match="vision/dino"):
-    P.split_stages({"llm": {}})
+    pol.trim_tokens(tokens, np.roll(mask, 5, axis=1))

@@ -160,12 +160,11 @@ def _free_port():
 
 
 def test_cli_serves_random_init_debug_model():
-  """The CLI with the fastest 7B settings measured (docs/inference.md): staged and packed
-  programs, fp8 LLM GEMMs, a text bucket."""
+  """The CLI with its one opt-in, fp8 LLM GEMMs (--quantize=fp8), and a config override; the
+  handshake names the program this backend runs and the text widths prompts are cut to."""
   port = _free_port()
   cmd = [sys.executable, "-m", "damvla_jax.serve", "--config=debug", "--random-init", "--host=127.0.0.1",
-         f"--port={port}", "--buckets=1", "--text-buckets=24", "--config.model.head.depth=1",
-         "--staged", "--pack-args", "--config.model.llm.matmul=fp8"]
+         f"--port={port}", "--buckets=1", "--config.model.head.depth=1", "--quantize=fp8"]
   proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
   try:
     deadline = time.time() + 240
@@ -179,8 +178,9 @@ def test_cli_serves_random_init_debug_model():
         time.sleep(0.5)
     with client_lib.PolicyClient("127.0.0.1", port, timeout=240) as c:
       assert c.metadata["config"] == "debug" and c.metadata["unnorm_key"] is None
-      assert c.metadata["text_buckets"] == [24]
-      assert c.metadata["staged"] and c.metadata["pack_args"] and c.metadata["llm_matmul"] == "fp8"
+      assert c.metadata["text_widths"] == [14, 30, 46]  # 16 vision tokens + 2 latents: 32, 48, 64
+      assert c.metadata["quantize"] == "fp8"
+      assert c.metadata["program"] == dict(unrolled=False, staged=False, packed=False)  # CPU
       out = c.act(_image(5, 64, 64), "put eggplant into yellow basket")
       assert out["actions"].shape == (16, 7) and np.all(np.abs(out["actions"]) <= 1.0)
   finally:
@@ -188,16 +188,17 @@ def test_cli_serves_random_init_debug_model():
     proc.wait(30)
 
 
-def test_warmup_compiles_every_batch_and_text_bucket(tmp_path):
-  """serve.warmup compiles each batch bucket times each text-field size of
-  Policy(text_buckets=), so no request pays a compile."""
+def test_warmup_compiles_every_batch_and_text_width(tmp_path):
+  """serve.warmup compiles each batch bucket times each text width prompts are cut to
+  (Policy.text_widths), so no request pays a compile."""
   tok = tok_lib.Tokenizer.train_from_corpus(sim_tasks.INSTRUCTIONS, 256, tmp_path / "tok.model")
   cfg = C.load_config("debug")
   cfg.model.head.depth = 1  # a config of its own: a fresh program cache to count traces in
-  pol = P.Policy(cfg, P.init_params(cfg, jax.random.key(0)), None, tok, text_buckets=(24,))
+  pol = P.Policy(cfg, P.init_params(cfg, jax.random.key(0)), None, tok)
+  assert sorted(pol.text_widths) == [14, 30, 46]
   before = pol.trace_count
   serve.warmup(pol, (1, 2), (56, 56, 3))
-  assert pol.trace_count - before == 2 * 2  # batch 1 and 2 x text 24 and the full 32
-  for texts in (["put carrot on plate"], sim_tasks.INSTRUCTIONS[:2]):  # <= 24 tokens
+  assert pol.trace_count - before == 2 * 3  # batch 1 and 2 x widths 14, 30 and 46
+  for texts in (["put carrot on plate"], sim_tasks.INSTRUCTIONS[:2]):
     pol.act_batch(np.stack([_image(i) for i in range(len(texts))]), list(texts))
-  assert pol.trace_count - before == 4
+  assert pol.trace_count - before == 6

@@ -95,7 +95,7 @@ def test_unrolled_config_inits_the_same_params_through_a_rolled_program(referenc
   unrolled = C.load_config("debug", ["--config.model.scan_unroll=true"])
   trainer = step.Trainer(unrolled, sharding.make_mesh(dict(data=1, fsdp=1, tensor=1), jax.devices()[:1]))
   assert step.rolled_config(cfg) is cfg
-  assert not trainer.init_model.model_cfg.scan_unroll and trainer.model.model_cfg.scan_unroll
+  assert not trainer.init_model.layout.scan_unroll and trainer.model.layout.scan_unroll
   got = jax.device_get(trainer.init(jax.random.key(0)).params)
   assert jax.tree.structure(got) == jax.tree.structure(params)
   for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(params)):

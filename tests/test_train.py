@@ -200,17 +200,6 @@ def checkpoints_assets(workdir):
   return checkpoints.load_assets(workdir)
 
 
-@pytest.mark.parametrize("override,match", [
-    ("--config.model.llm.matmul=fp8", "model.llm.matmul='fp8' is an inference layout")])
-def test_inference_only_layouts_refuse_to_train(tmp_path, override, match):
-  """Inference-only switches fail at once, naming the field, and write nothing."""
-  from damvla_jax import config as config_lib, train
-  config = config_lib.load_config("debug", [override, "--config.data.name=synthetic"])
-  with pytest.raises(ValueError, match=match):
-    train.train(config, str(tmp_path / "wd"))
-  assert not (tmp_path / "wd").exists()
-
-
 def test_a_workdir_written_before_fields_were_removed_resumes(tmp_path):
   """config.json of a run from before REMOVED_KEYS went (lowering switches now fixed or
   automatic) is not "another experiment"."""

@@ -6,4 +6,5 @@
   router.py  §1.3 action router
   dit.py     §1.4 one DiT action-head class (instantiated twice)
   damvla.py  the wiring of Figure 3: VLM -> router -> routed head
+  layout.py  how a program lowers the model (training's, or the one inference derives)
 """

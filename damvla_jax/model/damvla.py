@@ -18,6 +18,7 @@ import flax.linen as nn
 
 from damvla_jax import diffusion
 from damvla_jax.model import dit, llm, router, vision
+from damvla_jax.model.layout import Layout
 
 ARM_HEAD, GRIPPER_HEAD, SINGLE_HEAD = "arm", "gripper", "action"
 
@@ -40,15 +41,16 @@ def head_visual_tokens(head: str, latents: dict, ablation):
 class DAMVLA(nn.Module):
   model_cfg: Any
   ablation: Any
+  layout: Layout  # how the program lowers the model (layout.py); build_model's default: training's
 
   def setup(self):
-    m, ab = self.model_cfg, self.ablation
-    self.vision = vision.VisionBackbone(m)
-    self.llm = llm.make_llm(m)
+    m, ab, lay = self.model_cfg, self.ablation, self.layout
+    self.vision = vision.VisionBackbone(m, lay)
+    self.llm = llm.make_llm(m, layout=lay)
     self.router = router.Router(layernorm=m.router_layernorm)
     n_reg = m.dino.num_registers
     n_vis = {ARM_HEAD: 1, GRIPPER_HEAD: n_reg, SINGLE_HEAD: 1 + n_reg}
-    self.heads = {h: dit.make_head(m, n_vis[h] if ab.vt else 0, name=f"{h}_head")
+    self.heads = {h: dit.make_head(m, n_vis[h] if ab.vt else 0, name=f"{h}_head", layout=lay)
                   for h in head_names(ab)}
 
   def encode(self, image, tokens, token_mask, vis: dict | None = None):
@@ -79,8 +81,9 @@ class DAMVLA(nn.Module):
     return lat, eps
 
 
-def build_model(config) -> DAMVLA:
-  return DAMVLA(config.model, config.ablation)
+def build_model(config, layout: Layout | None = None) -> DAMVLA:
+  """The model of `config`, lowered as `layout` (default: training's, Layout.of(config.model))."""
+  return DAMVLA(config.model, config.ablation, layout or Layout.of(config.model))
 
 
 def init_inputs(config, batch_size: int = 1):
@@ -105,7 +108,7 @@ def sample_head(model: DAMVLA, params, head: str, latents: dict, key, config, x_
   return diffusion.ddim_sample(eps_fn, sched, (b, m.horizon, m.action_dim), key,
                                train_steps=d.train_steps, sample_steps=d.ddim_steps,
                                clip_denoised=d.clip_denoised, x_init=x_init,
-                               unroll=bool(d.get("ddim_unroll", False)))
+                               unroll=model.layout.ddim_unroll)
 
 
 def predict(model: DAMVLA, params, image, tokens, token_mask, key, config):

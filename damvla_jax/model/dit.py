@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from damvla_jax.model.layers import Dense, Norm, Stack, _dtype, partitioned
+from damvla_jax.model.layout import Layout
 
 
 def timestep_embedding(t: jax.Array, dim: int = 256, max_period: float = 10000.0) -> jax.Array:
@@ -82,9 +83,9 @@ class DiT(nn.Module):
     return out[:, -self.horizon:].astype(jnp.float32)
 
 
-def make_head(model_cfg, num_vis_tokens: int, name: str) -> DiT:
-  h, m = model_cfg.head, model_cfg
+def make_head(model_cfg, num_vis_tokens: int, name: str, layout: Layout | None = None) -> DiT:
+  h, m, lay = model_cfg.head, model_cfg, layout or Layout.of(model_cfg)
   return DiT(width=h.width, depth=h.depth, heads=h.heads, mlp_ratio=h.mlp_ratio,
              action_dim=m.action_dim, horizon=m.horizon, num_vis_tokens=num_vis_tokens,
-             dtype=_dtype(m.dtype), scan=m.scan_layers, attention=m.attention,
-             scan_unroll=bool(m.get("scan_unroll", False)), fused_qkv=bool(h.fused_qkv), name=name)
+             dtype=_dtype(m.dtype), scan=lay.scan_layers, attention=m.attention,
+             scan_unroll=lay.scan_unroll, fused_qkv=lay.fused_qkv, name=name)

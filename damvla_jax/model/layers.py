@@ -597,8 +597,8 @@ class Stack(nn.Module):
   block: dict
   scan: bool = True
   remat: str = "none"
-  # With scan: unroll the scan fully (a straight-line program over the stacked params: one
-  # argument per weight kind instead of one per layer; model.scan_unroll, docs/inference.md).
+  # With scan: unroll the scan fully (a straight-line program over the stacked params; the
+  # train step's Layout.scan_unroll, model.scan_unroll).
   scan_unroll: bool = False
 
   @nn.compact

@@ -20,6 +20,7 @@ import flax.linen as nn
 
 from damvla_jax import sharding
 from damvla_jax.model.layers import Dense, Norm, Stack, _dtype, partitioned
+from damvla_jax.model.layout import Layout
 
 
 def multimodal_sequence(text_embeds, token_mask, vis_embeds, rea_embed, cog_embed):
@@ -111,22 +112,21 @@ class Llama(nn.Module):
     return f_rea.astype(jnp.float32), f_cog.astype(jnp.float32)
 
 
-def fuses_qkv(model_cfg) -> bool:
-  """Whether the LLM runs one q/k/v projection per layer: model.fused_qkv, where the LLM has as
+def fuses_qkv(model_cfg, layout: Layout) -> bool:
+  """Whether the LLM runs one q/k/v projection per layer: Layout.fused_qkv, where the LLM has as
   many kv heads as heads (no grouped-query attention). fp8 too: layers.fuse_qkv joins the
   quantized kernels and their column scales."""
   l = model_cfg.llm
-  return bool(model_cfg.get("fused_qkv", False)) and int(l.kv_heads) == int(l.heads)
+  return layout.fused_qkv and int(l.kv_heads) == int(l.heads)
 
 
-def make_llm(model_cfg, lm_head: bool = False) -> Llama:
-  l, m = model_cfg.llm, model_cfg
+def make_llm(model_cfg, lm_head: bool = False, layout: Layout | None = None) -> Llama:
+  l, m, lay = model_cfg.llm, model_cfg, layout or Layout.of(model_cfg)
   return Llama(vocab_size=l.vocab_size, width=l.width, depth=l.depth, heads=l.heads,
                kv_heads=l.kv_heads, mlp_dim=l.mlp_dim, rope_theta=l.rope_theta,
                norm_eps=l.norm_eps, reasoning_layer=l.reasoning_layer, lm_head=lm_head,
-               dtype=_dtype(m.dtype), scan=m.scan_layers, remat=m.remat, attention=m.attention,
-               scan_unroll=bool(m.get("scan_unroll", False)),
-               matmul=l.get("matmul", ""),
-               fused_qkv=fuses_qkv(m), fused_gate_up=bool(l.get("fused_gate_up", False)),
+               dtype=_dtype(m.dtype), scan=lay.scan_layers, remat=m.remat, attention=m.attention,
+               scan_unroll=lay.scan_unroll, matmul=lay.llm_matmul, fused_qkv=fuses_qkv(m, lay),
+               fused_gate_up=lay.fused_gate_up,
                prune_last_layer=bool(l.get("prune_last_layer", True)),
                name="llm")

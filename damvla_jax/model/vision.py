@@ -15,6 +15,7 @@ import flax.linen as nn
 
 from damvla_jax import sharding
 from damvla_jax.model.layers import Dense, Stack, _dtype, partitioned
+from damvla_jax.model.layout import Layout
 
 
 def patchify(images: jax.Array, patch: int) -> jax.Array:
@@ -48,7 +49,7 @@ class ViT(nn.Module):
   dtype: Any = jnp.float32
   scan: bool = True
   scan_unroll: bool = False
-  fused_qkv: bool = False  # one q/k/v projection per block (model.fused_qkv)
+  fused_qkv: bool = False  # one q/k/v projection per block (Layout.fused_qkv)
   remat: str = "none"
   attention: str = "xla"
 
@@ -92,15 +93,15 @@ def tower_blocks(depth: int, feature_layer: int) -> int:
   return used
 
 
-def make_tower(tower_cfg, model_cfg, name: str) -> ViT:
-  t = tower_cfg
+def make_tower(tower_cfg, model_cfg, name: str, layout: Layout | None = None) -> ViT:
+  t, lay = tower_cfg, layout or Layout.of(model_cfg)
   return ViT(width=t.width, num_blocks=tower_blocks(t.depth, model_cfg.vision_feature_layer),
              heads=t.heads, mlp_dim=t.mlp_dim, patch_size=t.patch_size,
              image_size=model_cfg.image_size, cls_token=t.cls_token, num_registers=t.num_registers,
              layerscale=t.layerscale, act=t.act, norm_eps=t.norm_eps,
-             dtype=_dtype(model_cfg.dtype), scan=model_cfg.scan_layers, remat=model_cfg.remat,
-             scan_unroll=bool(model_cfg.get("scan_unroll", False)), attention=model_cfg.attention,
-             fused_qkv=bool(model_cfg.get("fused_qkv", False)), name=name)
+             dtype=_dtype(model_cfg.dtype), scan=lay.scan_layers, remat=model_cfg.remat,
+             scan_unroll=lay.scan_unroll, attention=model_cfg.attention, fused_qkv=lay.fused_qkv,
+             name=name)
 
 
 def normalize(image_u8: jax.Array, mean, std) -> jax.Array:
@@ -123,23 +124,24 @@ class Projector(nn.Module):
                  name=f"fc{len(self.hidden) + 1}")(x)
 
 
-def _tower_and_input(model_cfg, name: str, image_u8: jax.Array):
+def _tower_and_input(model_cfg, name: str, image_u8: jax.Array, layout: Layout | None = None):
   """Tower `name` ("dino" | "siglip") and the image in that tower's normalisation."""
   t = getattr(model_cfg, name)
-  return make_tower(t, model_cfg, name), normalize(image_u8, t.mean, t.std)
+  return make_tower(t, model_cfg, name, layout), normalize(image_u8, t.mean, t.std)
 
 
-def tower_features(model_cfg, name: str, image_u8: jax.Array) -> dict:
+def tower_features(model_cfg, name: str, image_u8: jax.Array, layout: Layout | None = None) -> dict:
   """One tower on the image, inside the calling module's scope (its params under `name`)."""
-  tower, x = _tower_and_input(model_cfg, name, image_u8)
+  tower, x = _tower_and_input(model_cfg, name, image_u8, layout)
   return tower(x)
 
 
-def dino_features(model_cfg, params, image_u8: jax.Array) -> dict:
+def dino_features(model_cfg, params, image_u8: jax.Array, layout: Layout | None = None) -> dict:
   """The DINOv2 tower as a program of its own: params = VisionBackbone's `dino` subtree.
-  VisionBackbone(image, dino=this) gives what VisionBackbone(image) does (Policy(staged=True)
-  runs the two as separate programs so the host prepares one while the device runs the other)."""
-  tower, x = _tower_and_input(model_cfg, "dino", image_u8)
+  VisionBackbone(image, dino=this) gives what VisionBackbone(image) does (the staged inference
+  program runs the two as separate programs so the host prepares one while the device runs the
+  other)."""
+  tower, x = _tower_and_input(model_cfg, "dino", image_u8, layout)
   return tower.apply({"params": params}, x)
 
 
@@ -149,13 +151,14 @@ class VisionBackbone(nn.Module):
   dino: the DINOv2 tower's output for this image when another program computed it
   (`dino_features`); its params are then not read here."""
   model_cfg: Any
+  layout: Layout
 
   @nn.compact
   def __call__(self, image, dino: dict | None = None):
     m = self.model_cfg
     if dino is None:
-      dino = tower_features(m, "dino", image)
-    sig = tower_features(m, "siglip", image)
+      dino = tower_features(m, "dino", image, self.layout)
+    sig = tower_features(m, "siglip", image, self.layout)
     fused = jnp.concatenate([dino["patches"], sig["patches"]], axis=-1)
     fused = sharding.constrain(fused, ("batch", "length", "act_embed"))
     f_vis = Projector(tuple(m.projector_hidden), m.llm.width, dtype=_dtype(m.dtype),
