@@ -5,7 +5,8 @@ steps with CFG are ~4 ms (docs/benchmarks.md, session 8: the ~14 ms once put on 
 mostly LLM layers). The loop is launch bound (~1,900 kernels of ~2 us), although its weights
 (90M, fp32) take ~0.1 ms per step to read. This benchmark isolates that loop, with
 random weights and random conditioning (f_cog, f_cls / f_reg), and reports per program
-(scanned or unrolled, as `policy.inference_config` builds them) and head param dtype:
+(scanned or unrolled, laid out as `policy.inference_layout` derives them for the CPU and the
+accelerator programs) and head param dtype:
 
   forward_ms   one DiT call on the CFG pair (batch 2B): the floor of one DDIM step
   ddim_ms      damvla.sample_head: 10 DDIM steps with CFG, the code inference runs
@@ -155,8 +156,9 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
                iters: int, head: str = damvla.ARM_HEAD, seed: int = 0, profile_dir: str = "",
                profile_calls: int = 5, dump_hlo: str = "") -> dict:
   base = config_lib.load_config(name, overrides)
-  config = policy_lib.inference_config(base, unroll)
-  model = damvla.build_model(config)
+  config = base
+  layout = policy_lib.inference_layout(base, policy_lib.ACCELERATED if unroll else policy_lib.SCANNED)
+  model = damvla.build_model(config, layout)
   m = config.model
   rng = np.random.default_rng(seed)
   n_reg = int(m.dino.num_registers)
@@ -173,8 +175,8 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
   dtype = jnp.dtype(param_dtype)
   # Params in the training (scanned) layout, re-laid out for the unrolled program as Policy does,
   # so both programs run the same weights.
-  init = lambda k: damvla.build_model(base).init(k, head, x, t, f2, v2, drop,
-                                                 method=damvla.DAMVLA.denoise)["params"]
+  init = lambda k: policy_lib.checkpoint_model(base).init(k, head, x, t, f2, v2, drop,
+                                                          method=damvla.DAMVLA.denoise)["params"]
 
   def random_params(k):
     # The zero-initialised leaves (the final projection) get small random values, so the
@@ -187,9 +189,9 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
               for p, kk in zip(leaves, ks)]
     return jax.tree.unflatten(treedef, leaves)
   params = jax.jit(random_params)(jax.random.key(seed))
-  if m.head.fused_qkv and not base.model.head.fused_qkv:  # unrolled or pallas: as Policy does
+  if layout.fused_qkv:  # as Policy converts them (program_params)
     params = {k: layers.fuse_qkv(v) for k, v in params.items()}
-  if unroll and base.model.scan_layers:
+  if base.model.scan_layers and not layout.scan_layers:
     params = policy_lib.unstack_layers(params)
   n_params = sum(int(p.size) for p in jax.tree.leaves(params))
 
@@ -218,14 +220,6 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
       f.write(ddim_hlo)
   kinds = launch_counts(ddim_hlo)
   launches = kinds["total"]
-  kernel_diff = None
-  if m.head.get("kernel", "xla") != "xla":  # the same params through XLA's blocks: max |diff|
-    ref_config = config_lib.load_config(name, overrides + ["--config.model.head.kernel=xla"])
-    ref_config = policy_lib.inference_config(ref_config, unroll)
-    ref_config.model.head.fused_qkv = bool(m.head.fused_qkv)
-    ref_model = damvla.build_model(ref_config)
-    ref = jax.jit(lambda p, lat, key: damvla.sample_head(ref_model, p, head, lat, key, ref_config))
-    kernel_diff = float(jnp.abs(ref(params, lat, key) - out).max())
   profile = None
   if profile_dir:
     profile = profile_trace.trace_calls(profile_dir, lambda i: ddim_c(params, lat, key), profile_calls)
@@ -235,7 +229,7 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
               per_step_ms=ddim_ms / steps,
               forward_launches=count_launches(fwd_c.as_text()), launches=launches,
               us_per_launch=1e3 * ddim_ms / max(launches, 1), iters=iters, launch_kinds=kinds,
-              overrides=list(overrides), profile=profile, kernel_max_abs_diff=kernel_diff,
+              overrides=list(overrides), profile=profile,
               actions=np.asarray(out, np.float32))
 
 

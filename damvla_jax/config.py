@@ -15,7 +15,7 @@ import importlib
 import importlib.util
 import os
 import sys
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import ml_collections
 
@@ -48,51 +48,24 @@ def vit_siglip(size: str = "So400m") -> dict:
 def llama(size: str = "7B") -> dict:
   """LLaMA-2 decoder sizes (vocab padded to 32064 for <PAD>).
 
-  matmul: the decoder layers' projections. "" computes them in model.dtype; "fp8" (inference
-  only) runs each as one FP8 GEMM, with per-token activation and per-column weight scales
-  (layers.fp8_matmul), on params that `Policy` converts from the trained ones
-  (layers.quantize_fp8); "fp8_unfused" the same with the quantized activation materialised
-  before each GEMM.
-
   prune_last_layer: the last decoder layer computes only the two rows the latents read (f_rea's
   and f_cog's) past its keys and values. Same latents; 7.2% fewer train-step FLOPs at 8 layers.
-  prune_tail: how a scanned stack runs that layer (layers.Stack.row_tail): "slice" (the default:
-  a scan over the stacks' first depth - 1 slices, then the last layer apart) or "cond" (one
-  scan over every layer, a lax.cond in the last iteration; the GPU compiler copies its
-  branches' buffers: docs/design.md).
-
-  scan_unroll: unroll the LLM's layer scan alone into a straight-line program over the same
-  stacked params (model.scan_unroll does it for every stack): no per-layer loop, slicing or
-  zero-filled residual stacks in the train step, at the price of a longer compile
-  (docs/benchmarks.md, session 23).
-
-  fused_gate_up: the SwiGLU gate and up projections as one [D, 2, F] projection per layer
-  (layers.fuse_gate_up's layout). Inference with fp8 GEMMs turns it on (with model.fused_qkv)
-  and Policy fuses the trained params at load: otherwise XLA's dot merger joins the two fp8
-  GEMMs by concatenating their weights on every call (docs/benchmarks.md, session 24).
-  Training keeps separate projections (the checkpoint layout)."""
+  A scanned stack runs the first depth - 1 layers as a scan and that layer apart
+  (layers.Stack._scan_then_row_tail)."""
   width, depth, heads, kv_heads, mlp = {
       "7B": (4096, 32, 32, 32, 11008),
       "13B": (5120, 40, 40, 40, 13824),
       "1B": (2048, 16, 16, 16, 5632),  # TinyLlama-like width, MHA
   }[size]
   return dict(vocab_size=32064, width=width, depth=depth, heads=heads, kv_heads=kv_heads,
-              mlp_dim=mlp, rope_theta=10000.0, norm_eps=1e-5, reasoning_layer=2, matmul="",
-              prune_last_layer=True, prune_tail="slice", scan_unroll=False, fused_gate_up=False)
+              mlp_dim=mlp, rope_theta=10000.0, norm_eps=1e-5, reasoning_layer=2,
+              prune_last_layer=True)
 
 
 def dit(size: str = "B") -> dict:
   """CogACT DiT action-head sizes (SPEC §1.4)."""
   width, depth, heads = {"S": (384, 6, 4), "B": (768, 12, 12), "L": (1024, 24, 16)}[size]
-  # fused_qkv: one q/k/v projection per layer (one GEMM launch instead of three; the layout
-  # layers.fuse_qkv converts separate-projection params to). The unrolled inference program
-  # always uses it: Policy fuses the trained params at load (policy.inference_config).
-  # kernel: "pallas" runs each block as four Pallas (Triton) kernels at inference
-  # (model/fused_dit.py; no backward pass, so training needs "xla").
-  # attention: the heads' attention implementation; "" means model.attention's. "reduce" writes
-  # it without GEMMs (layers.reduce_attention), for their ~20-token sequences.
-  return dict(width=width, depth=depth, heads=heads, mlp_ratio=4, fused_qkv=False, kernel="xla",
-              attention="")
+  return dict(width=width, depth=depth, heads=heads, mlp_ratio=4)
 
 
 def base_config() -> ConfigDict:
@@ -124,41 +97,25 @@ def base_config() -> ConfigDict:
   m.action_dim = 7
   m.horizon = 16  # current action + 15 future ones
   m.router_layernorm = False
-  m.dtype = "bfloat16"  # compute dtype; params and optimizer state stay float32
+  # Compute dtype; params and Adam's second moment stay float32. With a low-precision dtype the
+  # optimizer state also holds the layer kernels in it, cast by the update (step.kernel_shadow).
+  m.dtype = "bfloat16"
   m.scan_layers = True
-  # With scan_layers: unroll each scan fully. Same params (stacked), a straight-line program;
-  # the unrolled inference program without one argument per layer (docs/inference.md).
+  # With scan_layers: unroll each scan of the train step fully. The same params (stacked) and
+  # math as a straight-line program: no per-layer loop, slicing or zero-filled residual stacks,
+  # at the price of a longer compile. Trainer.init runs the rolled model (step.rolled_config).
   m.scan_unroll = False
-  # Train step: cast the scanned layers' float32 kernels to model.dtype once per step, outside
-  # the scans, instead of in every layer of the forward and again in the rematerialised
-  # backward (the same values and gradients; one bf16 copy of those kernels lives during the
-  # step). Issue 8's profile: 1,150 such casts, 14 ms of a 376 ms step (docs/benchmarks.md).
-  m.cast_kernels_once = False
-  # Train step: keep that bf16 copy in the optimizer state instead, cast from the new params in
-  # the optimizer update (step.kernel_shadow), so no pass reads the float32 stacks only to cast
-  # them. Same loss, gradients and params as cast_kernels_once, bit for bit; the copy persists
-  # between steps and is checkpointed with the state (+2 bytes per stacked kernel parameter).
-  m.kernel_shadow = False
-  # The towers' and the LLM's q/k/v as one [D, 3, N, H] projection per layer (layers.fuse_qkv's
-  # layout); the LLM's only where it has as many kv heads as heads (llm.fuses_qkv). The
-  # unrolled inference program and fp8 inference turn it on and Policy fuses the trained
-  # params at load; training keeps separate projections (the checkpoint layout).
-  m.fused_qkv = False
   # none | nothing_saveable | dots | dots_attention | dots_attention_norms | qkv_proj_out |
   # everything_saveable (layers.REMAT_POLICIES: dots_attention also keeps cuDNN attention's
   # forward outputs, dots_attention_norms the pre-norm outputs too)
   m.remat = "nothing_saveable"
-  # xla | cudnn | reduce. cudnn: cuDNN flash attention where it takes the call (bf16 on a GPU;
+  # xla | cudnn. cudnn: cuDNN flash attention where it takes the call (bf16 on a GPU;
   # anything else, CPU included, runs the XLA path bit for bit). On an H100 it made the 7B-width
   # train step 12% faster and batch-1 inference 1.7 ms faster (docs/benchmarks.md, session 10).
   m.attention = "cudnn"
-  # Batch-1 inference runs only the routed head: "select" picks its weights and runs one
-  # straight-line DDIM program; "cond" a lax.cond over the two heads' programs (damvla.predict).
-  m.routed_head = "cond"
   m.diffusion = ConfigDict(dict(
       train_steps=100, schedule="squaredcos_cap_v2", repeated_steps=4, cfg_dropout=0.1,
-      cfg_scale=1.5, ddim_steps=10, clip_denoised=False,
-      ddim_unroll=False))  # inference unrolls the DDIM loop (damvla_jax.policy.inference_config)
+      cfg_scale=1.5, ddim_steps=10, clip_denoised=False))
 
   # Ablation switches (the paper's Table 6).
   c.ablation = ConfigDict(dict(
@@ -177,7 +134,10 @@ def base_config() -> ConfigDict:
   c.optim = ConfigDict(dict(lr=2e-5, weight_decay=0.0, b1=0.9, b2=0.999, eps=1e-8,
                             grad_clip=1.0, warmup_steps=0, freeze="",
                             decay="constant", final_lr_ratio=0.1,
-                            mu_dtype="",  # "" = the params' dtype; "bfloat16": big_vision's option
+                            # Adam's first moment: "" = the params' dtype (float32, the paper's
+                            # recipe); "bfloat16" halves its bytes (big_vision's option; the
+                            # bridge and vla_1b configs' default, docs/training.md)
+                            mu_dtype="",
                             # > 0: keep an exponential moving average of the params (float32,
                             # warmed up: step.ema_decay); checkpoints' params/ item, which
                             # policies and init_from read, is then the EMA.
@@ -296,6 +256,45 @@ def apply_overrides(config: ConfigDict, overrides: Sequence[str]) -> ConfigDict:
 
 def load_config(name: str, overrides: Sequence[str] = ()) -> ConfigDict:
   return apply_overrides(get_config(name), overrides)
+
+
+# Fields older checkpoints' config.json may hold that this code no longer has. Each chose how the
+# same model was lowered (now fixed, automatic or derived by policy.inference_layout), so a stored
+# config that holds one is read without it.
+REMOVED_KEYS = frozenset({
+    "model.cast_kernels_once", "model.kernel_shadow", "model.routed_head", "model.fused_qkv",
+    "model.head.kernel", "model.head.attention", "model.head.fused_qkv", "model.llm.matmul",
+    "model.llm.prune_tail", "model.llm.scan_unroll", "model.llm.fused_gate_up",
+    "model.diffusion.ddim_unroll"})
+
+
+def drop_removed_keys(stored: Mapping) -> dict:
+  """A stored config dict (config.json) without the REMOVED_KEYS it holds."""
+  def walk(d, prefix):
+    return {k: walk(v, f"{prefix}{k}.") if isinstance(v, Mapping) else v
+            for k, v in d.items() if f"{prefix}{k}" not in REMOVED_KEYS}
+  return walk(stored, "")
+
+
+def stored_config(stored: Mapping) -> ConfigDict:
+  """The ConfigDict of a stored config dict (a checkpoint's or workdir's config.json): its
+  values over base_config()'s, so fields added since it was written take their defaults and
+  REMOVED_KEYS are dropped. Lists come back as tuples where the field is a tuple."""
+  c = base_config()
+
+  def merge(node: ConfigDict, d: Mapping):
+    for k, v in d.items():
+      if isinstance(v, Mapping):
+        if k in node and isinstance(node[k], ConfigDict):
+          merge(node[k], v)
+        else:
+          node[k] = ConfigDict(dict(v))
+      elif k in node and isinstance(node[k], tuple) and isinstance(v, list):
+        node[k] = tuple(v)
+      else:
+        node[k] = v
+  merge(c, drop_removed_keys(stored))
+  return c
 
 
 def split_argv(argv: Sequence[str]) -> tuple[str | None, list[str], list[str]]:

@@ -565,7 +565,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
           "the next call resumes it")
       entry = {"variant": v, "seed": seed, "step": last["step"], **prov, "train": last}
       if eval_unfinished:  # where it stands (success with the ensemble only); not summarised
-        policy = policy_lib.Policy.from_checkpoint(str(run_dir), unroll=False)
+        policy = policy_lib.Policy.from_checkpoint(str(run_dir))
         entry["eval"] = eval_lib.evaluate(policy, "all", episodes, eval_seed, config.model.image_size,
                                           config.eval_max_steps, batch_size=eval_batch)
         log(f"{v} seed {seed} at step {last['step']}: success {entry['eval']['average']:.3f}")
@@ -576,9 +576,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
       from damvla_jax import logging_utils
       rows = [r for r in logging_utils.read_metrics(str(run_dir)) if "loss" in r]
       last = rows[-1] if rows else {}
-    # Scanned inference program: for this small model the unrolled one compiles for over a
-    # minute (docs/results.md) and saves little per step.
-    policy = policy_lib.Policy.from_checkpoint(str(run_dir), unroll=False)
+    policy = policy_lib.Policy.from_checkpoint(str(run_dir))
     t1 = time.time()
     eval_times: dict[str, float] = {}
     ev = eval_lib.evaluate(policy, "all", episodes, eval_seed, config.model.image_size,

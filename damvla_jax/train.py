@@ -34,7 +34,7 @@ from damvla_jax import step as step_lib
 # "another experiment".
 MAY_DIFFER = ("num_steps", "log_every", "checkpoint_every", "keep_checkpoints", "eval_every",
               "eval_episodes", "eval_max_steps", "mesh", "data.num_workers", "init_from",
-              "model.remat", "model.scan_unroll", "model.llm.scan_unroll")
+              "model.remat", "model.scan_unroll")
 
 
 STOP_CHECK_EVERY = 10  # steps between looks at the clock (train(stop_at=...))
@@ -90,12 +90,6 @@ def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | Non
   run) and "finished" (False when stopped at the wall-clock time `stop_at`, time.time()'s
   clock, after checkpointing: running it again resumes there)."""
   workdir = os.path.abspath(os.path.expanduser(workdir))
-  if config.model.head.get("kernel", "xla") != "xla":
-    raise ValueError(f"model.head.kernel={config.model.head.kernel!r} is an inference kernel "
-                     "(no backward pass); train with model.head.kernel=xla")
-  if config.model.llm.get("matmul", ""):
-    raise ValueError(f"model.llm.matmul={config.model.llm.matmul!r} is an inference layout (float8 "
-                     "weights converted from trained ones); train with model.llm.matmul=''")
   is_main = jax.process_index() == 0
   prepare_workdir(workdir, config, overwrite=overwrite, is_main=is_main)
   if jax.process_count() > 1:
@@ -140,7 +134,7 @@ def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | Non
   log.info(f"damvla_jax.train: config={config.name} workdir={workdir} mesh={dict(mesh.shape)} "
            f"{distributed.describe()}")
   if start is not None:
-    state, data_state = ckpt.restore(start, abstract_state)
+    state, data_state = restore_state(ckpt, start, trainer, abstract_state)
     data_iter.set_state(data_state)
     log.info(f"resumed from {ckpt.directory}/{start} (data iterator at {_short(data_state)})")
   elif config.init_from:
@@ -230,7 +224,7 @@ def prepare_workdir(workdir: str, config, *, overwrite: bool, is_main: bool) -> 
   new = json.loads(json.dumps(config.to_dict()))
   if os.path.exists(path):
     with open(path) as f:
-      old = json.load(f)
+      old = config_lib.drop_removed_keys(json.load(f))
     diff = config_differences(old, new)
     if diff and not overwrite:
       shown = ", ".join(f"{k}: {_flat(old).get(k, '<absent>')!r} -> {_flat(new).get(k, '<absent>')!r}"
@@ -246,6 +240,23 @@ def prepare_workdir(workdir: str, config, *, overwrite: bool, is_main: bool) -> 
           os.remove(os.path.join(workdir, name))
   if is_main:
     fileio.atomic_write_json(path, new, indent=2, sort_keys=True)
+
+
+def restore_state(ckpt, step: int, trainer, abstract_state):
+  """(state, data_state) of checkpoint `step`. A low-precision run's state saved before the
+  kernel shadow was automatic has none: it is restored without it and given the shadow of its
+  params, which is what the update would have written (step.Trainer.with_kernel_shadow)."""
+  try:
+    return ckpt.restore(step, abstract_state)
+  except (ValueError, KeyError, TypeError) as error:
+    if not isinstance(abstract_state.opt_state, step_lib.KernelShadowState):
+      raise
+    legacy = abstract_state.replace(opt_state=abstract_state.opt_state.inner)
+    try:
+      state, data_state = ckpt.restore(step, legacy)
+    except (ValueError, KeyError, TypeError):
+      raise error from None
+    return trainer.with_kernel_shadow(state), data_state
 
 
 def local_rows(batch_sharding, batch_size: int) -> np.ndarray:

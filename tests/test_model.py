@@ -1,5 +1,7 @@
 """Model structure, latents, routing and the ablation switches (SPEC §1.1-1.4, §1.9)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -11,6 +13,7 @@ import flax.linen as nn
 
 from damvla_jax import batch as B, config as C, losses, step
 from damvla_jax.model import damvla, llm, router
+from damvla_jax.model.layout import Layout
 
 
 def make(overrides=()):
@@ -194,7 +197,7 @@ def test_cfg_dropout_uses_the_null_vector(debug):
 
 
 def test_fused_qkv_dit_equals_separate_projections():
-  """model.head.fused_qkv: one [E, 3, N, H] projection per layer; layers.fuse_qkv maps the
+  """Layout.fused_qkv in a head: one [E, 3, N, H] projection per layer; layers.fuse_qkv maps the
   separate q / k / v params onto it (here the scanned training layout, the one Policy converts
   before unstacking) and the output is the same."""
   from damvla_jax.model import dit, layers
@@ -218,25 +221,24 @@ def test_fused_qkv_dit_equals_separate_projections():
 
 
 def test_fused_qkv_llm_and_towers_equal_separate_projections():
-  """model.fused_qkv (the unrolled inference layout): the LLM without grouped-query attention
-  and the vision towers read one q/k/v projection per layer; fuse_qkv maps the trained
-  params onto it and the whole VLM's latents are the same. GQA LLMs keep theirs."""
+  """Layout.fused_qkv (the unrolled inference layout): the LLM without grouped-query attention,
+  the vision towers and the heads read one q/k/v projection per layer; fuse_qkv maps the
+  trained params onto it and the whole VLM's latents are the same. GQA LLMs keep theirs."""
   from damvla_jax.model import layers
-  over = ["--config.model.llm.kv_heads=4", "--config.model.scan_layers=false"]
-  cfg = C.load_config("debug", over)
-  fcfg = C.load_config("debug", over + ["--config.model.fused_qkv=true"])
-  assert llm.fuses_qkv(fcfg.model) and not llm.fuses_qkv(cfg.model)
-  assert not llm.fuses_qkv(C.load_config("debug", ["--config.model.fused_qkv=true"]).model)  # GQA
-  assert llm.fuses_qkv(C.load_config("debug", over + ["--config.model.fused_qkv=true",
-                                                      "--config.model.llm.matmul=fp8"]).model)
-  sep, fused = damvla.build_model(cfg), damvla.build_model(fcfg)
+  cfg = C.load_config("debug", ["--config.model.llm.kv_heads=4", "--config.model.scan_layers=false"])
+  flat, fused_layout = Layout(scan_layers=False), Layout(scan_layers=False, fused_qkv=True)
+  assert llm.fuses_qkv(cfg.model, fused_layout) and not llm.fuses_qkv(cfg.model, flat)
+  assert not llm.fuses_qkv(C.load_config("debug").model, fused_layout)  # GQA
+  assert llm.fuses_qkv(cfg.model, Layout(fused_qkv=True, llm_matmul="fp8"))
+  sep, fused = damvla.build_model(cfg), damvla.build_model(cfg, fused_layout)
   inputs = damvla.init_inputs(cfg, 2)
   params = nn.meta.unbox(sep.init(jax.random.key(0), *inputs)["params"])
-  converted = {k: layers.fuse_qkv(v) if k in ("vision", "llm") else v for k, v in params.items()}
+  converted = {k: layers.fuse_qkv(v) for k, v in params.items()}
   want = jax.tree.map(jnp.shape, nn.meta.unbox(jax.eval_shape(fused.init, jax.random.key(1), *inputs)["params"]))
   assert jax.tree.map(jnp.shape, converted) == want
   assert "qkv" in converted["llm"]["layers"]["layers_0"]["block"]["attn"]
   assert "qkv" in converted["vision"]["dino"]["blocks"]["layers_0"]["block"]["attn"]
+  assert "qkv" in converted["arm_head"]["blocks"]["layers_0"]["block"]["attn"]
   rng = np.random.default_rng(0)
   images = jnp.asarray(rng.integers(0, 256, inputs[0].shape), jnp.uint8)
   tokens = jnp.asarray(rng.integers(3, 500, inputs[1].shape), jnp.int32)
@@ -276,54 +278,6 @@ def test_even_length_attention_pads_odd_lengths_without_changing_the_result(t, s
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
-@pytest.mark.parametrize("t,s,n,k,causal,masked", [(21, 21, 4, 4, False, True),   # keys masked
-                                                   (9, 9, 4, 2, True, False)])    # causal, GQA
-def test_reduce_attention_matches_dot_product_attention(t, s, n, k, causal, masked):
-  """The GEMM-free attention of the heads (layers.reduce_attention: products and sums only)
-  gives XLA's dot_product_attention outputs and gradients, masks and GQA included; and the
-  traced program has no dot_general in it."""
-  from damvla_jax.model import layers
-  rng = np.random.default_rng(t * 10 + s)
-  q, kk, v = (jnp.asarray(rng.normal(size=sh), jnp.float32)
-              for sh in ((2, t, n, 8), (2, s, k, 8), (2, s, k, 8)))
-  km = jnp.asarray(rng.random((2, s)) > 0.3).at[:, 0].set(True) if masked else None
-  ref = lambda q, kk, v: layers.attention_op(q, kk, v, causal=causal, implementation="xla", key_mask=km)
-  red = lambda q, kk, v: layers.attention_op(q, kk, v, causal=causal, implementation="reduce", key_mask=km)
-  np.testing.assert_allclose(red(q, kk, v), ref(q, kk, v), atol=1e-6)
-  assert "dot_general" not in str(jax.make_jaxpr(red)(q, kk, v))
-  w = jnp.asarray(rng.normal(size=(2, t, n, 8)), jnp.float32)
-  loss = lambda f: (lambda *a: jnp.sum(f(*a) * w))
-  for got, want in zip(jax.grad(loss(red), argnums=(0, 1, 2))(q, kk, v),
-                       jax.grad(loss(ref), argnums=(0, 1, 2))(q, kk, v)):
-    np.testing.assert_allclose(got, want, atol=1e-5)
-
-
-def test_head_attention_override_changes_only_how_the_heads_attend():
-  """model.head.attention=reduce: the same head params and the same noise predictions (every
-  param perturbed, so the zero-initialised output layer does not hide a difference), with and
-  without a key mask; the LLM's and towers' attention stays model.attention's."""
-  from damvla_jax.model import dit
-  cfg = C.load_config("debug")
-  red_cfg = C.load_config("debug", ["--config.model.head.attention=reduce"])
-  assert dit.make_head(red_cfg.model, 4, "h").attention == "reduce"
-  assert dit.make_head(cfg.model, 4, "h").attention == cfg.model.attention == "cudnn"
-  rng = np.random.default_rng(0)
-  b, h, a = 2, cfg.model.horizon, cfg.model.action_dim
-  x, f = jnp.asarray(rng.normal(size=(b, h, a)), jnp.float32), jnp.asarray(rng.normal(size=(b, 32)), jnp.float32)
-  vis = jnp.asarray(rng.normal(size=(b, 4, 16)), jnp.float32)
-  t = jnp.asarray([3, 70])
-  head, red = dit.make_head(cfg.model, 4, "h"), dit.make_head(red_cfg.model, 4, "h")
-  params = head.init(jax.random.key(0), x, t, f, vis)["params"]
-  leaves, tree = jax.tree.flatten(params)
-  params = jax.tree.unflatten(tree, [p + 0.05 * jnp.asarray(rng.normal(size=p.shape), p.dtype) for p in leaves])
-  km = jnp.ones((b, 1 + 4 + h), bool).at[1, 2:4].set(False)
-  for mask in (None, km):
-    want = head.apply({"params": params}, x, t, f, vis, key_mask=mask)
-    got = red.apply({"params": params}, x, t, f, vis, key_mask=mask)
-    assert float(jnp.abs(want).mean()) > 1e-2
-    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)
-
-
 def test_fp8_matmul_is_one_product_of_row_and_column_scaled_fp8_operands():
   """layers.fp8_matmul: exactly (x_q * s_row) @ (w_q * s_col)^T, each e4m3 value within its
   rounding (2^-4 relative) of the input, and one outlier token leaves the others' precision."""
@@ -353,12 +307,11 @@ def test_fp8_matmul_is_one_product_of_row_and_column_scaled_fp8_operands():
 
 
 def test_fp8_llm_runs_fp8_products_on_converted_params_and_fails_clearly_otherwise():
-  """model.llm.matmul=fp8: every decoder projection is a float8 x float8 dot_general on params
+  """Layout.llm_matmul=fp8: every decoder projection is a float8 x float8 dot_general on params
   layers.quantize_fp8 converts; outputs stay near the float model's; unconverted params fail."""
   from damvla_jax.model import layers
   cfg = C.load_config("debug")
-  cfg8 = C.load_config("debug", ["--config.model.llm.matmul=fp8"])
-  m, m8 = llm.make_llm(cfg.model), llm.make_llm(cfg8.model)
+  m, m8 = llm.make_llm(cfg.model), llm.make_llm(cfg.model, layout=Layout(llm_matmul="fp8"))
   tok = jax.random.randint(jax.random.key(1), (2, 12), 0, 1000)
   p = nn.meta.unbox(m.init(jax.random.key(0), tok)["params"])
   target = nn.meta.unbox(jax.eval_shape(lambda: m8.init(jax.random.key(0), tok)["params"]))
@@ -375,12 +328,6 @@ def test_fp8_llm_runs_fp8_products_on_converted_params_and_fails_clearly_otherwi
   text = jax.jit(lambda p_, t: m8.apply({"params": p_}, t)).lower(p8, tok).as_text()
   f8_dots = [l for l in text.splitlines() if "dot_general" in l and "xf8E4M3FN>, tensor" in l]
   assert len(f8_dots) == 7, f8_dots  # q k v o gate up down, once in the scanned layer body
-  # "fp8_unfused": the quantized activations materialised before each GEMM, the same values
-  cfg_u = C.load_config("debug", ["--config.model.llm.matmul=fp8_unfused"])
-  m_u = llm.make_llm(cfg_u.model)
-  np.testing.assert_array_equal(np.asarray(m_u.apply({"params": p8}, tok)[0]), h8.astype(np.float32))
-  text_u = jax.jit(lambda p_, t: m_u.apply({"params": p_}, t)).lower(p8, tok).as_text()
-  assert text_u.count("optimization_barrier") >= 4 > text.count("optimization_barrier")
   with pytest.raises(ValueError, match="quantize_fp8"):
     m8.apply({"params": p}, tok)
   broken = jax.tree.map(lambda x: x, p)
@@ -390,17 +337,16 @@ def test_fp8_llm_runs_fp8_products_on_converted_params_and_fails_clearly_otherwi
 
 
 def test_fused_projections_equal_separate_ones_float_and_fp8():
-  """llm.fused_gate_up and fused q/k/v, in float and fp8: layers.fuse_gate_up / fuse_qkv map
+  """Layout.fused_gate_up and fused q/k/v, in float and fp8: layers.fuse_gate_up / fuse_qkv map
   separate projections (fp8: quantized kernels and their column scales, joined without
   requantizing) onto one projection each, and the LLM's output is the same. The fp8 layer body
   then holds 4 fp8 products (qkv, o, gate_up, down), not 7: nothing left for XLA's dot merger
   to concatenate on every call. Projections of different shapes (GQA) do not fuse."""
   from damvla_jax.model import layers
-  mha = ["--config.model.llm.kv_heads=4"]
-  fuse = ["--config.model.fused_qkv=true", "--config.model.llm.fused_gate_up=true"]
-  fp8 = ["--config.model.llm.matmul=fp8"]
-  make = lambda over: llm.make_llm(C.load_config("debug", mha + over).model)
-  m, mf, m8, m8f = make([]), make(fuse), make(fp8), make(fp8 + fuse)
+  mha = C.load_config("debug", ["--config.model.llm.kv_heads=4"]).model
+  fuse = dict(fused_qkv=True, fused_gate_up=True)
+  make = lambda **kw: llm.make_llm(mha, layout=Layout(**kw))
+  m, mf, m8, m8f = make(), make(**fuse), make(llm_matmul="fp8"), make(llm_matmul="fp8", **fuse)
   tok = jax.random.randint(jax.random.key(1), (2, 12), 0, 1000)
   shapes = lambda mod: nn.meta.unbox(jax.eval_shape(lambda: mod.init(jax.random.key(0), tok)["params"]))
   p = nn.meta.unbox(m.init(jax.random.key(0), tok)["params"])
@@ -431,50 +377,6 @@ def test_fused_projections_equal_separate_ones_float_and_fp8():
   gqa = nn.meta.unbox(llm.make_llm(C.load_config("debug").model).init(jax.random.key(0), tok)["params"])
   with pytest.raises(ValueError, match="grouped-query attention"):
     layers.fuse_qkv(gqa)
-
-
-def test_cast_kernels_once_gives_the_same_loss_and_gradients_with_bf16_layer_stacks():
-  """model.cast_kernels_once: the scanned stacks' kernels enter the model as bf16 (cast once,
-  outside the scans) and the output and every gradient are bit for bit those of casting inside
-  each layer (the scanned, rematerialised bf16 LLM; the full model's tree for the structure)."""
-  from damvla_jax.model import layers
-  cfg = C.load_config("debug", ["--config.model.dtype=bfloat16", "--config.model.remat=dots"])
-  model = damvla.build_model(cfg)
-  abstract = jax.eval_shape(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(cfg, 1))["params"]),
-                            jax.random.key(0))
-  cast = jax.eval_shape(lambda q: layers.cast_stacked_kernels(q, "bfloat16"), abstract)
-  assert cast["llm"]["layers"]["layers"]["block"]["mlp"]["up"]["dense"]["kernel"].dtype == jnp.bfloat16
-  assert cast["vision"]["dino"]["blocks"]["layers"]["block"]["attn"]["q"]["dense"]["kernel"].dtype == jnp.bfloat16
-  assert cast["llm"]["layers"]["layers"]["block"]["norm1"]["scale"].dtype == jnp.float32  # norms stay
-  assert cast["llm"]["embed"]["embedding"].dtype == jnp.float32  # outside the stacks: as is
-  assert cast["router"]["fc"]["dense"]["kernel"].dtype == jnp.float32
-  # model.scan_layers=False: the unrolled layers (layers_<i>) are stacks too
-  flat = C.load_config("debug", ["--config.model.dtype=bfloat16", "--config.model.scan_layers=false"])
-  fm = damvla.build_model(flat)
-  fcast = jax.eval_shape(lambda r: layers.cast_stacked_kernels(nn.meta.unbox(
-      fm.init(r, *damvla.init_inputs(flat, 1))["params"]), "bfloat16"), jax.random.key(0))
-  assert fcast["vision"]["dino"]["blocks"]["layers_1"]["block"]["attn"]["q"]["dense"]["kernel"].dtype == jnp.bfloat16
-  assert fcast["llm"]["layers"]["layers_0"]["block"]["mlp"]["up"]["dense"]["kernel"].dtype == jnp.bfloat16
-  assert fcast["llm"]["layers"]["layers_0"]["block"]["norm1"]["scale"].dtype == jnp.float32
-  assert fcast["llm"]["embed"]["embedding"].dtype == jnp.float32
-  lm = llm.make_llm(cfg.model)
-  tok = jax.random.randint(jax.random.key(1), (2, 12), 0, 1000)
-  p = nn.meta.unbox(lm.init(jax.random.key(0), tok)["params"])
-
-  def run(cast_once):
-    f = lambda q: jnp.sum(jnp.square(lm.apply(
-        {"params": layers.cast_stacked_kernels(q, "bfloat16") if cast_once else q}, tok)[0].astype(jnp.float32)))
-    return jax.jit(jax.value_and_grad(f))(p)
-  (loss_a, grads_a), (loss_b, grads_b) = run(False), run(True)
-  assert float(loss_a) == float(loss_b)
-  jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), grads_a, grads_b)
-  assert jax.tree.map(lambda g: g.dtype, grads_b) == jax.tree.map(lambda q: q.dtype, p)
-  # the scanned layers' loop now closes over bf16 kernel stacks: no float32 [L, D, F] enters it
-  jaxpr = jax.make_jaxpr(lambda q: lm.apply({"params": layers.cast_stacked_kernels(q, "bfloat16")}, tok))(p)
-  stacked_in = [v.aval for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan" for v in e.invars
-                if getattr(v.aval, "ndim", 0) == 3]
-  assert any(a.dtype == jnp.bfloat16 for a in stacked_in)
-  assert not any(a.dtype == jnp.float32 and a.shape[0] == cfg.model.llm.depth for a in stacked_in)
 
 
 def _count_eqns(jaxpr, pred) -> int:
@@ -536,14 +438,10 @@ def test_remat_dots_attention_runs_the_cudnn_attention_forward_once(monkeypatch)
 @pytest.mark.parametrize("overrides", [
     # scanned and rematerialised, f_rea from the pruned layer itself
     ["--config.model.llm.reasoning_layer=3", "--config.model.remat=dots"],
-    # the same through one scan with a cond in its last iteration (model.llm.prune_tail=cond)
-    ["--config.model.llm.reasoning_layer=3", "--config.model.remat=dots",
-     "--config.model.llm.prune_tail=cond"],
     ["--config.model.scan_layers=false"],  # unrolled, f_rea from layer 2
+    # every scan unrolled and q / k / v fused (Layout.fused_qkv)
     ["--config.model.scan_unroll=true", "--config.model.remat=dots_attention_norms",
-     "--config.model.fused_qkv=true", "--config.model.llm.kv_heads=4"],
-    # the LLM's scan alone unrolled (model.llm.scan_unroll), the slice tail unrolled with it
-    ["--config.model.llm.scan_unroll=true", "--config.model.remat=dots_attention_norms"],
+     "--config.model.llm.kv_heads=4", "fused_qkv"],
 ])
 def test_pruned_last_llm_layer_gives_the_same_latents_and_gradients(overrides):
   """llm.prune_last_layer (the default): the last decoder layer computes only f_rea's and f_cog's
@@ -551,9 +449,13 @@ def test_pruned_last_llm_layer_gives_the_same_latents_and_gradients(overrides):
   scanned and unrolled layers, remat on and off, fused q/k/v: the latents and every gradient
   are those of the full last layer (to float32 reassociation), with fewer dot FLOPs."""
   from damvla_jax import flops
+  fused = "fused_qkv" in overrides
+  overrides = [o for o in overrides if o != "fused_qkv"]
   cfg = C.load_config("debug", overrides)
-  pruned = llm.make_llm(cfg.model)
-  full = llm.make_llm(C.load_config("debug", overrides + ["--config.model.llm.prune_last_layer=false"]).model)
+  layout = dataclasses.replace(Layout.of(cfg.model), fused_qkv=fused)
+  pruned = llm.make_llm(cfg.model, layout=layout)
+  full = llm.make_llm(C.load_config("debug", overrides + ["--config.model.llm.prune_last_layer=false"]).model,
+                      layout=layout)
   b, n, d = 3, 7, cfg.model.llm.width
   vis = jax.random.normal(jax.random.key(1), (b, 5, d))
   tokens = jax.random.randint(jax.random.key(2), (b, n), 0, 1000)
@@ -572,33 +474,3 @@ def test_pruned_last_llm_layer_gives_the_same_latents_and_gradients(overrides):
   rel = jax.tree.map(lambda a, c: float(jnp.max(jnp.abs(a - c)) / (jnp.max(jnp.abs(c)) + 1e-12)), ga, gb)
   assert max(jax.tree.leaves(rel)) < 1e-5, rel
   assert fa < fb
-
-
-def test_prune_tail_cond_reads_and_writes_the_stacked_params_in_place():
-  """With prune_tail=cond the scanned pruned LLM runs every layer in one scan over the stacked
-  params: the compiled gradient program holds no [depth - 1, ...] slice of a stack (a trunk
-  copied out of the params each step, or a trunk gradient concatenated with the last
-  layer's), only the depth-long stacks themselves. The default (slice) holds such slices."""
-  import re
-  base = ["--config.model.llm.depth=4", "--config.model.remat=dots"]
-  cfg = C.load_config("debug", base + ["--config.model.llm.prune_tail=cond"])
-  m, l = llm.make_llm(cfg.model), cfg.model.llm
-  b, n = 2, 6
-  vis = jnp.ones((b, 5, l.width))
-  tokens = jnp.ones((b, n), jnp.int32)
-  mask = jnp.arange(n)[None] < jnp.array([[6], [3]])
-  params = jax.jit(lambda k: m.init(k, vis, tokens, mask, method=llm.Llama.latents))(
-      jax.random.key(0))["params"]
-  loss = lambda p: sum(jnp.sum(x) for x in m.apply({"params": p}, vis, tokens, mask,
-                                                   method=llm.Llama.latents))
-  hlo = jax.jit(jax.grad(loss)).lower(params).compile().as_text()
-  stack = lambda d: re.compile(rf"\[{d},({l.width}|{l.mlp_dim}),")
-  assert stack(l.depth).search(hlo)
-  assert not stack(l.depth - 1).search(hlo), stack(l.depth - 1).search(hlo).group(0)
-  sliced = llm.make_llm(C.load_config("debug", base).model)
-  loss_s = lambda p: sum(jnp.sum(x) for x in sliced.apply({"params": p}, vis, tokens, mask,
-                                                          method=llm.Llama.latents))
-  assert stack(l.depth - 1).search(jax.jit(jax.grad(loss_s)).lower(params).compile().as_text())
-  bad = llm.make_llm(C.load_config("debug", ["--config.model.llm.prune_tail=scan"]).model)
-  with pytest.raises(ValueError, match=r"row_tail='scan' \(model.llm.prune_tail\); expected cond or slice"):
-    bad.init(jax.random.key(0), vis, tokens, mask, method=llm.Llama.latents)

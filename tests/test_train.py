@@ -115,7 +115,6 @@ def test_lowering_choices_may_differ_on_resume_and_the_experiment_may_not():
   old = json.loads(json.dumps(config_lib.load_config("debug").to_dict()))
   fast = config_lib.load_config("debug", ["--config.model.remat=dots_attention_norms",
                                           "--config.model.scan_unroll=true",
-                                          "--config.model.llm.scan_unroll=true",
                                           "--config.num_steps=9"])
   assert train.config_differences(old, json.loads(json.dumps(fast.to_dict()))) == []
   other = config_lib.load_config("debug", ["--config.model.scan_unroll=true",
@@ -214,13 +213,14 @@ def checkpoints_assets(workdir):
   return checkpoints.load_assets(workdir)
 
 
-@pytest.mark.parametrize("override,match", [
-    ("--config.model.llm.matmul=fp8", "model.llm.matmul='fp8' is an inference layout"),
-    ("--config.model.head.kernel=pallas", "model.head.kernel='pallas' is an inference kernel")])
-def test_inference_only_layouts_refuse_to_train(tmp_path, override, match):
-  """Inference-only switches fail at once, naming the field, and write nothing."""
+def test_a_workdir_written_before_fields_were_removed_resumes(tmp_path):
+  """config.json of a run from before REMOVED_KEYS went (lowering switches now fixed or
+  automatic) is not "another experiment"."""
   from damvla_jax import config as config_lib, train
-  config = config_lib.load_config("debug", [override, "--config.data.name=synthetic"])
-  with pytest.raises(ValueError, match=match):
-    train.train(config, str(tmp_path / "wd"))
-  assert not (tmp_path / "wd").exists()
+  config = config_lib.load_config("debug")
+  old = json.loads(json.dumps(config.to_dict()))
+  old["model"].update(kernel_shadow=False, cast_kernels_once=False, routed_head="cond")
+  old["model"]["llm"].update(matmul="", prune_tail="slice", scan_unroll=False)
+  (tmp_path / "config.json").write_text(json.dumps(old))
+  train.prepare_workdir(str(tmp_path), config, overwrite=False, is_main=True)
+  assert "kernel_shadow" not in json.loads((tmp_path / "config.json").read_text())["model"]

@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-from damvla_jax.model import fused_dit
 from damvla_jax.model.layers import Dense, Norm, Stack, _dtype, partitioned
+from damvla_jax.model.layout import Layout
 
 
 def timestep_embedding(t: jax.Array, dim: int = 256, max_period: float = 10000.0) -> jax.Array:
@@ -34,10 +34,9 @@ def timestep_embedding(t: jax.Array, dim: int = 256, max_period: float = 10000.0
 class DiT(nn.Module):
   """Predicts the noise of a noisy action chunk.
 
-  __call__(x_t [B, H, A], t int[B], f_cog [B, Dc], vis [B, V, Dv] | None, drop bool[B],
-           key_mask bool[B, 1 + V + H] | None) -> eps [B, H, A] float32.
-  `drop` replaces f_cog by the null vector (CFG); `key_mask` hides tokens from attention
-  (padding: damvla.routed_head_inputs runs the arm head at the gripper head's length).
+  __call__(x_t [B, H, A], t int[B], f_cog [B, Dc], vis [B, V, Dv] | None, drop bool[B])
+    -> eps [B, H, A] float32.
+  `drop` replaces f_cog by the null vector (CFG).
   """
   width: int
   depth: int
@@ -52,10 +51,9 @@ class DiT(nn.Module):
   remat: str = "none"
   attention: str = "xla"
   fused_qkv: bool = False
-  kernel: str = "xla"  # xla | pallas (the blocks as four Pallas kernels each: fused_dit.py)
 
   @nn.compact
-  def __call__(self, x_t, t, f_cog, vis=None, drop=None, key_mask=None):
+  def __call__(self, x_t, t, f_cog, vis=None, drop=None):
     dense = lambda f, name, **kw: Dense(f, kernel_axes=("act_in", "act_out"), dtype=self.dtype,
                                         name=name, **kw)
     null = self.param("null_cond", partitioned(nn.initializers.normal(0.02), (None,)), (f_cog.shape[-1],))
@@ -78,26 +76,16 @@ class DiT(nn.Module):
     block = dict(num_heads=self.heads, mlp_dim=self.mlp_ratio * self.width,
                  norm="layernorm_noaffine", norm_eps=1e-6, mlp="gelu_tanh", use_bias=True,
                  attention=self.attention, fused_qkv=self.fused_qkv, dtype=self.dtype)
-    if self.kernel == "pallas" and not self.is_initializing():
-      if key_mask is not None:
-        raise ValueError("model.head.kernel=pallas takes no key mask; use model.routed_head=cond")
-      fused_dit.check_supported(self.width, self.heads, self.mlp_ratio * self.width)
-      x = fused_dit.stack(self.variables["params"]["blocks"], x, depth=self.depth,
-                          heads=self.heads, eps=1e-6)
-    elif self.kernel in ("xla", "pallas"):  # pallas inits the same params through Stack
-      x, _ = Stack(self.depth, block, scan=self.scan, remat="none", scan_unroll=self.scan_unroll,
-                   name="blocks")(x, key_mask=key_mask)
-    else:
-      raise ValueError(f"model.head.kernel={self.kernel!r}; expected 'xla' or 'pallas'")
+    x, _ = Stack(self.depth, block, scan=self.scan, remat="none", scan_unroll=self.scan_unroll,
+                 name="blocks")(x)
     x = Norm("layernorm_noaffine", eps=1e-6, dtype=self.dtype, name="final_norm")(x)
     out = dense(self.action_dim, "final_proj", kernel_init=nn.initializers.zeros_init())(x)
     return out[:, -self.horizon:].astype(jnp.float32)
 
 
-def make_head(model_cfg, num_vis_tokens: int, name: str) -> DiT:
-  h, m = model_cfg.head, model_cfg
+def make_head(model_cfg, num_vis_tokens: int, name: str, layout: Layout | None = None) -> DiT:
+  h, m, lay = model_cfg.head, model_cfg, layout or Layout.of(model_cfg)
   return DiT(width=h.width, depth=h.depth, heads=h.heads, mlp_ratio=h.mlp_ratio,
              action_dim=m.action_dim, horizon=m.horizon, num_vis_tokens=num_vis_tokens,
-             dtype=_dtype(m.dtype), scan=m.scan_layers, attention=h.get("attention") or m.attention,
-             scan_unroll=bool(m.get("scan_unroll", False)), fused_qkv=bool(h.fused_qkv),
-             kernel=h.get("kernel", "xla"), name=name)
+             dtype=_dtype(m.dtype), scan=lay.scan_layers, attention=m.attention,
+             scan_unroll=lay.scan_unroll, fused_qkv=lay.fused_qkv, name=name)

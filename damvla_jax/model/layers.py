@@ -48,11 +48,8 @@ def fp8_quantize(x: jax.Array, axis: int | None = -1) -> tuple[jax.Array, jax.Ar
   return q, scale
 
 
-FP8_MODES = ("fp8", "fp8_unfused")
-
-
 def fp8_matmul(x: jax.Array, kernel_t: jax.Array, kernel_scale: jax.Array, n_in: int,
-               out_dtype: Dtype, unfused: bool = False) -> jax.Array:
+               out_dtype: Dtype) -> jax.Array:
   """x [..., *in] @ a quantized kernel -> [..., F] in out_dtype.
 
   kernel_t: float8 [F, K] (the kernel flattened to [K, F], transposed); kernel_scale: float32
@@ -61,16 +58,9 @@ def fp8_matmul(x: jax.Array, kernel_t: jax.Array, kernel_scale: jax.Array, n_in:
   float8 operands is one FP8 GEMM on Hopper / Ada GPUs (both operands K-major: XLA inserts no
   transpose), accumulated in float32 and written in bf16 (or float32); the row and column
   scales are applied to its output, an elementwise op XLA fuses into the consumer. Elsewhere
-  XLA upcasts the operands: the same values.
-
-  unfused: the quantized activation is materialised (an optimization barrier) before the GEMM,
-  so XLA cannot fuse the quantization into a Triton GEMM as its prologue: on an H100 the MLP's
-  fused FP8 GEMMs ran no faster than bf16 while the plain ones ran on cuBLASLt 1.5-1.7x faster
-  (docs/benchmarks.md, session 10). The same values either way."""
+  XLA upcasts the operands: the same values."""
   lead = x.shape[:x.ndim - n_in]
   xq, x_scale = fp8_quantize(x.reshape(*lead, -1), axis=-1)  # [..., K], [..., 1]
-  if unfused:
-    xq, x_scale = jax.lax.optimization_barrier((xq, x_scale))
   acc = jnp.float32 if jnp.dtype(out_dtype) == jnp.float32 else jnp.bfloat16
   y = jax.lax.dot_general(xq, kernel_t, (((xq.ndim - 1,), (1,)), ((), ())),
                           preferred_element_type=acc)
@@ -135,16 +125,16 @@ class Dense(nn.Module):
   use_bias: bool = True
   dtype: Dtype = jnp.float32
   kernel_init: Callable = default_kernel_init
-  matmul: str = ""  # "" (dtype's dot) | "fp8" | "fp8_unfused" (fp8_matmul's unfused)
+  matmul: str = ""  # "" (dtype's dot) | "fp8"
 
   @nn.compact
   def __call__(self, x):
     features = (self.features,) if isinstance(self.features, int) else tuple(self.features)
     bias_axes = self.kernel_axes[-len(features):] if self.kernel_axes else ()
-    if self.matmul in FP8_MODES:
+    if self.matmul == "fp8":
       return self._fp8(x, features, bias_axes)
     if self.matmul:
-      raise ValueError(f"Dense matmul={self.matmul!r}; expected '', {' or '.join(map(repr, FP8_MODES))}")
+      raise ValueError(f"Dense matmul={self.matmul!r}; expected '' or 'fp8'")
     return nn.DenseGeneral(
         features=features, axis=self.axis, use_bias=self.use_bias, dtype=self.dtype,
         param_dtype=jnp.float32,
@@ -170,8 +160,7 @@ class Dense(nn.Module):
                        "damvla_jax.model.layers.quantize_fp8 (found a float kernel)")
     dense = _Fp8Params(k, f, w_axes, self.use_bias, bias_axes, features, name="dense")
     kernel_t, scale, bias = dense()
-    y = fp8_matmul(x, kernel_t, scale, n_in, self.dtype,
-                   unfused=self.matmul == "fp8_unfused").reshape(*x.shape[:x.ndim - n_in], *features)
+    y = fp8_matmul(x, kernel_t, scale, n_in, self.dtype).reshape(*x.shape[:x.ndim - n_in], *features)
     if bias is not None:
       y = y + bias.astype(self.dtype)
     return y
@@ -297,48 +286,19 @@ def even_length_attention(q, k, v, *, causal: bool, implementation: str):
   return out[:, :t]
 
 
-def reduce_attention(q, k, v, *, causal: bool, key_mask=None):
-  """softmax(q k^T / sqrt(H)) v written as broadcast products and sums, no dot_general: for
-  the action heads' ~20-token sequences, where a GEMM per product (plus the transposes that put
-  the head axis first) is launch-bound. XLA fuses each product with its sum: one reduction for
-  the logits, the softmax, one reduction for the output, all in float32. Same shapes and masks
-  as `attention_op`."""
-  n, kv = q.shape[2], k.shape[2]
-  if kv != n:
-    k, v = jnp.repeat(k, n // kv, axis=2), jnp.repeat(v, n // kv, axis=2)
-  f32 = jnp.float32
-  scale = q.shape[-1] ** -0.5
-  logits = jnp.sum(q[:, :, None].astype(f32) * k[:, None].astype(f32), axis=-1) * scale  # [B,T,S,N]
-  t, s = q.shape[1], k.shape[1]
-  mask = None
-  if causal:
-    mask = (jnp.arange(t)[:, None] >= jnp.arange(s)[None, :])[None, :, :, None]
-  if key_mask is not None:
-    km = key_mask[:, None, :, None] if key_mask.ndim == 2 else key_mask[..., None]
-    mask = km if mask is None else mask & km
-  if mask is not None:
-    logits = jnp.where(mask, logits, jnp.finfo(f32).min)
-  probs = jax.nn.softmax(logits, axis=2)
-  out = jnp.sum(probs[..., None] * v[:, None].astype(f32), axis=2)  # [B, T, N, H]
-  return out.astype(q.dtype)
+def attention_op(q, k, v, *, causal: bool, implementation: str | None, mask=None):
+  """[B, T, N, H] x [B, S, K, H] -> [B, T, N, H]; GQA when K < N. mask: bool [B, T, S], the
+  keys each query may attend to (None: all); a masked call runs XLA's attention.
 
-
-def attention_op(q, k, v, *, causal: bool, implementation: str | None, key_mask=None):
-  """[B, T, N, H] x [B, S, K, H] -> [B, T, N, H]; GQA when K < N. key_mask: bool [B, S], the
-  keys every query may attend to, or [B, T, S], per query (None: all); a masked call runs XLA's
-  attention (or "reduce").
-
-  implementation "reduce" is `reduce_attention` (no GEMMs: short sequences). "cudnn" runs cuDNN
+  implementation "cudnn" runs cuDNN
   flash attention where it supports the call (bf16/fp16 on
   a GPU; odd lengths padded by `even_length_attention`) and falls back to XLA's
   einsum-softmax-einsum per call otherwise (logged once per shape), so float32 and CPU runs
   are the XLA path, bit for bit.
   """
-  if implementation == "reduce":
-    return reduce_attention(q, k, v, causal=causal, key_mask=key_mask)
-  if key_mask is not None:
-    mask = key_mask[:, None, None, :] if key_mask.ndim == 2 else key_mask[:, None]
-    return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=causal, implementation="xla")
+  if mask is not None:
+    return jax.nn.dot_product_attention(q, k, v, mask=mask[:, None], is_causal=causal,
+                                        implementation="xla")
   if implementation == "cudnn":
     reason = cudnn_unsupported(q, k, causal)
     if reason is None:
@@ -355,7 +315,7 @@ def attention_op(q, k, v, *, causal: bool, implementation: str | None, key_mask=
       logging.warning("attention=cudnn falls back to xla for q%s k%s %s causal=%s: %s",
                       q.shape, k.shape, q.dtype, causal, reason)
   elif implementation not in (None, "xla"):
-    raise ValueError(f"model.attention={implementation!r}; expected 'xla', 'cudnn' or 'reduce'")
+    raise ValueError(f"model.attention={implementation!r}; expected 'xla' or 'cudnn'")
   return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation="xla")
 
 
@@ -373,7 +333,7 @@ class Attention(nn.Module):
   dtype: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x, positions=None, key_mask=None, rows=None):
+  def __call__(self, x, positions=None, rows=None):
     """x [B, S, D] -> [B, S, D], or [B, R, D] with `rows` (int [B, R]): only those rows' queries
     (keys and values still cover all S positions; causal means key j <= row)."""
     d = x.shape[-1]
@@ -394,15 +354,11 @@ class Attention(nn.Module):
     if self.use_rope:
       q, k = rope(q, take(positions), self.rope_theta), rope(k, positions, self.rope_theta)
     q = sharding.constrain(q, ("batch", "length", "act_heads", None))
-    causal = self.causal
-    if rows is not None:  # the row queries' mask, written out: causal by row index, per example
-      mask = jnp.ones(rows.shape + (x.shape[1],), bool) if key_mask is None else (
-          key_mask[:, None, :] if key_mask.ndim == 2 else key_mask)
-      if causal:
-        mask = mask & (jnp.arange(x.shape[1])[None, None, :] <= rows[:, :, None])
-      key_mask, causal = mask, False
-    out = attention_op(q, k, v, causal=causal, implementation=self.implementation,
-                       key_mask=key_mask)
+    causal, mask = self.causal, None
+    if rows is not None and causal:  # the row queries' causal mask, by row index, per example
+      mask = jnp.arange(x.shape[1])[None, None, :] <= rows[:, :, None]
+      causal = False
+    out = attention_op(q, k, v, causal=causal, implementation=self.implementation, mask=mask)
     out = dense(d, axis=(-2, -1), kernel_axes=("heads", "head_dim", "embed"), name="o")(out)
     return checkpoint_name(out, "attn_out")
 
@@ -455,7 +411,7 @@ class Block(nn.Module):
   dtype: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x, positions=None, key_mask=None, rows=None):
+  def __call__(self, x, positions=None, rows=None):
     """x [B, S, D] -> [B, S, D]; with `rows` (int [B, R]) only those rows are computed past the
     keys and values (Attention), and [B, R, D] comes back."""
     d = x.shape[-1]
@@ -465,7 +421,7 @@ class Block(nn.Module):
                   head_dim=d // self.num_heads, use_bias=self.use_bias, use_rope=self.use_rope,
                   rope_theta=self.rope_theta, causal=self.causal, implementation=self.attention,
                   fused_qkv=self.fused_qkv, matmul=self.matmul, dtype=self.dtype, name="attn")(
-                      checkpoint_name(norm(name="norm1")(x), "norm_out"), positions, key_mask, rows)
+                      checkpoint_name(norm(name="norm1")(x), "norm_out"), positions, rows)
     x = take_rows(x, rows)
     if self.layerscale:
       h = h * self.param("ls1", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
@@ -534,26 +490,13 @@ def _is_stacked_kernel(path) -> bool:
       k == "layers" or k.startswith("layers_") for k in keys[:-1])
 
 
-def cast_stacked_kernels(params, dtype):
-  """Every float32 `kernel` inside a layer stack (a `layers` subtree, scanned, or `layers_<i>`
-  with model.scan_layers=False) -> `dtype`; all else as is.
-
-  The train step applies this to the float32 params once, outside the scans
-  (model.cast_kernels_once), so the scanned forward and its rematerialised backward read bf16
-  slices instead of casting each layer's weights on every pass. The values are the ones the
-  layers' Dense would cast to, and each slice is used once per forward, so the gradients are
-  the same too (the cast's transpose converts each layer's cotangent back to float32)."""
-  if jnp.dtype(dtype) == jnp.float32:
-    return params
-  return with_stacked_kernels(params, stacked_kernel_shadow(params, dtype))
-
-
 def stacked_kernel_shadow(params, dtype):
-  """The float32 stacked kernels of `params` (as in cast_stacked_kernels) cast to `dtype`, in
-  a tree of params' structure with `optax.MaskedNode()` at every other leaf (an empty pytree:
-  it holds no memory and checkpoints as nothing). Boxed (nn.Partitioned) leaves stay boxed, so
-  the shadow's logical sharding is its kernels'. model.kernel_shadow keeps this in the
-  optimizer state (step.kernel_shadow)."""
+  """Every float32 `kernel` inside a layer stack of `params` (a `layers` subtree, scanned, or
+  `layers_<i>` with model.scan_layers=False) cast to `dtype`, in a tree of params' structure
+  with `optax.MaskedNode()` at every other leaf (an empty pytree: it holds no memory and
+  checkpoints as nothing). Boxed (nn.Partitioned) leaves stay boxed, so the shadow's logical
+  sharding is its kernels'. The optimizer state keeps this for a low-precision model
+  (step.kernel_shadow)."""
   dt = jnp.dtype(dtype)
   is_box = lambda x: isinstance(x, nn.meta.AxisMetadata)
 
@@ -635,8 +578,8 @@ class _ScanBody(nn.Module):
   block: dict
 
   @nn.compact
-  def __call__(self, x, positions, collect_at, key_mask=None, rows=None):
-    x = Block(**self.block, name="block")(x, positions, key_mask, rows)
+  def __call__(self, x, positions, collect_at, rows=None):
+    x = Block(**self.block, name="block")(x, positions, rows)
     return x, (None if collect_at is None else _gather_at(x, collect_at, rows))
 
 
@@ -644,8 +587,7 @@ class Stack(nn.Module):
   """`depth` Blocks, scanned (params stacked on a leading `layers` axis) or unrolled.
 
   Returns (x, per_layer) where per_layer[l] = output of layer l gathered at `collect_at`
-  ([depth, B, D]) when `collect_at` ([B] positions) is given, else None. key_mask: bool [B, S],
-  the keys attention may read (attention_op).
+  ([depth, B, D]) when `collect_at` ([B] positions) is given, else None.
 
   out_rows (int [B, R]): the last layer computes only these rows past its keys and values, and
   x comes back as [B, R, D] (the LLM's latents read two rows of its last layer: the rest of that
@@ -655,16 +597,12 @@ class Stack(nn.Module):
   block: dict
   scan: bool = True
   remat: str = "none"
-  # With scan: unroll the scan fully (a straight-line program over the stacked params: one
-  # argument per weight kind instead of one per layer; model.scan_unroll, docs/inference.md).
+  # With scan: unroll the scan fully (a straight-line program over the stacked params; the
+  # train step's Layout.scan_unroll, model.scan_unroll).
   scan_unroll: bool = False
-  # With scan and out_rows: "slice" (_scan_then_row_tail) or "cond" (_scan_with_row_tail).
-  row_tail: str = "slice"
 
   @nn.compact
-  def __call__(self, x, positions=None, collect_at=None, key_mask=None, out_rows=None):
-    if self.row_tail not in ("cond", "slice"):
-      raise ValueError(f"Stack.row_tail={self.row_tail!r} (model.llm.prune_tail); expected cond or slice")
+  def __call__(self, x, positions=None, collect_at=None, out_rows=None):
     body = _ScanBody
     policy = None
     if self.remat != "none":
@@ -673,11 +611,10 @@ class Stack(nn.Module):
       policy = REMAT_POLICIES[self.remat]
       body = nn.remat(body, policy=policy, prevent_cse=not self.scan)
     if self.scan and out_rows is not None and not self.is_initializing():
-      tail = self._scan_with_row_tail if self.row_tail == "cond" else self._scan_then_row_tail
-      return tail(x, positions, collect_at, key_mask, out_rows, policy)
+      return self._scan_then_row_tail(x, positions, collect_at, out_rows, policy)
     if self.scan:
       def step(module, carry, _):
-        y, g = module(carry, positions, collect_at, key_mask)
+        y, g = module(carry, positions, collect_at)
         return y, g
       scanned = nn.scan(step, variable_axes={"params": 0}, split_rngs={"params": True},
                         length=self.depth, unroll=self.depth if self.scan_unroll else 1,
@@ -688,48 +625,20 @@ class Stack(nn.Module):
     outs = []
     for i in range(self.depth):
       rows = out_rows if i == self.depth - 1 else None
-      x, g = body(self.block, name=f"layers_{i}")(x, positions, collect_at, key_mask, rows)
+      x, g = body(self.block, name=f"layers_{i}")(x, positions, collect_at, rows)
       outs.append(g)
     return x, (jnp.stack(outs) if collect_at is not None else None)
 
-  def _scan_with_row_tail(self, x, positions, collect_at, key_mask, out_rows, policy):
-    """The scanned stack with out_rows: one lax.scan over every layer's slice of the stacked
-    params, whose last iteration (a lax.cond on the layer index) computes only out_rows and
-    writes them back into the carry; the rows are gathered after the loop. The params keep the
+  def _scan_then_row_tail(self, x, positions, collect_at, out_rows, policy):
+    """The scanned stack with out_rows: a lax.scan over the first depth - 1 slices of the stacked
+    params, then the last layer on its own slice (rows `out_rows` only). The params keep the
     layout nn.scan made at init (`layers/block/...`, stacked), so nothing else sees a
-    difference. Scanning the whole stack reads each layer's params in place and writes their
-    gradients in place, as nn.scan does; row_tail="slice" copies a slice of every stacked
-    param each step and sums the gradient pieces back after. The cond's price: the branches'
-    saved residuals are joined (each branch returns zeros for the other's), and the GPU
-    compiler copies the conditional's operands and results: at the benchmark's shapes ~25 GB
-    more copies, ~40 GB more update-slice traffic and 2.2 GiB more temp memory per step than
-    "slice" (docs/design.md), so "slice" is the default."""
+    difference. The slices are copied out of the stacks and the two gradient pieces summed back
+    into them every step; one scan over every layer with a lax.cond in its last iteration
+    avoids that, but the GPU compiler copies a conditional's operands and results, which cost
+    more (docs/design.md)."""
     stacked = self.variables["params"]["layers"]
-    last = self.depth - 1
-    batch_index = jnp.arange(x.shape[0])[:, None]
-    apply = self._layer_fn(positions, collect_at, key_mask)
-
-    def tail(p, h):
-      y, g = apply(p, h, out_rows)
-      return h.at[batch_index, out_rows].set(y.astype(h.dtype)), g
-
-    def layer(h, p_and_index):
-      p, index = p_and_index
-      return jax.lax.cond(index == last, tail, lambda p, h: apply(p, h, None), p, h)
-
-    if policy is not None:
-      layer = jax.checkpoint(layer, policy=policy, prevent_cse=False)
-    x, per_layer = jax.lax.scan(layer, x, (stacked, jnp.arange(self.depth)),
-                                unroll=self.depth if self.scan_unroll else 1)
-    return take_rows(x, out_rows), per_layer
-
-  def _scan_then_row_tail(self, x, positions, collect_at, key_mask, out_rows, policy):
-    """row_tail="slice" (the default): a lax.scan over the first depth - 1 slices of the stacked
-    params, then the last layer on its own slice. No cond; the slices are copied out of the
-    stacks and the two gradient pieces summed back into them every step, which on the GPU
-    compiler costs less than the cond's copies (docs/design.md)."""
-    stacked = self.variables["params"]["layers"]
-    layer = self._layer_fn(positions, collect_at, key_mask)
+    layer = self._layer_fn(positions, collect_at)
     if policy is not None:
       layer = jax.checkpoint(layer, policy=policy, prevent_cse=False)
     n = self.depth - 1
@@ -743,10 +652,9 @@ class Stack(nn.Module):
       return x, None
     return x, jnp.concatenate(per_layer + [g[None]], axis=0)
 
-  def _layer_fn(self, positions, collect_at, key_mask):
-    """One layer as a pure function (params slice p, x, rows) -> (x, gathered): the row tails
-    run the layers on slices of the stacks nn.scan made at init."""
+  def _layer_fn(self, positions, collect_at):
+    """One layer as a pure function (params slice p, x, rows) -> (x, gathered): the row tail
+    runs the layers on slices of the stacks nn.scan made at init."""
     def apply(p, h, rows):
-      return _ScanBody(self.block, parent=None).apply({"params": p}, h, positions, collect_at,
-                                                      key_mask, rows)
+      return _ScanBody(self.block, parent=None).apply({"params": p}, h, positions, collect_at, rows)
     return apply
