@@ -11,8 +11,10 @@ only this module (for `base_config()` and the size presets).
 from __future__ import annotations
 
 import ast
+import difflib
 import importlib
 import importlib.util
+import math
 import os
 import sys
 from typing import Any, Mapping, Sequence
@@ -224,6 +226,13 @@ def _parse_value(text: str, current: Any, key: str) -> Any:
       value = tuple(v.strip() for v in text.split(",") if v.strip())
     if not isinstance(value, (tuple, list)):
       value = (value,)
+    kinds = {type(v) for v in current}
+    if len(kinds) == 1 and (kind := kinds.pop()) in (int, float):  # typed like the default's items
+      ok = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and (kind is float or float(v).is_integer())
+      if not all(ok(v) for v in value):
+        raise ValueError(f"--config.{key}: expected comma-separated {kind.__name__}s like "
+                         f"{','.join(map(str, current))}, got {text!r}")
+      value = [kind(v) for v in value]
     return type(current)(value)
   try:
     return ast.literal_eval(text)
@@ -249,13 +258,63 @@ def apply_overrides(config: ConfigDict, overrides: Sequence[str]) -> ConfigDict:
       node = node[part]
     leaf = parts[-1]
     if leaf not in node:
-      raise KeyError(f"Unknown config key {key!r}. Known keys in this section: {sorted(node.keys())}")
+      close = difflib.get_close_matches(leaf, list(node.keys()), n=1)
+      hint = f"did you mean {'.'.join(parts[:-1] + close)!r}? " if close else ""
+      raise KeyError(f"Unknown config key {key!r}: {hint}Known keys in this section: "
+                     f"{sorted(node.keys())}")
     node[leaf] = _parse_value(text, node[leaf], key)
   return config
 
 
 def load_config(name: str, overrides: Sequence[str] = ()) -> ConfigDict:
-  return apply_overrides(get_config(name), overrides)
+  """The config `name` with `overrides` applied, checked by validate()."""
+  return validate(apply_overrides(get_config(name), overrides))
+
+
+def validate(config: ConfigDict) -> ConfigDict:
+  """Checks the values no code path may see (before any data is read or anything compiles);
+  raises ValueError naming the first bad key and what it expects. Returns the config."""
+  def get(key):
+    node = config
+    for part in key.split("."):
+      node = node[part]
+    return node
+
+  def need(key, ok, expected):
+    value = get(key)
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (number and math.isfinite(value) and ok(value)):
+      raise ValueError(f"config.{key}={value!r}: expected {expected}")
+
+  for key in ("num_steps", "batch_size", "log_every", "checkpoint_every", "keep_checkpoints",
+              "model.horizon", "model.action_dim", "data.max_text_len"):
+    need(key, lambda v: v >= 1 and float(v).is_integer(), "an int >= 1")
+  need("eval_every", lambda v: v >= 0, "an int >= 0 (0 = off)")
+  if config.eval_every:
+    for key in ("eval_episodes", "eval_max_steps"):
+      need(key, lambda v: v >= 1, "an int >= 1 (eval_every is on)")
+  need("optim.lr", lambda v: v >= 0, "a finite learning rate >= 0")
+  need("optim.weight_decay", lambda v: v >= 0, "a finite value >= 0")
+  need("optim.grad_clip", lambda v: v >= 0, "a finite value >= 0 (0 = off)")
+  need("optim.eps", lambda v: v > 0, "a finite value > 0")
+  for key in ("optim.b1", "optim.b2", "optim.ema_decay"):
+    need(key, lambda v: 0 <= v < 1, "a value in [0, 1)")
+  need("optim.warmup_steps", lambda v: v >= 0, "an int >= 0")
+  need("optim.final_lr_ratio", lambda v: v >= 0, "a finite value >= 0")
+  for key in ("weights.sigma_l", "weights.sigma_r"):
+    need(key, lambda v: v > 0, "a finite width > 0 (control steps)")
+  need("weights.gamma", lambda v: 0 < v <= 1, "a decay in (0, 1]")
+  for key in ("loss.move", "loss.mani", "loss.router"):
+    need(key, lambda v: v >= 0, "a finite weight >= 0")
+  for tower in ("dino", "siglip"):
+    patch = get(f"model.{tower}.patch_size")
+    if config.model.image_size % patch:
+      raise ValueError(f"config.model.image_size={config.model.image_size}: expected a multiple "
+                       f"of model.{tower}.patch_size={patch}")
+  hidden = config.model.projector_hidden
+  if not all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden):
+    raise ValueError(f"config.model.projector_hidden={hidden!r}: expected a tuple of ints >= 1")
+  return config
 
 
 # Fields older checkpoints' config.json may hold that this code no longer has. Each chose how the
@@ -295,6 +354,31 @@ def stored_config(stored: Mapping) -> ConfigDict:
         node[k] = v
   merge(c, drop_removed_keys(stored))
   return c
+
+
+COMMON_OVERRIDES = ("--config.num_steps=2000", "--config.batch_size=32", "--config.optim.lr=1e-4",
+                    "--config.data.data_dir=DIR", "--config.init_from=DIR", "--config.mesh.fsdp=8")
+
+
+def add_config_argument(parser, required: bool = True) -> None:
+  """Lists --config=NAME, the available configs and the override syntax in `parser`'s --help
+  (split_argv takes --config= and --config.* out of argv before argparse reads the rest)."""
+  parser.add_argument("--config", metavar="NAME", required=False,
+                      help=f"{'' if required else '(optional) '}configs/NAME.py or a path to a "
+                           f".py file; available: {', '.join(available_configs())}")
+  parser.epilog = ((parser.epilog + "\n\n") if parser.epilog else "") + (
+      "Any config field can be overridden as --config.KEY=VALUE, typed by its default, e.g. "
+      + " ".join(COMMON_OVERRIDES) + ". See every field: python -m damvla_jax.config NAME")
+
+
+def load_config_for_cli(prog: str, name: str, overrides: Sequence[str] = ()) -> ConfigDict:
+  """load_config for an entry point: an unknown config, key or a bad value prints one line
+  naming it (no traceback) and exits with status 2, as argparse does for its own errors."""
+  try:
+    return load_config(name, overrides)
+  except (ValueError, KeyError) as e:
+    print(f"{prog}: error: {e.args[0] if e.args else e}", file=sys.stderr)
+    raise SystemExit(2) from None
 
 
 def split_argv(argv: Sequence[str]) -> tuple[str | None, list[str], list[str]]:

@@ -29,12 +29,12 @@ from damvla_jax import distributed, fileio, logging_utils, sharding
 from damvla_jax import step as step_lib
 
 # Fields that may change between runs in one workdir (loop length, logging, the mesh layout:
-# orbax restores onto any mesh; how the same params and math are lowered: remat policy and
-# scan unrolling, docs/training.md "Speed on one GPU"). Anything else differing means
+# orbax restores onto any mesh; where the data and caches live; how the same params and math
+# are lowered: remat policy and scan unrolling, docs/training.md "Speed on one GPU"). Anything else differing means
 # "another experiment".
 MAY_DIFFER = ("num_steps", "log_every", "checkpoint_every", "keep_checkpoints", "eval_every",
               "eval_episodes", "eval_max_steps", "mesh", "data.num_workers", "init_from",
-              "model.remat", "model.scan_unroll")
+              "data.data_dir", "data.cache_dir", "model.remat", "model.scan_unroll")
 
 
 STOP_CHECK_EVERY = 10  # steps between looks at the clock (train(stop_at=...))
@@ -58,10 +58,12 @@ class WorkdirConflict(RuntimeError):
 def parse_args(argv: Sequence[str]):
   name, overrides, rest = config_lib.split_argv(argv)
   p = argparse.ArgumentParser(prog="python -m damvla_jax.train",
-                              description="Train DAM-VLA. Config overrides: --config.KEY=VALUE.")
+                              description="Train DAM-VLA (or resume: the same command again).")
+  config_lib.add_config_argument(p)
   p.add_argument("--workdir", required=True, help="checkpoints, metrics.jsonl, tensorboard/")
   p.add_argument("--overwrite", action="store_true",
-                 help="delete this workdir's checkpoints and logs if its config differs")
+                 help="if the workdir holds a run of another config, DELETE its checkpoints, "
+                      "metrics and TensorBoard logs and start over")
   p.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (multi-host fallback)")
   p.add_argument("--num-processes", type=int, default=None)
   p.add_argument("--process-id", type=int, default=None)
@@ -77,7 +79,7 @@ def parse_args(argv: Sequence[str]):
 def main(argv: Sequence[str] | None = None) -> None:
   name, overrides, args = parse_args(sys.argv[1:] if argv is None else argv)
   distributed.initialize(args.coordinator, args.num_processes, args.process_id)
-  config = config_lib.load_config(name, overrides)
+  config = config_lib.load_config_for_cli("damvla_jax.train", name, overrides)
   try:
     stop_at = None if args.max_seconds is None else time.time() + args.max_seconds
     train(config, args.workdir, overwrite=args.overwrite, stop_at=stop_at)
@@ -91,9 +93,10 @@ def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | Non
   clock, after checkpointing: running it again resumes there)."""
   workdir = os.path.abspath(os.path.expanduser(workdir))
   is_main = jax.process_index() == 0
-  prepare_workdir(workdir, config, overwrite=overwrite, is_main=is_main)
-  if jax.process_count() > 1:
-    multihost_utils.sync_global_devices("damvla_jax.train: workdir ready")
+  config_lib.validate(config)
+  # Checked now, config.json written once the mesh, data, model and initial state have been
+  # accepted, so a rejected start leaves nothing that blocks its corrected retry.
+  replaces_run = check_workdir(workdir, config, overwrite=overwrite)
 
   # ======================================================================================
   # Mesh: axes (data, fsdp, tensor) over every device of every process.
@@ -126,6 +129,10 @@ def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | Non
   # ======================================================================================
   # Checkpoint: resume from the latest complete one, else init (or --config.init_from).
   # ======================================================================================
+  if is_main and replaces_run:
+    delete_run(workdir)
+  if jax.process_count() > 1:
+    multihost_utils.sync_global_devices("damvla_jax.train: workdir ready")
   ckpt = ckpt_lib.Checkpointer(workdir, keep=config.keep_checkpoints)
   assets = ckpt_lib.make_assets(config.to_dict(), dataset_statistics, tokenizer_file)
   start = ckpt.latest_step()
@@ -143,6 +150,8 @@ def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | Non
     log.info(f"initialised params from {config.init_from}; optimizer state fresh")
   else:
     state = trainer.init(jax.random.key(config.seed))
+  if is_main:
+    record_config(workdir, config)
   start = start or 0
   log.info(f"params: {step_lib.count_params(state.params):,}; training steps {start + 1}..{config.num_steps}")
   evaluator = make_evaluator(config, dataset_statistics, tokenizer_file, log)
@@ -218,28 +227,39 @@ def config_differences(old: dict, new: dict) -> list[str]:
   return sorted(k for k in set(a) | set(b) if keep(k) and a.get(k, "<absent>") != b.get(k, "<absent>"))
 
 
-def prepare_workdir(workdir: str, config, *, overwrite: bool, is_main: bool) -> None:
-  """Refuses a workdir of another config (unless overwrite); records this run's config."""
+def check_workdir(workdir: str, config, *, overwrite: bool) -> bool:
+  """Refuses a workdir that holds a run of another config (unless overwrite). Writes nothing;
+  True when that run is to be deleted (delete_run)."""
   path = os.path.join(workdir, "config.json")
+  if not os.path.exists(path):
+    return False
+  with open(path) as f:
+    old = config_lib.drop_removed_keys(json.load(f))
   new = json.loads(json.dumps(config.to_dict()))
-  if os.path.exists(path):
-    with open(path) as f:
-      old = config_lib.drop_removed_keys(json.load(f))
-    diff = config_differences(old, new)
-    if diff and not overwrite:
-      shown = ", ".join(f"{k}: {_flat(old).get(k, '<absent>')!r} -> {_flat(new).get(k, '<absent>')!r}"
-                        for k in diff[:8])
-      raise WorkdirConflict(f"{workdir} holds a run of a different config ({shown}"
-                            f"{', ...' if len(diff) > 8 else ''}). Use another --workdir, or pass "
-                            "--overwrite to delete its checkpoints and logs.")
-    if diff and is_main:
-      for name in ("checkpoints", "tensorboard"):
-        shutil.rmtree(os.path.join(workdir, name), ignore_errors=True)
-      for name in ("metrics.jsonl", "config.json"):
-        if os.path.exists(os.path.join(workdir, name)):
-          os.remove(os.path.join(workdir, name))
-  if is_main:
-    fileio.atomic_write_json(path, new, indent=2, sort_keys=True)
+  diff = config_differences(old, new)
+  if diff and not overwrite:
+    shown = ", ".join(f"{k}: {_flat(old).get(k, '<absent>')!r} -> {_flat(new).get(k, '<absent>')!r}"
+                      for k in diff[:8])
+    raise WorkdirConflict(f"{workdir} holds a run of a different config ({shown}"
+                          f"{', ...' if len(diff) > 8 else ''}). Use another --workdir, or pass "
+                          "--overwrite to DELETE that run's checkpoints and logs and start over.")
+  return bool(diff)
+
+
+def delete_run(workdir: str) -> None:
+  """Deletes the run check_workdir found (--overwrite): checkpoints, metrics, TensorBoard."""
+  for name in ("checkpoints", "tensorboard"):
+    shutil.rmtree(os.path.join(workdir, name), ignore_errors=True)
+  for name in ("metrics.jsonl", "config.json"):
+    if os.path.exists(os.path.join(workdir, name)):
+      os.remove(os.path.join(workdir, name))
+
+
+def record_config(workdir: str, config) -> None:
+  """Writes this run's config.json, once everything before the loop has been accepted."""
+  os.makedirs(workdir, exist_ok=True)
+  fileio.atomic_write_json(os.path.join(workdir, "config.json"),
+                           json.loads(json.dumps(config.to_dict())), indent=2, sort_keys=True)
 
 
 def restore_state(ckpt, step: int, trainer, abstract_state):

@@ -222,5 +222,56 @@ def test_a_workdir_written_before_fields_were_removed_resumes(tmp_path):
   old["model"].update(kernel_shadow=False, cast_kernels_once=False, routed_head="cond")
   old["model"]["llm"].update(matmul="", prune_tail="slice", scan_unroll=False)
   (tmp_path / "config.json").write_text(json.dumps(old))
-  train.prepare_workdir(str(tmp_path), config, overwrite=False, is_main=True)
+  assert train.check_workdir(str(tmp_path), config, overwrite=False) is False
+  train.record_config(str(tmp_path), config)
   assert "kernel_shadow" not in json.loads((tmp_path / "config.json").read_text())["model"]
+
+
+def test_a_rejected_start_leaves_nothing_that_blocks_its_retry(tmp_path):
+  """batch_size=7 on 8 devices is refused before anything is written; the corrected command
+  then runs in the same workdir. A moved dataset (data.data_dir) is not another experiment."""
+  from damvla_jax import config as config_lib, train
+  wd = tmp_path / "wd"
+  p = run_train(wd, "--config.batch_size=7", "--config.num_steps=1", check=False)
+  assert p.returncode != 0 and "batch_size=7" in p.stderr, p.stderr[-2000:]
+  assert not (wd / "config.json").exists()
+  fixed = config_lib.load_config("debug", ["--config.data.name=synthetic", "--config.log_every=1",
+                                           "--config.batch_size=8", "--config.num_steps=1"])
+  assert train.check_workdir(str(wd), fixed, overwrite=False) is False
+  train.record_config(str(wd), fixed)
+  moved = config_lib.load_config("debug", ["--config.data.name=synthetic", "--config.log_every=1",
+                                           "--config.batch_size=8", "--config.num_steps=5",
+                                           "--config.data.data_dir=/elsewhere",
+                                           "--config.data.cache_dir=/elsewhere/cache"])
+  assert train.check_workdir(str(wd), moved, overwrite=False) is False
+  other = config_lib.load_config("debug", ["--config.batch_size=16"])
+  with pytest.raises(train.WorkdirConflict, match="batch_size.*--overwrite to DELETE"):
+    train.check_workdir(str(wd), other, overwrite=False)
+
+
+@pytest.mark.parametrize("override,key", [
+    ("--config.checkpoint_every=0", "checkpoint_every"), ("--config.num_step=3", "num_steps")])
+def test_bad_config_values_are_one_line_before_any_work(tmp_path, override, key):
+  """The command exits 2 with one line naming the key, before the workdir exists."""
+  wd = tmp_path / "wd"
+  p = run_train(wd, override, check=False, timeout=120)
+  lines = [l for l in p.stderr.splitlines() if l.strip()]
+  assert p.returncode == 2 and len(lines) == 1, p.stderr[-2000:]
+  assert lines[0].startswith("damvla_jax.train: error:") and key in lines[0], lines
+  assert not wd.exists()
+
+
+@pytest.mark.parametrize("override,message", [
+    ("log_every=0", "config.log_every=0: expected an int >= 1"),
+    ("num_steps=-1", "config.num_steps=-1: expected an int >= 1"),
+    ("batch_size=0", "config.batch_size=0: expected an int >= 1"),
+    ("optim.lr=nan", "config.optim.lr=nan: expected a finite learning rate"),
+    ("optim.lr=inf", "config.optim.lr=inf: expected a finite learning rate"),
+    ("weights.gamma=0", "config.weights.gamma=0.0: expected a decay in (0, 1]"),
+    ("model.projector_hidden=wide", "--config.model.projector_hidden: expected comma-separated ints"),
+    ("model.image_size=100", "config.model.image_size=100: expected a multiple of model.dino.patch_size")])
+def test_config_values_are_checked_when_loaded(override, message):
+  from damvla_jax import config as config_lib
+  with pytest.raises(ValueError) as e:
+    config_lib.load_config("debug", [f"--config.{override}"])
+  assert str(e.value).startswith(message), str(e.value)
