@@ -149,7 +149,7 @@ def _write_videos(video_dir: str, name: str, res: dict, cols: Sequence[int]) -> 
 
 
 def load_checkpoint_policy(checkpoint: str, *, step: int | None = None,
-                           replan_every: int = 1) -> rollout_lib.Policy:
+                           replan_every: int = 1) -> tuple[rollout_lib.Policy, int]:
   """A learned policy from a checkpoint, through damvla_jax.policy (the inference engineer's
   module). Raises a clear error when that module is not importable."""
   try:
@@ -158,7 +158,16 @@ def load_checkpoint_policy(checkpoint: str, *, step: int | None = None,
     raise SystemExit(f"--checkpoint needs damvla_jax.policy, which cannot be imported ({e}); "
                      f"use --policy=scripted for now") from e
   pol = policy_lib.Policy.from_checkpoint(checkpoint, step=step)
-  return policy_lib.make_sim_policy(pol, tasks_lib.INSTRUCTIONS, replan_every=replan_every)
+  sim_policy = policy_lib.make_sim_policy(pol, tasks_lib.INSTRUCTIONS, replan_every=replan_every)
+  return sim_policy, trained_image_size(pol.config)
+
+
+def trained_image_size(config) -> int:
+  """The camera size a checkpoint's policy saw in training: the recorded sim demonstrations'
+  (data.mjx_image_size) for the embedded sim data, else the model's input size."""
+  if config.data.name == "mjx_widowx":
+    return int(config.data.mjx_image_size)
+  return int(config.model.image_size)
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
@@ -169,7 +178,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
   p.add_argument("--tasks", default="all", help=f"'all' or a comma list of {', '.join(tasks_lib.TASK_NAMES)}")
   p.add_argument("--episodes", type=int, default=24, help="episodes per task (SIMPLER: 24)")
   p.add_argument("--max-steps", "--max_steps", type=int, default=rollout_lib.MAX_STEPS)
-  p.add_argument("--image-size", "--image_size", type=int, default=224)
+  p.add_argument("--image-size", "--image_size", type=int, default=None,
+                 help="camera size in px (default: the checkpoint's training images; 224 for "
+                      "--policy=scripted)")
   p.add_argument("--batch-size", "--batch_size", type=int, default=None)
   p.add_argument("--replan-every", "--replan_every", type=int, default=1)
   p.add_argument("--seed", type=int, default=0)
@@ -182,10 +193,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.error("give exactly one of --checkpoint=DIR or --policy=scripted")
   if a.policy == "scripted":
     from damvla_jax.sim.experts import ScriptedExpert
-    policy = ScriptedExpert()
+    policy, trained_size = ScriptedExpert(), 224
   else:
-    policy = load_checkpoint_policy(a.checkpoint, step=a.step, replan_every=a.replan_every)
-  res = evaluate(policy, a.tasks, a.episodes, a.seed, a.image_size, a.max_steps,
+    policy, trained_size = load_checkpoint_policy(a.checkpoint, step=a.step,
+                                                  replan_every=a.replan_every)
+  image_size = a.image_size or trained_size
+  res = evaluate(policy, a.tasks, a.episodes, a.seed, image_size, a.max_steps,
                  batch_size=a.batch_size, video_dir=a.video_dir, backend=a.backend)
   res["policy"] = a.policy or a.checkpoint
   text = json.dumps(res, indent=2)

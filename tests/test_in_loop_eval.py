@@ -31,3 +31,15 @@ def test_in_loop_evaluator_runs_the_learned_policy_in_the_sim(tmp_path):
   assert np.isfinite(list(out.values())).all()
   # Three random-policy steps cannot finish a pick-and-place: nothing succeeds.
   assert all(v == 0.0 for v in out.values())
+
+
+def test_evaluate_renders_at_the_size_the_checkpoint_was_trained_on():
+  """The camera size defaults to the training images': the recorded sim demonstrations' for
+  the embedded sim data (not the model's input size), the model's input size otherwise."""
+  from damvla_jax import config as config_lib, evaluate
+  sim = config_lib.load_config("sim")
+  assert evaluate.trained_image_size(sim) == sim.data.mjx_image_size
+  other = config_lib.load_config("sim", ["--config.data.mjx_image_size=96"])
+  assert evaluate.trained_image_size(other) == 96
+  bridge = config_lib.load_config("bridge")
+  assert evaluate.trained_image_size(bridge) == bridge.model.image_size == 224
