@@ -20,8 +20,10 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import contextlib
 import dataclasses
 import json
+import logging
 import os
 from typing import Any, Mapping
 
@@ -256,6 +258,19 @@ def is_checkpoint(path: str) -> bool:
     return False
 
 
+@contextlib.contextmanager
+def _quiet_absl():
+  """Orbax's warnings about a read-only manager (it never saves, creates nothing, and leaves
+  the items it was not asked for) off while a policy reads a checkpoint; errors still show."""
+  logger = logging.getLogger("absl")
+  level = logger.level
+  logger.setLevel(logging.ERROR)
+  try:
+    yield
+  finally:
+    logger.setLevel(level)
+
+
 def load_inference_params(path: str, *, step: int | None = None, abstract_params=None):
   """The `params` item of the latest (or given) checkpoint; no optimizer state is read.
 
@@ -265,8 +280,8 @@ def load_inference_params(path: str, *, step: int | None = None, abstract_params
       default every array lands on the first local device.
   """
   directory, step = _resolve(path, step)
-  with ocp.CheckpointManager(directory, item_names=(PARAMS,),
-                             options=ocp.CheckpointManagerOptions(read_only=True)) as mgr:
+  with _quiet_absl(), ocp.CheckpointManager(directory, item_names=(PARAMS,),
+                                            options=ocp.CheckpointManagerOptions(read_only=True)) as mgr:
     if abstract_params is None:
       meta = mgr.item_metadata(step)[PARAMS]
       dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
