@@ -271,24 +271,47 @@ def _quiet_absl():
     logger.setLevel(level)
 
 
-def load_inference_params(path: str, *, step: int | None = None, abstract_params=None):
+def stored_replicas(path: str, *, step: int | None = None) -> int:
+  """How many replicas (config.replicas: runs trained side by side) a checkpoint holds."""
+  return int(load_assets(path, step=step)["config"].get("replicas", 1))
+
+
+def load_inference_params(path: str, *, step: int | None = None, abstract_params=None,
+                          replica: int | None = None):
   """The `params` item of the latest (or given) checkpoint; no optimizer state is read.
 
   Args:
     path: WORKDIR, WORKDIR/checkpoints or WORKDIR/checkpoints/<step>.
-    abstract_params: optional tree of ShapeDtypeStructs with shardings to restore onto; by
-      default every array lands on the first local device.
+    abstract_params: optional tree of ShapeDtypeStructs with shardings to restore onto (one
+      run's); by default every array lands on the first local device.
+    replica: of a checkpoint of several replicas (config.replicas), the one to load (default
+      0); must be None or 0 for a checkpoint of one run.
   """
   directory, step = _resolve(path, step)
+  replicas = stored_replicas(path, step=step)
+  r = 0 if replica is None else int(replica)
+  if not 0 <= r < replicas:
+    raise ValueError(f"{path}: replica {r} asked for, but the checkpoint holds "
+                     f"{replicas} run{'s' if replicas > 1 else ''} (replicas 0..{replicas - 1})")
   with _quiet_absl(), ocp.CheckpointManager(directory, item_names=(PARAMS,),
                                             options=ocp.CheckpointManagerOptions(read_only=True)) as mgr:
-    if abstract_params is None:
+    target = abstract_params
+    if abstract_params is None or replicas > 1:
       meta = mgr.item_metadata(step)[PARAMS]
       dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-      abstract_params = jax.tree.map(
-          lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=dev), meta)
-    return mgr.restore(step, args=ocp.args.Composite(**{
-        PARAMS: ocp.args.StandardRestore(abstract_params)}))[PARAMS]
+      target = jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=dev), meta)
+    params = mgr.restore(step, args=ocp.args.Composite(**{
+        PARAMS: ocp.args.StandardRestore(target)}))[PARAMS]
+  if replicas == 1:
+    return params
+  params = jax.tree.map(lambda x: x[r], params)
+  if abstract_params is not None:
+    check_shapes(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), params),
+                 abstract_params, f"{path} (replica {r})")
+    place = lambda x, a: x.astype(a.dtype) if getattr(a, "sharding", None) is None else (
+        jax.device_put(x.astype(a.dtype), a.sharding))
+    params = jax.tree.map(place, params, abstract_params)
+  return params
 
 
 def load_assets(path: str, *, step: int | None = None) -> dict[str, Any]:

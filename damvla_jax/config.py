@@ -85,6 +85,10 @@ def base_config() -> ConfigDict:
   c.eval_episodes = 8  # per MJX task
   c.eval_max_steps = 120  # control steps per episode (SIMPLER WidowX: 120 at 5 Hz)
   c.init_from = ""  # orbax params directory written by `python -m damvla_jax.convert`
+  # Independent runs trained side by side in one program (vmapped over a leading replica axis
+  # of the state): replica r is the run of seed + r, and all read the same batches. For seed
+  # studies of small models, which leave an accelerator mostly idle one at a time.
+  c.replicas = 1
   c.mesh = ConfigDict(dict(data=-1, fsdp=1, tensor=1))
 
   # Model.
@@ -287,7 +291,7 @@ def validate(config: ConfigDict) -> ConfigDict:
       raise ValueError(f"config.{key}={value!r}: expected {expected}")
 
   for key in ("num_steps", "batch_size", "log_every", "checkpoint_every", "keep_checkpoints",
-              "model.horizon", "model.action_dim", "data.max_text_len"):
+              "replicas", "model.horizon", "model.action_dim", "data.max_text_len"):
     need(key, lambda v: v >= 1 and float(v).is_integer(), "an int >= 1")
   need("eval_every", lambda v: v >= 0, "an int >= 0 (0 = off)")
   if config.eval_every:

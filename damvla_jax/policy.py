@@ -666,7 +666,7 @@ class Policy:
   @classmethod
   def from_checkpoint(cls, path: str, *, step: int | None = None, tokenizer=None,
                       param_dtype: str | None = None, overrides: Sequence[str] = (),
-                      **kwargs) -> "Policy":
+                      replica: int | None = None, **kwargs) -> "Policy":
     """Loads the `params` and `assets` items of a training checkpoint (never the optimizer).
 
     path: WORKDIR, WORKDIR/checkpoints or WORKDIR/checkpoints/<step>. `tokenizer` overrides
@@ -674,7 +674,8 @@ class Policy:
     restored directly in that dtype (no fp32 copy on device). `overrides` change the
     checkpoint's config for inference, e.g. ["--config.model.attention=xla"]; kwargs go to
     Policy (quantize="fp8", unnorm_key, ensemble_horizon, ...). A config.json written before
-    fields were removed loads without them (config.stored_config).
+    fields were removed loads without them (config.stored_config). `replica` picks one run
+    of a checkpoint that trained several side by side (config.replicas; default 0).
     """
     from damvla_jax import checkpoints as ckpt_lib
     assets = ckpt_lib.load_assets(path, step=step)
@@ -685,7 +686,8 @@ class Policy:
     dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev), abstract)
     try:
-      params = ckpt_lib.load_inference_params(path, step=assets["step"], abstract_params=abstract)
+      params = ckpt_lib.load_inference_params(path, step=assets["step"], abstract_params=abstract,
+                                              replica=replica)
     except (ValueError, KeyError) as e:
       raise ValueError(f"{path}: the params do not match the model its config.json describes "
                        f"(config {config.name!r}): {e}") from e

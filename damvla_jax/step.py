@@ -155,11 +155,36 @@ def rolled_config(config):
   return rolled
 
 
+def seed_keys(config) -> jax.Array:
+  """The init key of a run: key(seed), or with config.replicas = R the R keys key(seed + r)."""
+  replicas = int(config.replicas)
+  if replicas == 1:
+    return jax.random.key(config.seed)
+  return jax.vmap(jax.random.key)(config.seed + jnp.arange(replicas))
+
+
+def replica(tree, r: int):
+  """Replica r's slice of a replicated tree (config.replicas > 1)."""
+  return jax.tree.map(lambda x: x[r], tree)
+
+
+def replica_metrics(metrics: dict) -> dict:
+  """Per-replica step metrics [R] -> their means, plus each replica's loss as loss_r<r>."""
+  out = {k: jnp.mean(v) for k, v in metrics.items()}
+  out.update({f"loss_r{r}": metrics["loss"][r] for r in range(metrics["loss"].shape[0])})
+  return out
+
+
 class Trainer:
-  """Holds the model, optimiser, mesh and the jitted init / train step for one config."""
+  """Holds the model, optimiser, mesh and the jitted init / train step for one config.
+
+  With config.replicas = R > 1 every state leaf has a leading axis of R independent runs
+  (replica r: seed + r), unsharded; init takes seed_keys(config) and the step is the one-run
+  step vmapped over that axis, every replica reading the same batch."""
 
   def __init__(self, config, mesh):
     self.config, self.mesh = config, mesh
+    self.replicas = int(config.replicas)
     self.model = damvla.build_model(config)
     # Init builds the same params with every scan rolled: unrolling only changes the lowering
     # (config.py, scan_unroll), and an unrolled init program is minutes of XLA fusion work.
@@ -168,8 +193,16 @@ class Trainer:
     with sharding.use_mesh(mesh):
       abstract = jax.eval_shape(self._init_boxed, jax.random.key(0))
     logical = nn.get_partition_spec(abstract)
+    # One run's abstract state (the shapes init_from's params are read onto).
+    self.abstract_run_state = nn.meta.unbox(abstract)
+    self.abstract_state = self.abstract_run_state
+    if self.replicas > 1:
+      P = jax.sharding.PartitionSpec
+      logical = jax.tree.map(lambda spec: P(None, *spec), logical,
+                             is_leaf=lambda x: isinstance(x, P))
+      self.abstract_state = jax.tree.map(
+          lambda a: jax.ShapeDtypeStruct((self.replicas,) + a.shape, a.dtype), self.abstract_run_state)
     self.state_shardings = nn.logical_to_mesh_sharding(logical, mesh, sharding.RULES)
-    self.abstract_state = nn.meta.unbox(abstract)
     self.batch_sharding = sharding.batch_sharding(mesh)
     self.init = jax.jit(self._init, out_shardings=self.state_shardings)
     self.train_step = jax.jit(self._train_step,
@@ -188,7 +221,8 @@ class Trainer:
 
   def _init(self, rng):
     with sharding.use_mesh(self.mesh):
-      return nn.meta.unbox(self._init_boxed(rng))
+      init = lambda key: nn.meta.unbox(self._init_boxed(key))
+      return init(rng) if self.replicas == 1 else jax.vmap(init)(rng)
 
   def with_kernel_shadow(self, state):
     """`state` whose optimizer state lacks the kernel shadow (saved before it was automatic),
@@ -199,8 +233,10 @@ class Trainer:
     return jax.jit(add, out_shardings=self.state_shardings)(state)
 
   def init_from_params(self, params):
-    """A fresh state (step 0, new optimiser state) around given params (e.g. converted weights)."""
-    return jax.jit(self._new_state, in_shardings=(self.state_shardings.params,),
+    """A fresh state (step 0, new optimiser state) around given params (e.g. converted weights;
+    with replicas, stacked on a leading replica axis)."""
+    new = self._new_state if self.replicas == 1 else jax.vmap(self._new_state)
+    return jax.jit(new, in_shardings=(self.state_shardings.params,),
                    out_shardings=self.state_shardings)(params)
 
   # -- step -------------------------------------------------------------------------------
@@ -217,8 +253,16 @@ class Trainer:
     return metrics, grads
 
   def _train_step(self, state: TrainState, batch):
+    if self.replicas == 1:
+      return self._run_step(state, batch, self.config.seed)
+    seeds = self.config.seed + jnp.arange(self.replicas)
+    state, metrics = jax.vmap(self._run_step, in_axes=(0, None, 0))(state, batch, seeds)
+    return state, replica_metrics(metrics)
+
+  def _run_step(self, state: TrainState, batch, seed):
+    """One run's update: its loss, gradients, optimizer and EMA step (rng from seed, step)."""
     with sharding.use_mesh(self.mesh):
-      rng = jax.random.fold_in(jax.random.key(self.config.seed), state.step)
+      rng = jax.random.fold_in(jax.random.key(seed), state.step)
       if self.config.data.shift_pad:
         batch = dict(batch, image=batch_lib.random_shift(
             batch["image"], jax.random.fold_in(rng, SHIFT_STREAM), self.config.data.shift_pad))

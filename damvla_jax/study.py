@@ -60,11 +60,27 @@ IMITATION_R2 = {"imitation": "heldout_arm_r2", "imitation_train": "train_arm_r2"
                 "imitation_mean": "heldout_arm_r2_mean", "imitation_train_mean": "train_arm_r2_mean"}
 
 
-def variant_config(base_name: str, overrides: Sequence[str], variant: str, seed: int):
+def variant_config(base_name: str, overrides: Sequence[str], variant: str, seed: int,
+                   replicas: int = 1):
+  """The config of `variant` at `seed`; with replicas > 1 the runs of seeds seed..seed+replicas-1
+  trained side by side in one program (config.replicas)."""
   if variant not in VARIANTS:
     raise KeyError(f"unknown variant {variant!r}; known: {', '.join(VARIANTS)}")
   extra = [f"--config.{k}={v}" for k, v in VARIANTS[variant].items()] + [f"--config.seed={seed}"]
+  if replicas > 1:
+    extra.append(f"--config.replicas={replicas}")
   return config_lib.load_config(base_name, list(overrides) + extra)
+
+
+def seed_groups(seeds: Sequence[int], replicas: int) -> list[list[int]]:
+  """The seeds in groups trained together: runs of up to `replicas` consecutive seeds."""
+  groups: list[list[int]] = []
+  for s in seeds:
+    if groups and len(groups[-1]) < replicas and s == groups[-1][-1] + 1:
+      groups[-1].append(s)
+    else:
+      groups.append([s])
+  return groups
 
 
 # ----------------------------------------------------------------------------------------
@@ -473,7 +489,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
               eval_reserve_s: float = 150.0, no_ensemble_eval: bool = True,
               pretrain_vision: bool = False, pretrain_frames: int = 32768,
               pretrain_steps: int = 4000, eval_seed: int = EVAL_SEED,
-              eval_unfinished: bool = False) -> dict[str, Any]:
+              eval_unfinished: bool = False, replicas: int = 1) -> dict[str, Any]:
   from damvla_jax import evaluate as eval_lib
   from damvla_jax import policy as policy_lib
   from damvla_jax import train as train_lib
@@ -531,59 +547,22 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
   probe_set = None
   val = None  # the held-out frames, loaded at the first run (the same for every run)
   train_frames = None  # as many training episodes, for the same report on fitted data
-  # The headline comparison first (the first two variants, every seed), then the rest, so a
-  # cut-off study still has seeds for DAM-VLA against the baseline.
-  order = ([(v, s) for s in seeds for v in variants[:2]] +
-           [(v, s) for s in seeds for v in variants[2:]])
-  for v, seed in order:
-    if (v, seed) in done:
-      results["runs"].append(done[(v, seed)])
-      continue
-    if deadline is not None and time.time() + eval_reserve_s > deadline:
-      log(f"skipping {v} seed {seed}: out of time (budget {time_budget_s:.0f}s)")
-      results["skipped"].append({"variant": v, "seed": seed})
-      continue
+  def evaluate_run(v: str, seed: int, config, run_dir: Path, replica: int, last: dict,
+                   t_train: float, prov: dict) -> dict:
+    """Success, router, imitation and tower reports of one trained run (one replica)."""
+    nonlocal val, train_frames, probe_set
     t0 = time.time()
-    config = variant_config(base_name, overrides, v, seed)
-    prov = {k: results[k] for k in PROVENANCE}
-    if v == "state":
-      log(f"state policy seed {seed}")
-      run = {"variant": v, "seed": seed, **prov,
-             **run_state_variant(config, seed, episodes, eval_seed, eval_batch)}
-      results["runs"].append(run)
-      save()
-      log(f"state seed {seed}: success {run['eval']['average']:.3f} "
-          f"(no ensemble {run['eval_no_ensemble']['average']:.3f})")
-      continue
-    run_dir = root / f"{v}_seed{seed}"
-    log(f"train {v} seed {seed} -> {run_dir}")
-    stop_at = None if deadline is None else deadline - eval_reserve_s
-    last = train_lib.train(config, str(run_dir), stop_at=stop_at)
-    t_train = time.time() - t0
-    if not last.get("finished", True):
-      log(f"{v} seed {seed}: stopped at step {last['step']} of {config.num_steps} (time budget); "
-          "the next call resumes it")
-      entry = {"variant": v, "seed": seed, "step": last["step"], **prov, "train": last}
-      if eval_unfinished:  # where it stands (success with the ensemble only); not summarised
-        policy = policy_lib.Policy.from_checkpoint(str(run_dir))
-        entry["eval"] = eval_lib.evaluate(policy, "all", episodes, eval_seed, config.model.image_size,
-                                          config.eval_max_steps, batch_size=eval_batch)
-        log(f"{v} seed {seed} at step {last['step']}: success {entry['eval']['average']:.3f}")
-      results["unfinished"].append(entry)
-      save()
-      break
-    if "loss" not in last:  # a finished workdir: nothing trained now; report its last logged step
-      from damvla_jax import logging_utils
-      rows = [r for r in logging_utils.read_metrics(str(run_dir)) if "loss" in r]
-      last = rows[-1] if rows else {}
-    policy = policy_lib.Policy.from_checkpoint(str(run_dir))
-    t1 = time.time()
+    policy = policy_lib.Policy.from_checkpoint(str(run_dir), replica=replica)
     eval_times: dict[str, float] = {}
     ev = eval_lib.evaluate(policy, "all", episodes, eval_seed, config.model.image_size,
                            config.eval_max_steps, batch_size=eval_batch, timings=eval_times)
-    t_eval = time.time() - t1
-    run = {"variant": v, "seed": seed, **prov, "train": last, "eval": ev,
+    t_eval = time.time() - t0
+    train_row = dict(last, loss=last.get(f"loss_r{replica}", last.get("loss")))
+    run = {"variant": v, "seed": seed, **prov, "train": train_row, "eval": ev,
            "seconds": {"train": t_train, "eval": t_eval, "eval_breakdown": eval_times}}
+    if config.replicas > 1:
+      run["trained_with"] = {"replicas": int(config.replicas), "replica": replica,
+                             "workdir": run_dir.name}
     if seed == seeds[0] and no_ensemble_eval:  # execute chunk[0], re-plan every step
       run["eval_no_ensemble"] = eval_lib.evaluate(
           policy_lib.make_sim_policy(policy, ensemble_horizon=None), "all", episodes, eval_seed,
@@ -608,7 +587,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
     if probe_set is None:
       probe_set = _probe_set(config)
     from damvla_jax import checkpoints as ckpt_lib
-    trained = ckpt_lib.load_inference_params(str(run_dir))["vision"]
+    trained = ckpt_lib.load_inference_params(str(run_dir), replica=replica)["vision"]
     run["tower_probe"] = vision_pretrain.probe(config, trained, *probe_set)
     if "probe_reference" not in results:
       from damvla_jax.model import damvla
@@ -619,9 +598,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
       if pretrain_vision:
         towers = vision_pretrain.load_towers(str(vision_dir))
         results["probe_reference"]["pretrained"] = vision_pretrain.probe(config, towers, *probe_set)
-    run["seconds"]["total"] = time.time() - t0
-    results["runs"].append(run)
-    save()
+    run["seconds"]["total"] = t_train + time.time() - t0
     per_task = ", ".join(f"{k} {r['success']:.2f}" for k, r in ev["tasks"].items())
     log(f"{v} seed {seed}: success {ev['average']:.3f} ({per_task}); "
         f"no ensemble {run.get('eval_no_ensemble', {}).get('average', float('nan')):.3f}; "
@@ -631,6 +608,64 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
         f"train {run['imitation_train']['arm_r2_step0']:.3f}; translation R2 held-out "
         f"{run['imitation']['translation_r2_step0']:.3f}; tower probe object xy "
         f"{run['tower_probe']['group/object_xy']:.3f}; train {t_train:.0f}s eval {t_eval:.0f}s")
+    return run
+
+  # The headline comparison first (the first two variants, every seed), then the rest, so a
+  # cut-off study still has seeds for DAM-VLA against the baseline. Consecutive seeds of a
+  # learned variant train together, up to `replicas` in one program.
+  groups = seed_groups(seeds, replicas)
+  split = lambda v, g: [[x] for x in g] if v == "state" else [g]  # the state policy: one by one
+  jobs = ([(v, g) for group in groups for v in variants[:2] for g in split(v, group)] +
+          [(v, g) for group in groups for v in variants[2:] for g in split(v, group)])
+  for v, group in jobs:
+    if all((v, s) in done for s in group):
+      results["runs"].extend(done[(v, s)] for s in group)
+      continue
+    if deadline is not None and time.time() + eval_reserve_s > deadline:
+      log(f"skipping {v} seeds {group}: out of time (budget {time_budget_s:.0f}s)")
+      results["skipped"].extend({"variant": v, "seed": s} for s in group)
+      continue
+    t0 = time.time()
+    seed = group[0]
+    config = variant_config(base_name, overrides, v, seed, replicas=len(group))
+    prov = {k: results[k] for k in PROVENANCE}
+    if v == "state":
+      log(f"state policy seed {seed}")
+      run = {"variant": v, "seed": seed, **prov,
+             **run_state_variant(config, seed, episodes, eval_seed, eval_batch)}
+      results["runs"].append(run)
+      save()
+      log(f"state seed {seed}: success {run['eval']['average']:.3f} "
+          f"(no ensemble {run['eval_no_ensemble']['average']:.3f})")
+      continue
+    run_dir = root / (f"{v}_seed{seed}" if len(group) == 1 else f"{v}_seeds{group[0]}-{group[-1]}")
+    log(f"train {v} seed{'s' if len(group) > 1 else ''} {','.join(map(str, group))} -> {run_dir}")
+    stop_at = None if deadline is None else deadline - eval_reserve_s
+    last = train_lib.train(config, str(run_dir), stop_at=stop_at)
+    t_train = time.time() - t0
+    if not last.get("finished", True):
+      log(f"{v} seeds {group}: stopped at step {last['step']} of {config.num_steps} (time "
+          "budget); the next call resumes it")
+      entry = {"variant": v, "seed": seed, "seeds": list(group), "step": last["step"], **prov,
+               "train": last}
+      if eval_unfinished:  # where it stands (first replica, with the ensemble only); not summarised
+        policy = policy_lib.Policy.from_checkpoint(str(run_dir), replica=0)
+        entry["eval"] = eval_lib.evaluate(policy, "all", episodes, eval_seed, config.model.image_size,
+                                          config.eval_max_steps, batch_size=eval_batch)
+        log(f"{v} seed {seed} at step {last['step']}: success {entry['eval']['average']:.3f}")
+      results["unfinished"].append(entry)
+      save()
+      break
+    if "loss" not in last:  # a finished workdir: nothing trained now; report its last logged step
+      from damvla_jax import logging_utils
+      rows = [r for r in logging_utils.read_metrics(str(run_dir)) if "loss" in r]
+      last = rows[-1] if rows else {}
+    for r, s in enumerate(group):
+      if (v, s) in done:
+        results["runs"].append(done[(v, s)])
+        continue
+      results["runs"].append(evaluate_run(v, s, config, run_dir, r, last, t_train, prov))
+      save()
   save()
   plain = [dict(r, eval=r["eval_no_ensemble"]) for r in results["runs"] if "eval_no_ensemble" in r]
   if plain:
@@ -677,6 +712,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
                       "start every variant but 'scratch' from them (--config.init_from)")
   p.add_argument("--eval-unfinished", action="store_true",
                  help="evaluate a run the time budget stopped (recorded under 'unfinished')")
+  p.add_argument("--replicas", type=int, default=1,
+                 help="train up to this many consecutive seeds of a variant side by side in one "
+                      "program (config.replicas); each is evaluated as its own run")
   p.add_argument("--pretrain-frames", type=int, default=32768)
   p.add_argument("--pretrain-steps", type=int, default=4000)
   a = p.parse_args(rest)
@@ -691,7 +729,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                   eval_reserve_s=a.eval_reserve_s, no_ensemble_eval=not a.skip_no_ensemble_eval,
                   pretrain_vision=a.pretrain_vision, pretrain_frames=a.pretrain_frames,
                   pretrain_steps=a.pretrain_steps, eval_seed=a.eval_seed,
-                  eval_unfinished=a.eval_unfinished)
+                  eval_unfinished=a.eval_unfinished, replicas=a.replicas)
   return res
 
 

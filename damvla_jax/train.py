@@ -145,15 +145,16 @@ def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | Non
     data_iter.set_state(data_state)
     log.info(f"resumed from {ckpt.directory}/{start} (data iterator at {_short(data_state)})")
   elif config.init_from:
-    params = load_init_params(config.init_from, abstract_state.params, config)
-    state = trainer.init_from_params(params)
+    state = trainer.init_from_params(init_params(config, trainer, abstract_state))
     log.info(f"initialised params from {config.init_from}; optimizer state fresh")
   else:
-    state = trainer.init(jax.random.key(config.seed))
+    state = trainer.init(step_lib.seed_keys(config))
   if is_main:
     record_config(workdir, config)
   start = start or 0
-  log.info(f"params: {step_lib.count_params(state.params):,}; training steps {start + 1}..{config.num_steps}")
+  runs = f" per run x {trainer.replicas} replicas (seeds {config.seed}..{config.seed + trainer.replicas - 1})"
+  log.info(f"params: {step_lib.count_params(state.params) // trainer.replicas:,}"
+           f"{runs if trainer.replicas > 1 else ''}; training steps {start + 1}..{config.num_steps}")
   evaluator = make_evaluator(config, dataset_statistics, tokenizer_file, log)
 
   # ======================================================================================
@@ -188,8 +189,9 @@ def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | Non
             f"before checkpointing this state (last checkpoint: step {ckpt.latest_step()})")
       if is_log:
         log.log(step, {**last, **speed.rate()})
-      if is_eval and evaluator is not None:
-        log.log(step, {f"eval/{k}": v for k, v in evaluator(state.eval_params, step).items()})
+      if is_eval and evaluator is not None:  # replica 0's policy where several train
+        params = state.eval_params if trainer.replicas == 1 else step_lib.replica(state.eval_params, 0)
+        log.log(step, {f"eval/{k}": v for k, v in evaluator(params, step).items()})
       if is_save:
         if not bool(host(all_finite((state.params, state.ema)))):
           raise NonFiniteError(f"step {step}: parameters contain NaN/Inf; not checkpointed "
@@ -305,6 +307,21 @@ def make_data(config, batch_sharding):
                              process_count=jax.process_count(), seed=config.seed,
                              handles=handles, tokenizer=tokenizer)
   return it, pipeline.dataset_statistics(handles), str(tokenizer.path or "")
+
+
+def init_params(config, trainer, abstract_state):
+  """--config.init_from's params on the state's shardings; with replicas, each replica's
+  (the leaves init_from lacks are initialised from that replica's seed)."""
+  if trainer.replicas == 1:
+    return load_init_params(config.init_from, abstract_state.params, config)
+  runs = []
+  for r in range(trainer.replicas):
+    run_config = config.copy_and_resolve_references()
+    with run_config.unlocked():
+      run_config.seed, run_config.replicas = config.seed + r, 1
+    runs.append(load_init_params(config.init_from, trainer.abstract_run_state.params, run_config))
+  stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *runs)
+  return jax.device_put(stacked, trainer.state_shardings.params)
 
 
 def load_init_params(path: str, abstract_params, config):

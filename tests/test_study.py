@@ -252,3 +252,13 @@ def test_slow_suite_variant_only_slows_the_expert():
   assert diff == {"data_dir", "mjx_expert_max_step", "mjx_max_steps", "mjx_dart_noise"}
   assert slow.model.to_dict() == fast.model.to_dict() and slow.optim.to_dict() == fast.optim.to_dict()
   assert slow.eval_max_steps > fast.eval_max_steps
+
+
+def test_consecutive_seeds_train_together_up_to_the_replica_count():
+  from damvla_jax import study
+  assert study.seed_groups([0, 1, 2, 3], 4) == [[0, 1, 2, 3]]
+  assert study.seed_groups([0, 1, 2, 3, 4], 2) == [[0, 1], [2, 3], [4]]
+  assert study.seed_groups([0, 2, 3], 4) == [[0], [2, 3]]  # replica r is seed + r: gaps split
+  assert study.seed_groups([0, 1], 1) == [[0], [1]]
+  c = study.variant_config("sim", [], "dam_off", 2, replicas=2)
+  assert (c.seed, c.replicas, c.ablation.dam) == (2, 2, False)
