@@ -1,4 +1,4 @@
-"""Data pipeline throughput: samples/s and peak RSS against worker count (issue 3, SPEC §2).
+"""Data pipeline throughput: samples/s and peak RSS against worker count (SPEC §2).
 
 Runs the full pipeline (read + parse + standardise + chunk + weights + tokens + window shuffle +
 JPEG decode + resize + augment + batch) on the real Bridge shard repeated, at the model's image

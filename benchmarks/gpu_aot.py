@@ -374,9 +374,10 @@ def launch_stats(text: str) -> dict:
                           for k, v in acc["copies"].most_common(12) if v])
 
 
-# Rates that reproduce session 10's H100 profile of the train step (docs/benchmarks.md, session
-# 23): GEMMs at the measured 8192^3 bf16 rate, cuDNN attention at the rate its measured 23.8
-# ms gives for its FLOPs at these short sequences, everything else at ~90% of HBM bandwidth.
+# Rates that reproduce a measured H100 profile of the 7B-width train step (remat dots, scanned
+# layers; docs/performance.md): GEMMs at the measured 8192^3 bf16 rate, cuDNN attention at the
+# rate its measured 23.8 ms gives for its FLOPs at these short sequences, everything else at
+# ~90% of HBM bandwidth.
 H100_RATES = dict(bandwidth_tb_s=3.0, matmul_tflop_s=754.0, attention_tflop_s=160.0, launch_us=2.0)
 
 
@@ -384,7 +385,7 @@ def roofline_ms(s: dict, *, bandwidth_tb_s: float, matmul_tflop_s: float,
                 attention_tflop_s: float, launch_us: float = 2.0) -> dict:
   """An estimate per kind of kernel: its bytes at `bandwidth_tb_s` or its FLOPs at the GEMM /
   attention rate, whichever takes longer, plus `launch_us` per kernel. Not a measurement: it
-  ranks variants of one program before a device call (docs/benchmarks.md checks it against a
+  ranks variants of one program before a device call (docs/performance.md compares it with a
   measured profile)."""
   out = {}
   for k, n in s["by_kind"].items():

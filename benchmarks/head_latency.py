@@ -1,12 +1,11 @@
-"""Where the action head's time goes at inference (issue 7): one DiT head's DDIM loop alone.
+"""Where the action head's time goes at inference: one DiT head's DDIM loop alone.
 
-On an H100 the 7B policy takes ~23 ms per chunk at batch 1, of which the routed head's 10 DDIM
-steps with CFG are ~4 ms (docs/benchmarks.md, session 8: the ~14 ms once put on the head were
-mostly LLM layers). The loop is launch bound (~1,900 kernels of ~2 us), although its weights
-(90M, fp32) take ~0.1 ms per step to read. This benchmark isolates that loop, with
-random weights and random conditioning (f_cog, f_cls / f_reg), and reports per program
-(scanned or unrolled, laid out as `policy.inference_layout` derives them for the CPU and the
-accelerator programs) and head param dtype:
+At batch 1 the routed head's 10 DDIM steps with CFG take ~4 ms of the 7B policy's device time on
+an H100 (the towers and the LLM take the rest). The loop is launch bound (~1,900 kernels of
+~2 us), although its weights (90M, fp32) take ~0.1 ms per step to read. This benchmark isolates
+that loop, with random weights and random conditioning (f_cog, f_cls / f_reg), and reports per
+program (scanned or unrolled, laid out as `policy.inference_layout` derives them for the CPU and
+the accelerator programs) and head param dtype:
 
   forward_ms   one DiT call on the CFG pair (batch 2B): the floor of one DDIM step
   ddim_ms      damvla.sample_head: 10 DDIM steps with CFG, the code inference runs

@@ -1,5 +1,5 @@
 """The policy's inference program (what Policy.act runs) compiled for a GPU on a machine
-without one (issue 7; benchmarks/gpu_aot.py): its memory, what it launches per call, the bytes
+without one (benchmarks/gpu_aot.py): its memory, what it launches per call, the bytes
 and FLOPs behind it and an estimate per kind of kernel. Nothing runs.
 
   python benchmarks/inference_aot.py --config=bridge --gpu-target=h100 [--batch 1] \\

@@ -1,11 +1,12 @@
-"""Inference latency of the routed DAM-VLA policy (issue 7 §4, SPEC §1.7) with random weights.
+"""Inference latency of the routed DAM-VLA policy (SPEC §1.7) with random weights.
 
 Per config and batch size: compile time, median and p99 milliseconds per call of the one jitted
 inference program (resize -> vision -> LLM -> router -> routed head's 10 DDIM steps with CFG ->
 un-normalise), timed on device (inputs already on device, `block_until_ready`), plus at batch 1
 the end-to-end time of `Policy.act_tokens` (host image in, numpy actions out). Throughput =
 batch * 1000 / median ms (chunks per second). "same in" times the call again with one key
-buffer every time instead of a new one per call (see docs/benchmarks.md, session 6).
+buffer every time instead of a new one per call: on a GPU the two agree within noise (XLA does
+not re-record its CUDA graph when an input buffer moves).
 
 Params are initialised directly on the device (jit with out_shardings) and cast to bf16 in the
 same program (heads and router stay fp32), so the 7B config never materialises on the host.

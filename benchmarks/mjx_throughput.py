@@ -1,4 +1,4 @@
-"""MJX tabletop suite throughput (issue 6): env steps/s, rendered frames/s and policy-in-the-loop
+"""MJX tabletop suite throughput: env steps/s, rendered frames/s and policy-in-the-loop
 episodes per minute against the number of parallel envs. Runs on CPU or GPU (whatever JAX sees).
 
   python -m benchmarks.mjx_throughput --envs 4,16,64 --image-size 64 --steps 10

@@ -1,4 +1,4 @@
-"""Where a jitted call's device time goes, from a `jax.profiler` trace (issue 7).
+"""Where a jitted call's device time goes, from a `jax.profiler` trace.
 
     with profile_trace.capture(dir):           # jax.profiler.trace(..., create_perfetto_trace=True)
       for _ in range(n): jax.block_until_ready(fn())

@@ -1,4 +1,4 @@
-"""Sim backends compared (issue 38): episodes per minute of the scripted expert in the
+"""Sim backends compared: episodes per minute of the scripted expert in the
 tabletop suite on C MuJoCo (`sim.mujoco_rollout`) and on MJX (`sim.rollout`), in one run on
 whatever JAX sees (made for CPU hosts, where `backend="auto"` picks C MuJoCo).
 

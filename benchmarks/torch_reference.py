@@ -1,4 +1,4 @@
-"""The PyTorch reference for benchmarks/train_throughput.py (issue 8): the same shapes in
+"""The PyTorch reference for benchmarks/train_throughput.py: the same shapes in
 PyTorch + transformers, the stack CogACT users train with today.
 
   DINOv2-reg   transformers Dinov2WithRegistersModel (the blocks up to the feature layer)
@@ -20,7 +20,7 @@ compile_regional_ckpt (the same with the LLM layers checkpointed: what fits an 8
   python benchmarks/torch_reference.py --config=bridge --config.model.llm.depth=8 --batch 32 \\
       --mode compile --steps 20 --warmup 3
 
-The last line printed is `RESULT {json}` (benchmarks/compare.py reads it).
+The last line printed is `RESULT {json}` (benchmarks/run.py reads it).
 """
 
 from __future__ import annotations

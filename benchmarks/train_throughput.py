@@ -1,4 +1,4 @@
-"""Train-step throughput and MFU on the local accelerator(s) (issue 8).
+"""Train-step throughput and MFU on the local accelerator(s).
 
 Runs the real jitted train step (`step.Trainer`, what train.py runs) on device-resident fake
 batches and prints samples/s, LLM tokens/s, step time (median of the timed steps, each
@@ -16,7 +16,7 @@ memory_analysis() is printed, so a config that will not fit stops before anythin
 (benchmarks/gpu_aot.py: needs the gpu-aot extra) and prints the GPU compiler's memory_analysis
 and what the program launches per step; nothing runs.
 
-The last line printed is `RESULT {json}` (benchmarks/compare.py reads it).
+The last line printed is `RESULT {json}` (benchmarks/run.py reads it).
 """
 
 from __future__ import annotations
@@ -274,7 +274,7 @@ def main(argv=None):
   name, overrides, args = parse(sys.argv[1:] if argv is None else argv)
   try:
     result = run(name, overrides, args)
-  except Exception as e:  # report, then fail: compare.py records the error
+  except Exception as e:  # report, then fail: run.py records the error
     result = dict(label=args.label, config=name, overrides=overrides, status="error",
                   error=f"{type(e).__name__}: {str(e)[:2000]}")
     print(f"RESULT {json.dumps(result)}", flush=True)

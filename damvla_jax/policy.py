@@ -527,7 +527,7 @@ class PackedParams:
   """Params with their small leaves concatenated into one 1-D buffer per dtype.
 
   A jitted call costs host time per array argument (argument parsing, buffer preparation,
-  input events; 0.52-0.55 us each on a CPU client, benchmarks/dispatch_overhead.py): for
+  input events; 0.52-0.55 us each on a CPU client, timed on a no-op over 2-1,455 leaves): for
   `bridge` the unrolled bf16 params are 1,098 arrays (q/k/v fused), 630 of them of at most
   PACK_MAX_SIZE elements (~2.5 MB in all). Packed, the program takes 470 arrays and slices the
   small leaves back out at static offsets. Each slice is read only by elementwise fusions (a
