@@ -111,7 +111,7 @@ def base_config() -> ConfigDict:
   m.remat = "nothing_saveable"
   # xla | cudnn. cudnn: cuDNN flash attention where it takes the call (bf16 on a GPU;
   # anything else, CPU included, runs the XLA path bit for bit). On an H100 it made the 7B-width
-  # train step 12% faster and batch-1 inference 1.7 ms faster (docs/benchmarks.md, session 10).
+  # train step 12% faster and batch-1 inference 1.7 ms faster than XLA attention.
   m.attention = "cudnn"
   m.diffusion = ConfigDict(dict(
       train_steps=100, schedule="squaredcos_cap_v2", repeated_steps=4, cfg_dropout=0.1,

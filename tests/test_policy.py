@@ -453,8 +453,8 @@ def test_the_training_lowering_does_not_reach_the_inference_program(setup):
 
 def test_router_program_computes_only_the_llm_layers_up_to_f_rea(setup, on_accelerator):
   """Policy.router_weight's program (XLA drops what its output does not need) runs the LLM only
-  up to llm.reasoning_layer, where the router reads f_rea: it is not the whole VLM. Timing it as
-  "the VLM alone" missed 30 of the 7B LLM's 32 layers (docs/benchmarks.md, session 8)."""
+  up to llm.reasoning_layer, where the router reads f_rea: it is not the whole VLM. Timed as "the
+  VLM alone", it would miss 30 of the 7B LLM's 32 layers."""
   from damvla_jax.model import damvla
   import re
   cfg, params, pol = setup
