@@ -79,7 +79,10 @@ class Row:
     env, args = [], []
     for tok in shlex.split(text.format(**values)):
       m = ENV_RE.match(tok)
-      (env.append(m.groups()) if m else args.append(tok))
+      if m:
+        env.append(m.groups())
+      else:
+        args.append(tok)
     return args, env
 
 
@@ -244,8 +247,8 @@ def run_process(argv: list[str], env: dict[str, str], timeout: float, log) -> tu
 def status_of(result: dict | None, rc: int, wall: float, timeout: float) -> str:
   if result is not None and result.get("status"):
     return str(result["status"])
-  if rc == 0 and result is not None:
-    return "ok"
+  if rc == 0:
+    return "ok" if result is not None else "no result"
   return "timeout" if wall >= timeout - 1 else f"died rc={rc}"
 
 
@@ -365,11 +368,11 @@ def summary_table(records: list[dict]) -> str:
 def plan(rows: list[tuple[str, Row]], values: dict) -> list[list[tuple[str, Row]]]:
   """Rows -> processes. An infer row on the base arguments with nothing of its own starts a
   process that later base infer rows join as inference_latency --variant rows (one init)."""
+  shares = lambda r: r.kind == "infer" and r.base and not r.argv(values)[1]  # no env of its own
   procs: list[list[tuple[str, Row]]] = []
   for name, row in rows:
-    joinable = row.kind == "infer" and row.base and not row.argv(values)[1]
-    if (joinable and procs and procs[-1][0][1].kind == "infer" and procs[-1][0][1].base
-        and not procs[-1][0][1].args):
+    lead = procs[-1][0][1] if procs else None
+    if shares(row) and lead is not None and shares(lead) and not lead.args:
       procs[-1].append((name, row))
     else:
       procs.append([(name, row)])
@@ -481,6 +484,8 @@ def main(argv=None) -> list[dict]:
         new = [dict(base, row=n, kind=r.kind, what=r.what, status="skipped", headline={}, result=None)
                for n, r in group]
       else:
+        if inf_out and os.path.exists(inf_out):  # a record of an earlier run in the same folder
+          os.remove(inf_out)
         result, rc, wall = run_process(argv_, env, timeout, log)
         new = records_of(group, result, inf_out, status_of(result, rc, wall, timeout), base)
         for rec in new:
