@@ -148,8 +148,8 @@ def _write_videos(video_dir: str, name: str, res: dict, cols: Sequence[int]) -> 
     print(f"[evaluate] video {path}", file=sys.stderr)
 
 
-def load_checkpoint_policy(checkpoint: str, *, step: int | None = None,
-                           replan_every: int = 1) -> tuple[rollout_lib.Policy, int]:
+def load_checkpoint_policy(checkpoint: str, *, step: int | None = None, replan_every: int = 1,
+                           replica: int | None = None) -> tuple[rollout_lib.Policy, int]:
   """A learned policy from a checkpoint, through damvla_jax.policy (the inference engineer's
   module). Raises a clear error when that module is not importable."""
   try:
@@ -157,7 +157,7 @@ def load_checkpoint_policy(checkpoint: str, *, step: int | None = None,
   except ImportError as e:
     raise SystemExit(f"--checkpoint needs damvla_jax.policy, which cannot be imported ({e}); "
                      f"use --policy=scripted for now") from e
-  pol = policy_lib.Policy.from_checkpoint(checkpoint, step=step)
+  pol = policy_lib.Policy.from_checkpoint(checkpoint, step=step, replica=replica)
   sim_policy = policy_lib.make_sim_policy(pol, tasks_lib.INSTRUCTIONS, replan_every=replan_every)
   return sim_policy, trained_image_size(pol.config)
 
@@ -174,6 +174,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--checkpoint", default=None, help="checkpoint directory of a trained policy")
   p.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
+  p.add_argument("--replica", type=int, default=None,
+                 help="of a checkpoint that trained several runs together (config.replicas), "
+                      "the one to evaluate (default 0)")
   p.add_argument("--policy", default=None, choices=("scripted",), help="use the scripted expert")
   p.add_argument("--tasks", default="all", help=f"'all' or a comma list of {', '.join(tasks_lib.TASK_NAMES)}")
   p.add_argument("--episodes", type=int, default=24, help="episodes per task (SIMPLER: 24)")
@@ -196,7 +199,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     policy, trained_size = ScriptedExpert(), 224
   else:
     policy, trained_size = load_checkpoint_policy(a.checkpoint, step=a.step,
-                                                  replan_every=a.replan_every)
+                                                  replan_every=a.replan_every, replica=a.replica)
   image_size = a.image_size or trained_size
   res = evaluate(policy, a.tasks, a.episodes, a.seed, image_size, a.max_steps,
                  batch_size=a.batch_size, video_dir=a.video_dir, backend=a.backend)
