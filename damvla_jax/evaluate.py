@@ -192,6 +192,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
   p.add_argument("--out", default=None, help="write the results JSON here")
   p.add_argument("--video-dir", "--video_dir", default=None, help="write rollout videos here")
   a = p.parse_args(argv)
+  from damvla_jax import compile_cache
+  compile_cache.enable()
   if (a.checkpoint is None) == (a.policy is None):
     p.error("give exactly one of --checkpoint=DIR or --policy=scripted")
   if a.policy == "scripted":

@@ -25,7 +25,7 @@ from jax.experimental import multihost_utils
 
 from damvla_jax import checkpoints as ckpt_lib
 from damvla_jax import config as config_lib
-from damvla_jax import distributed, fileio, logging_utils, sharding
+from damvla_jax import compile_cache, distributed, fileio, logging_utils, sharding
 from damvla_jax import step as step_lib
 
 # Fields that may change between runs in one workdir (loop length, logging, the mesh layout:
@@ -79,6 +79,7 @@ def parse_args(argv: Sequence[str]):
 def main(argv: Sequence[str] | None = None) -> None:
   name, overrides, args = parse_args(sys.argv[1:] if argv is None else argv)
   distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+  compile_cache.enable()
   config = config_lib.load_config_for_cli("damvla_jax.train", name, overrides)
   try:
     stop_at = None if args.max_seconds is None else time.time() + args.max_seconds

@@ -275,3 +275,23 @@ def test_config_values_are_checked_when_loaded(override, message):
   with pytest.raises(ValueError) as e:
     config_lib.load_config("debug", [f"--config.{override}"])
   assert str(e.value).startswith(message), str(e.value)
+
+
+def test_a_rerun_compiles_nothing_through_the_persistent_cache(tmp_path):
+  """The train command turns JAX's persistent compilation cache on (DAMVLA_COMPILE_CACHE): a
+  second run of the same config in a fresh workdir adds no cache entry, every program loads."""
+  import subprocess
+  from train_harness import REPO, env, train_cmd
+  cache = tmp_path / "cache"
+  e = {k: v for k, v in env(devices=1).items() if not k.startswith("JAX_PERSISTENT_CACHE")
+       and k != "JAX_COMPILATION_CACHE_DIR"}
+  e["DAMVLA_COMPILE_CACHE"] = str(cache)
+  entries = lambda: sorted(p.name for p in cache.iterdir())
+  for i in range(2):
+    p = subprocess.run(train_cmd(tmp_path / f"wd{i}", "--config.num_steps=1"), cwd=REPO, env=e,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    if i == 0:
+      first = entries()
+      assert first, "the first run wrote no cache entry"
+  assert entries() == first
