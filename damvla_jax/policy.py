@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from damvla_jax import config as config_lib
+from damvla_jax.lru import LRUCache
 from damvla_jax.model import damvla, layers, llm as llm_lib, vision as vision_lib
 from damvla_jax.model.layout import Layout
 
@@ -645,7 +646,7 @@ class Policy:
     self.q01, self.q99 = jnp.asarray(q01), jnp.asarray(q99)
     self.identity = jnp.asarray(identity)
     self.tokenizer = load_tokenizer(tokenizer)
-    self._token_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    self._token_cache = LRUCache(4096)  # instruction -> (tokens, mask), the most recent ones
     self.seed = int(seed)
     self._key_shape = tuple(jax.random.key_data(jax.random.key(0)).shape)
     self._calls = 0
@@ -722,7 +723,7 @@ class Policy:
     return rng.integers(0, 2**32, (batch_size,) + self._key_shape, dtype=np.uint32)
 
   def tokenize(self, instructions: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-    """-> (int32[B, L], bool[B, L]), memoised per instruction."""
+    """-> (int32[B, L], bool[B, L]), memoised per instruction (the 4096 most recent)."""
     if self.tokenizer is None:
       raise ValueError("this policy has no tokenizer (the checkpoint carries none: pass "
                        "tokenizer= a SentencePiece model, or call act_tokens with token ids)")
@@ -730,10 +731,11 @@ class Policy:
     for text in instructions:
       if not isinstance(text, str):
         raise ValueError(f"instruction: expected a string, got {type(text).__name__}")
-      if text not in self._token_cache:
+      entry = self._token_cache.get(text)
+      if entry is None:
         t, m = self.tokenizer.tokenize_batch([text], self.max_text_len)
-        self._token_cache[text] = (t[0], m[0])
-      t, m = self._token_cache[text]
+        entry = self._token_cache[text] = (t[0], m[0])
+      t, m = entry
       toks.append(t)
       masks.append(m)
     return np.stack(toks), np.stack(masks)

@@ -10,7 +10,8 @@ prompts to: --warmup compiles them all). The model runs in a worker thread, so t
 event loop keeps accepting connections and answering health checks meanwhile.
 
 Malformed requests (garbage bytes, text frames, wrong image shape / dtype, missing instruction,
-payloads over --max-request-mb) get {"type": "error"} replies and the connection stays open;
+an instruction whose prompt overflows the model's text field, payloads over --max-request-mb)
+get {"type": "error"} replies and the connection stays open;
 frames over the hard websocket limit (4x that) close only that connection (code 1009).
 
   python -m damvla_jax.serve --checkpoint=WORKDIR --port=8000 [--unnorm-key=bridge_orig]
@@ -36,6 +37,9 @@ import numpy as np
 from damvla_jax.client import PROTOCOL_VERSION, WireError, packb, unpackb
 
 MAX_IMAGE_SIDE = 2048
+# An instruction longer than this many characters per token of the model's text field is
+# refused before it is tokenised (the token count is the real limit: Tokenizer.check_prompt).
+CHARS_PER_TOKEN = 16
 
 
 @dataclasses.dataclass
@@ -164,8 +168,10 @@ class PolicyServer:
     self.policy, self.host, self.port = policy, host, int(port)
     self.max_request_bytes = int(max_request_bytes)
     self.queue = BatchingQueue(policy, max_batch=max_batch, max_wait_ms=batch_wait_ms, buckets=buckets)
+    self.max_instruction_chars = CHARS_PER_TOKEN * int(policy.max_text_len)
     self.metadata = dict(type="metadata", protocol=PROTOCOL_VERSION, max_batch=self.queue.max_batch,
-                         max_request_bytes=self.max_request_bytes, **policy.metadata())
+                         max_request_bytes=self.max_request_bytes,
+                         max_instruction_chars=self.max_instruction_chars, **policy.metadata())
     self.requests_served = 0
     self.errors = 0
     self._server = None
@@ -202,10 +208,22 @@ class PolicyServer:
         raise ValueError(str(e)) from None
       rid = req.get("id") if isinstance(req, dict) else None
       image, instruction = validate_request(req)
+      self._check_instruction(instruction)
       out = await self.queue.submit(image, instruction)
       return dict(type="result", id=rid, **out)
     except Exception as e:  # every failure is a reply, never a dropped connection
       return dict(type="error", id=rid, error=f"{type(e).__name__}: {e}")
+
+  def _check_instruction(self, instruction: str) -> None:
+    """ValueError unless the instruction's prompt fits the model's text field (the policy would
+    cut it); a string past max_instruction_chars is refused before it is tokenised."""
+    n_text = int(self.policy.max_text_len)
+    if len(instruction) > self.max_instruction_chars:
+      raise ValueError(f"instruction: {len(instruction)} characters, over the limit of "
+                       f"{self.max_instruction_chars} ({CHARS_PER_TOKEN} per token of the model's "
+                       f"{n_text}-token text field)")
+    if self.policy.tokenizer is not None:
+      self.policy.tokenizer.check_prompt(instruction, n_text)
 
   # -- running --------------------------------------------------------------------------
   async def serve(self, ready: threading.Event | None = None, stop: asyncio.Event | None = None) -> None:

@@ -121,6 +121,16 @@ class Tokenizer:
     """[BOS] + the pieces of the SPEC §1.2 prompt around the lowercased instruction."""
     return [self.bos_id] + list(self._sp.encode(format_prompt(instruction)))
 
+  def check_prompt(self, instruction: str, max_len: int) -> int:
+    """The prompt's length in tokens (BOS included); ValueError naming the instruction field
+    and the limit when it does not fit a text field of `max_len` tokens (tokenize_batch would
+    cut it)."""
+    n = len(self.encode_prompt(instruction))
+    if n > max_len:
+      raise ValueError(f"instruction: {n} tokens with the prompt around it, over the model's text "
+                       f"field of {max_len} tokens (config.data.max_text_len)")
+    return n
+
   def decode(self, ids: Sequence[int]) -> str:
     return self._sp.decode([int(i) for i in ids if int(i) not in (self.pad_id, self.bos_id)])
 

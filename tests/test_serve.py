@@ -18,7 +18,7 @@ import pytest
 
 import jax
 
-from damvla_jax import client as client_lib, config as C, policy as P, serve
+from damvla_jax import client as client_lib, config as C, lru, policy as P, serve
 from damvla_jax import tokenizer as tok_lib
 from damvla_jax.sim import tasks as sim_tasks
 
@@ -26,13 +26,26 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 LIMIT = 64 * 1024  # soft request limit in these tests (the hard websocket limit is 4x)
 
 
+STATS = {"bridge_dataset": {"action": {"q01": [-0.1] * 6 + [0.0], "q99": [0.1] * 6 + [1.0]}}}
+
+
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
+def tokenizer_path(tmp_path_factory):
   path = tmp_path_factory.mktemp("tok") / "tokenizer.model"
-  tok = tok_lib.Tokenizer.train_from_corpus(sim_tasks.INSTRUCTIONS, 256, path)
+  tok_lib.Tokenizer.train_from_corpus(sim_tasks.INSTRUCTIONS, 256, path)
+  return path
+
+
+@pytest.fixture(scope="module")
+def debug_params():
   cfg = C.load_config("debug")
-  stats = {"bridge_dataset": {"action": {"q01": [-0.1] * 6 + [0.0], "q99": [0.1] * 6 + [1.0]}}}
-  pol = P.Policy(cfg, P.init_params(cfg, jax.random.key(0)), stats, tok)
+  return cfg, P.init_params(cfg, jax.random.key(0))
+
+
+@pytest.fixture(scope="module")
+def server(tokenizer_path, debug_params):
+  cfg, params = debug_params
+  pol = P.Policy(cfg, params, STATS, tokenizer_path)
   srv, stop = serve.start_in_thread(pol, host="127.0.0.1", port=0, buckets=(1, 3), batch_wait_ms=100,
                                     max_request_bytes=LIMIT)
   yield srv
@@ -202,3 +215,45 @@ def test_warmup_compiles_every_batch_and_text_width(tmp_path):
   for texts in (["put carrot on plate"], sim_tasks.INSTRUCTIONS[:2]):
     pol.act_batch(np.stack([_image(i) for i in range(len(texts))]), list(texts))
   assert pol.trace_count - before == 6
+
+
+def test_lru_cache_keeps_the_most_recently_used():
+  cache = lru.LRUCache(2)
+  cache["a"], cache["b"] = 1, 2
+  assert cache.get("a") == 1  # "a" is now the most recent
+  cache["c"] = 3
+  assert "b" not in cache and cache.get("a") == 1 and cache.get("c") == 3 and len(cache) == 2
+  with pytest.raises(ValueError, match="maxsize must be >= 1"):
+    lru.LRUCache(0)
+
+
+def test_instructions_past_the_text_field_are_refused_and_the_prompt_memo_is_bounded(server):
+  """An instruction whose prompt overflows the model's text field, or far longer than it in
+  characters, is an error reply naming the field and the limit (not a silently cut prompt);
+  a stream of distinct instructions keeps at most the memo's size of them."""
+  pol = server.policy
+  field = pol.max_text_len
+  image = _image(3)
+  with client_lib.PolicyClient("127.0.0.1", server.port) as c:
+    assert c.metadata["max_instruction_chars"] == server.max_instruction_chars
+    too_many_tokens = " and ".join(sim_tasks.INSTRUCTIONS)
+    assert len(too_many_tokens) <= server.max_instruction_chars
+    reply = c.request({"image": image, "instruction": too_many_tokens})
+    assert reply["type"] == "error" and "\n" not in reply["error"], reply
+    assert re.search(rf"instruction: \d+ tokens .* text field of {field} tokens "
+                     r"\(config.data.max_text_len\)", reply["error"]), reply["error"]
+    reply = c.request({"image": image, "instruction": "x" * (server.max_instruction_chars + 1)})
+    assert reply["type"] == "error", reply
+    assert re.search(rf"instruction: \d+ characters, over the limit of {server.max_instruction_chars}",
+                     reply["error"]), reply["error"]
+    assert c.act(image, sim_tasks.INSTRUCTIONS[0])["type"] == "result"  # same connection
+    size = pol._token_cache.maxsize
+    pol._token_cache.maxsize = 4
+    try:
+      texts = [f"put carrot on plate {i}" for i in range(7)]
+      for text in texts:
+        assert c.act(image, text)["type"] == "result"
+      assert len(pol._token_cache) == 4
+      assert texts[-1] in pol._token_cache and texts[0] not in pol._token_cache
+    finally:
+      pol._token_cache.maxsize = size
