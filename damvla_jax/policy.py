@@ -771,7 +771,7 @@ class Policy:
   @property
   def text_widths(self) -> dict[int, int]:
     """{width: the longest prompt it holds} for every width a call can run at (one program
-    each: serve --warmup compiles them all)."""
+    each: the server compiles them all before it listens)."""
     out: dict[int, int] = {}
     for n in range(1, self.max_text_len + 1):
       out[self.text_width(n)] = n

@@ -2,12 +2,15 @@
 
 A websocket server (the `websockets` package) speaking msgpack-numpy (see damvla_jax/client.py
 for the wire format and protocol): a metadata handshake on connect, one reply per request,
-HTTP GET /healthz. Requests from all connections go through a batching queue: the first
-request waits at most `--batch-wait-ms` for others, up to `--max-batch` are grouped (by image
-shape) into one `Policy.act_batch` call, padded to a power-of-two bucket so only
-log2(max_batch) + 1 batch sizes are ever compiled (each once per text width the policy cuts
-prompts to: --warmup compiles them all). The model runs in a worker thread, so the
-event loop keeps accepting connections and answering health checks meanwhile.
+HTTP GET /healthz. Every image is resized on the host to the model's input size (bicubic, as
+the evaluation data path does: data.images), off the event loop, so the programs the server
+runs are fixed before it listens: one per batch bucket and text width the policy cuts prompts
+to (Policy.text_widths), all compiled at start-up (`warmup`). No request can trigger a compile,
+whatever its image size. Requests from all connections go through a batching queue: the first
+request waits at most `--batch-wait-ms` for others, up to `--max-batch` are grouped into one
+`Policy.act_batch` call, padded to a power-of-two bucket (log2(max_batch) + 1 batch sizes). The
+model runs in a worker thread, so the event loop keeps accepting connections and answering
+health checks meanwhile.
 
 Malformed requests (garbage bytes, text frames, wrong image shape / dtype, missing instruction,
 an instruction whose prompt overflows the model's text field, payloads over --max-request-mb)
@@ -35,6 +38,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from damvla_jax.client import PROTOCOL_VERSION, WireError, packb, unpackb
+from damvla_jax.data import images as image_lib
 
 MAX_IMAGE_SIDE = 2048
 # An instruction longer than this many characters per token of the model's text field is
@@ -131,11 +135,8 @@ class BatchingQueue:
           items.append(await asyncio.wait_for(self._queue.get(), timeout))
         except asyncio.TimeoutError:
           break
-      groups: dict[tuple, list[_Request]] = {}
-      for r in items:
-        groups.setdefault(r.image.shape, []).append(r)
-      for group in groups.values():
-        await self._run_group(loop, group)
+      # every image has the model's size (PolicyServer resizes them): one batch
+      await self._run_group(loop, items)
 
   async def _run_group(self, loop, group: list[_Request]) -> None:
     n = len(group)
@@ -175,11 +176,15 @@ class PolicyServer:
     self.requests_served = 0
     self.errors = 0
     self._server = None
+    # image resizing, off the event loop and apart from the model's thread
+    self._prep = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="damvla-resize")
+    self.traces_at_start: int | None = None  # the policy's trace count once warm
 
   # -- handlers -------------------------------------------------------------------------
   def _process_request(self, connection, request):
     if request.path.split("?")[0] == "/healthz":
       body = json.dumps(dict(status="ok", served=self.requests_served, errors=self.errors,
+                             compiles_since_start=self.compiles_since_start(),
                              config=self.metadata["config"])) + "\n"
       return connection.respond(HTTPStatus.OK, body)
     return None  # anything else: the websocket handshake
@@ -209,7 +214,7 @@ class PolicyServer:
       rid = req.get("id") if isinstance(req, dict) else None
       image, instruction = validate_request(req)
       self._check_instruction(instruction)
-      out = await self.queue.submit(image, instruction)
+      out = await self.queue.submit(await self._model_size(image), instruction)
       return dict(type="result", id=rid, **out)
     except Exception as e:  # every failure is a reply, never a dropped connection
       return dict(type="error", id=rid, error=f"{type(e).__name__}: {e}")
@@ -225,9 +230,28 @@ class PolicyServer:
     if self.policy.tokenizer is not None:
       self.policy.tokenizer.check_prompt(instruction, n_text)
 
+  async def _model_size(self, image: np.ndarray) -> np.ndarray:
+    """uint8[H, W, 3] -> uint8[S, S, 3], S = the model's image size (resized in a thread)."""
+    s = int(self.policy.image_size)
+    if image.shape[:2] == (s, s):
+      return image
+    return await asyncio.get_running_loop().run_in_executor(
+        self._prep, image_lib.resize, image, s, "bicubic")
+
+  def compiles_since_start(self) -> int | None:
+    """Inference programs traced since the warm-up (0 unless something is wrong)."""
+    return None if self.traces_at_start is None else self.policy.trace_count - self.traces_at_start
+
   # -- running --------------------------------------------------------------------------
   async def serve(self, ready: threading.Event | None = None, stop: asyncio.Event | None = None) -> None:
     from websockets.asyncio.server import serve
+    t0 = time.perf_counter()
+    before = self.policy.trace_count
+    warmup(self.policy, self.queue.buckets)
+    self.traces_at_start = self.policy.trace_count
+    print(f"[serve] {self.traces_at_start - before} programs compiled in {time.perf_counter() - t0:.1f} s "
+          f"(batch buckets {list(self.queue.buckets)} x text widths {sorted(self.policy.text_widths)}, "
+          f"images resized to {self.policy.image_size} px)", file=sys.stderr, flush=True)
     self.queue.start()
     async with serve(self._handler, self.host, self.port, process_request=self._process_request,
                      max_size=4 * self.max_request_bytes, compression=None, ping_interval=None) as server:
@@ -241,6 +265,7 @@ class PolicyServer:
         await (stop.wait() if stop is not None else asyncio.get_running_loop().create_future())
       finally:
         await self.queue.stop()
+        self._prep.shutdown(wait=True)
 
 
 def start_in_thread(policy, **kwargs) -> tuple[PolicyServer, Any]:
@@ -262,7 +287,8 @@ def start_in_thread(policy, **kwargs) -> tuple[PolicyServer, Any]:
 
   thread = threading.Thread(target=run, daemon=True, name="damvla-serve")
   thread.start()
-  ready.wait(60)
+  if not ready.wait(900):  # the warm-up compiles every program first
+    raise TimeoutError("the policy server did not start listening within 900 s")
   if error:
     raise error[0]
 
@@ -297,13 +323,13 @@ def make_policy(args, overrides: Sequence[str]):
   return policy_lib.Policy(config, params, None, tokenizer, **kw)
 
 
-def warmup(policy, buckets: Sequence[int], image_shape: tuple[int, int, int]) -> None:
+def warmup(policy, buckets: Sequence[int]) -> None:
   """Compiles every program a request can need before the first one arrives: each batch
   bucket, times each text width the policy cuts prompts to (Policy.text_widths; staged, only
-  the LLM's program depends on it)."""
-  width = policy.max_text_len
+  the LLM's program depends on it), at the model's image size (the server resizes to it)."""
+  width, s = policy.max_text_len, int(policy.image_size)
   for b in buckets:
-    images = np.zeros((b,) + tuple(image_shape), np.uint8)
+    images = np.zeros((b, s, s, 3), np.uint8)
     for longest in policy.text_widths.values():
       mask = np.broadcast_to(np.arange(width) < longest, (b, width))
       policy.act_tokens(images, np.ones((b, width), np.int32), mask)
@@ -327,7 +353,6 @@ def main(argv: Sequence[str] | None = None) -> None:
   p.add_argument("--buckets", default="", help="batch sizes to compile, e.g. 1,4,8 (default: powers of 2)")
   p.add_argument("--batch-wait-ms", type=float, default=2.0)
   p.add_argument("--max-request-mb", type=float, default=16.0)
-  p.add_argument("--warmup", default="", help="HxW to compile every batch bucket for at start, e.g. 224x224")
   p.add_argument("--quantize", default=None, choices=("fp8",), help="fp8: the LLM's GEMMs in FP8, "
                  "the weights quantized at load (Policy(quantize=); effect on task success unmeasured)")
   args = p.parse_args(rest)
@@ -341,9 +366,6 @@ def main(argv: Sequence[str] | None = None) -> None:
   server = PolicyServer(policy, host=args.host, port=args.port, max_batch=args.max_batch,
                         batch_wait_ms=args.batch_wait_ms, buckets=buckets,
                         max_request_bytes=int(args.max_request_mb * 2**20))
-  if args.warmup:
-    h, w = (int(v) for v in args.warmup.lower().split("x"))
-    warmup(policy, server.queue.buckets, (h, w, 3))
   try:
     asyncio.run(server.serve())
   except KeyboardInterrupt:

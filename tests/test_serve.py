@@ -210,11 +210,67 @@ def test_warmup_compiles_every_batch_and_text_width(tmp_path):
   pol = P.Policy(cfg, P.init_params(cfg, jax.random.key(0)), None, tok)
   assert sorted(pol.text_widths) == [14, 30, 46]
   before = pol.trace_count
-  serve.warmup(pol, (1, 2), (56, 56, 3))
+  serve.warmup(pol, (1, 2))
   assert pol.trace_count - before == 2 * 3  # batch 1 and 2 x widths 14, 30 and 46
   for texts in (["put carrot on plate"], sim_tasks.INSTRUCTIONS[:2]):
     pol.act_batch(np.stack([_image(i) for i in range(len(texts))]), list(texts))
   assert pol.trace_count - before == 6
+
+
+def _instruction_of(tok, n_min, n_max):
+  """An instruction whose prompt is n_min..n_max tokens (BOS included) for this tokenizer."""
+  words = "put the carrot on plate and stack green block yellow towel spoon".split()
+  text = ""
+  for i in range(200):
+    text = (text + " " + words[i % len(words)]).strip()
+    n = len(tok.encode_prompt(text))
+    if n_min <= n <= n_max:
+      return text
+  raise AssertionError(f"no instruction of {n_min}..{n_max} tokens")
+
+
+def test_no_request_compiles_whatever_its_image_size_or_instruction(server):
+  """Images of any size are resized on the host to the model's, and every batch bucket x text
+  width was compiled before the server listened: requests of new image sizes, instruction
+  lengths and batch sizes trace nothing and compile nothing (jax's compile events)."""
+  pol = server.policy
+  compiles = []
+
+  def on_event(name, *args, **kwargs):
+    if name == "/jax/core/compile/backend_compile_duration":
+      compiles.append(name)
+
+  sizes = [(1, 1), (20, 100), (48, 64), (56, 56), (97, 31), (140, 140), (57, 55)]
+  texts = [sim_tasks.INSTRUCTIONS[1], _instruction_of(pol.tokenizer, 31, pol.max_text_len)]
+  assert {pol.text_width(len(pol.tokenizer.encode_prompt(t))) for t in texts} == {30, 46}
+  before = pol.trace_count
+  jax.monitoring.register_event_duration_secs_listener(on_event)
+  try:
+    with client_lib.PolicyClient("127.0.0.1", server.port) as c:
+      for i, (h, w) in enumerate(sizes):
+        out = c.act(_image(40 + i, h, w), texts[i % 2])
+        assert out["actions"].shape == (16, 7) and out["timing"]["bucket"] in (1, 3)
+    barrier = threading.Barrier(3)
+    errors = []
+
+    def burst(i):  # three at once: batches of 2 and 3 padded to bucket 3, mixed widths
+      try:
+        with client_lib.PolicyClient("127.0.0.1", server.port, timeout=120) as c:
+          barrier.wait()
+          c.act(_image(60 + i, *sizes[i]), texts[i % 2])
+      except Exception as e:  # reported below
+        errors.append(repr(e))
+
+    threads = [threading.Thread(target=burst, args=(i,)) for i in range(3)]
+    for t in threads:
+      t.start()
+    for t in threads:
+      t.join(120)
+    assert not errors, errors
+  finally:
+    jax.monitoring.unregister_event_duration_listener(on_event)
+  assert pol.trace_count == before and not compiles, (pol.trace_count - before, len(compiles))
+  assert client_lib.health("127.0.0.1", server.port)["compiles_since_start"] == 0
 
 
 def test_lru_cache_keeps_the_most_recently_used():
