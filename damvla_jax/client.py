@@ -13,12 +13,17 @@ Protocol (one request at a time per connection; open several connections for con
                              or {"type": "error", "error": str, "id": ...}
   HTTP GET /healthz -> 200 "ok" (plain HTTP, no websocket upgrade).
 
+A server started with a shared secret (--api-key or $DAMVLA_API_KEY) refuses handshakes
+without `Authorization: Bearer <key>`: PolicyClient sends its api_key, by default
+$DAMVLA_API_KEY.
+
 This module needs only numpy, msgpack and websockets (no JAX), so a robot computer can use it.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import urllib.request
 from typing import Any
 
@@ -27,6 +32,7 @@ import numpy as np
 
 NDARRAY_EXT = 1
 PROTOCOL_VERSION = 1
+API_KEY_ENV = "DAMVLA_API_KEY"  # the shared secret of server and client
 _KINDS = set("biufc")  # bool, int, uint, float, complex
 
 
@@ -86,14 +92,27 @@ class PolicyClient:
 
     with PolicyClient("localhost", 8000) as c:
       out = c.act(image_uint8_hw3, "put carrot on plate")   # out["actions"]: float32[16, 7]
+    PolicyClient("wss://robot-policy.example.org")  # a full URI, e.g. behind a TLS proxy
+
+  api_key: the server's shared secret (default: $DAMVLA_API_KEY; none when unset). A refused
+  handshake raises ServerError with the server's reason.
   """
 
   def __init__(self, host: str = "localhost", port: int = 8000, *, timeout: float = 60.0,
-               max_size: int | None = 64 * 2**20):
+               max_size: int | None = 64 * 2**20, api_key: str | None = None):
+    from websockets.exceptions import InvalidStatus
     from websockets.sync.client import connect
-    self.uri = f"ws://{host}:{port}"
-    # Entered at once (websockets >= 17.1 deprecates un-entered connections); close() exits.
-    self._ws = connect(self.uri, max_size=max_size, compression=None, open_timeout=timeout).__enter__()
+    self.uri = host if "://" in host else f"ws://{host}:{port}"
+    key = api_key if api_key is not None else os.environ.get(API_KEY_ENV)
+    headers = {"Authorization": f"Bearer {key}"} if key else None
+    try:
+      # Entered at once (websockets >= 17.1 deprecates un-entered connections); close() exits.
+      self._ws = connect(self.uri, max_size=max_size, compression=None, open_timeout=timeout,
+                         additional_headers=headers).__enter__()
+    except InvalidStatus as e:
+      reason = e.response.body.decode(errors="replace").strip() if e.response.body else ""
+      raise ServerError(f"{self.uri}: the server refused the connection: HTTP "
+                        f"{e.response.status_code} {reason}") from None
     self.timeout = timeout
     self.metadata = unpackb(self._ws.recv(timeout=timeout))
     if not isinstance(self.metadata, dict) or self.metadata.get("type") != "metadata":

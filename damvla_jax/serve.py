@@ -17,8 +17,16 @@ an instruction whose prompt overflows the model's text field, payloads over --ma
 get {"type": "error"} replies and the connection stays open;
 frames over the hard websocket limit (4x that) close only that connection (code 1009).
 
+It binds 127.0.0.1 unless --host says otherwise; any other interface needs a shared secret
+(--api-key, or the environment variable DAMVLA_API_KEY) that every websocket handshake must
+carry (HTTP 401 / 403 with the reason otherwise). Idle connections (--idle-timeout-s),
+half-open ones (--ping-interval-s, --ping-timeout-s) and unfinished handshakes
+(--handshake-timeout-s) are closed. Beyond one machine, put a TLS-terminating proxy in front
+(docs/inference.md, "Serving beyond localhost").
+
   python -m damvla_jax.serve --checkpoint=WORKDIR --port=8000 [--unnorm-key=bridge_orig]
       [--param-dtype=bfloat16] [--quantize=fp8] [--config.model.attention=xla]  # overrides of its config
+  DAMVLA_API_KEY=... python -m damvla_jax.serve --checkpoint=WORKDIR --host=0.0.0.0 --port=8000
   python -m damvla_jax.serve --config=debug --random-init --port=8000     # tests, benchmarks
 """
 
@@ -28,7 +36,10 @@ import argparse
 import asyncio
 import concurrent.futures
 import dataclasses
+import hmac
+import ipaddress
 import json
+import os
 import sys
 import threading
 import time
@@ -37,13 +48,24 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from damvla_jax.client import PROTOCOL_VERSION, WireError, packb, unpackb
+from damvla_jax.client import API_KEY_ENV, PROTOCOL_VERSION, WireError, packb, unpackb
 from damvla_jax.data import images as image_lib
 
 MAX_IMAGE_SIDE = 2048
 # An instruction longer than this many characters per token of the model's text field is
 # refused before it is tokenised (the token count is the real limit: Tokenizer.check_prompt).
 CHARS_PER_TOKEN = 16
+DEFAULT_HOST = "127.0.0.1"
+
+
+def is_loopback(host: str) -> bool:
+  """Whether binding `host` accepts connections from this machine only."""
+  if host == "localhost":
+    return True
+  try:
+    return ipaddress.ip_address(host).is_loopback
+  except ValueError:  # a host name, or "" (every interface)
+    return False
 
 
 @dataclasses.dataclass
@@ -161,12 +183,30 @@ class BatchingQueue:
 
 
 class PolicyServer:
-  """The websocket server around a Policy (see the module docstring)."""
+  """The websocket server around a Policy (see the module docstring).
 
-  def __init__(self, policy, *, host: str = "0.0.0.0", port: int = 8000, max_batch: int = 8,
+  host: the loopback interface unless given; any other needs `api_key`, the shared secret
+  every websocket handshake must carry as `Authorization: Bearer <key>` (GET /healthz needs
+  none). idle_timeout_s: a connection that sends no request for that long is closed;
+  ping_interval_s / ping_timeout_s: websocket pings that find a half-open connection (a peer
+  that went away without closing); handshake_timeout_s: a connection that has not finished
+  its handshake by then is dropped; max_connections: handshakes past it are refused (503).
+  """
+
+  def __init__(self, policy, *, host: str = DEFAULT_HOST, port: int = 8000, max_batch: int = 8,
                batch_wait_ms: float = 2.0, max_request_bytes: int = 16 * 2**20,
-               buckets: Sequence[int] | None = None):
+               buckets: Sequence[int] | None = None, api_key: str | None = None,
+               idle_timeout_s: float = 300.0, ping_interval_s: float = 20.0,
+               ping_timeout_s: float = 20.0, handshake_timeout_s: float = 10.0,
+               max_connections: int = 64):
+    if not is_loopback(host) and not api_key:
+      raise ValueError(f"host={host!r} accepts connections from other machines: it needs a shared "
+                       f"secret (api_key=, --api-key or ${API_KEY_ENV})")
     self.policy, self.host, self.port = policy, host, int(port)
+    self.api_key = api_key or None
+    self.idle_timeout_s, self.handshake_timeout_s = float(idle_timeout_s), float(handshake_timeout_s)
+    self.ping_interval_s, self.ping_timeout_s = float(ping_interval_s), float(ping_timeout_s)
+    self.max_connections = int(max_connections)
     self.max_request_bytes = int(max_request_bytes)
     self.queue = BatchingQueue(policy, max_batch=max_batch, max_wait_ms=batch_wait_ms, buckets=buckets)
     self.max_instruction_chars = CHARS_PER_TOKEN * int(policy.max_text_len)
@@ -175,6 +215,8 @@ class PolicyServer:
                          max_instruction_chars=self.max_instruction_chars, **policy.metadata())
     self.requests_served = 0
     self.errors = 0
+    self.refused = 0  # handshakes refused: a missing or wrong key, too many connections
+    self.connections = 0
     self._server = None
     # image resizing, off the event loop and apart from the model's thread
     self._prep = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="damvla-resize")
@@ -184,20 +226,51 @@ class PolicyServer:
   def _process_request(self, connection, request):
     if request.path.split("?")[0] == "/healthz":
       body = json.dumps(dict(status="ok", served=self.requests_served, errors=self.errors,
+                             refused=self.refused, connections=self.connections,
                              compiles_since_start=self.compiles_since_start(),
                              config=self.metadata["config"])) + "\n"
       return connection.respond(HTTPStatus.OK, body)
-    return None  # anything else: the websocket handshake
+    refusal = self._refusal(request.headers.get("Authorization"))
+    if refusal is not None:
+      self.refused += 1
+      return connection.respond(*refusal)
+    return None  # the websocket handshake
+
+  def _refusal(self, authorization: str | None) -> tuple[HTTPStatus, str] | None:
+    """(status, one-line reason) when a handshake is refused, else None."""
+    if self.api_key is not None:
+      if not authorization:
+        return HTTPStatus.UNAUTHORIZED, ("missing API key: send the header 'Authorization: Bearer "
+                                         f"<key>' (PolicyClient(api_key=) or ${API_KEY_ENV})\n")
+      scheme, _, key = authorization.partition(" ")
+      if scheme.lower() != "bearer" or not hmac.compare_digest(key.strip().encode(), self.api_key.encode()):
+        return HTTPStatus.FORBIDDEN, "wrong API key in the Authorization header\n"
+    if self.connections >= self.max_connections:
+      return HTTPStatus.SERVICE_UNAVAILABLE, (f"the server has its limit of {self.max_connections} "
+                                              f"connections open (--max-connections)\n")
+    return None
 
   async def _handler(self, ws) -> None:
-    await ws.send(packb(self.metadata))
-    async for message in ws:
-      reply = await self._answer(message)
-      if reply.get("type") == "error":
-        self.errors += 1
-      else:
-        self.requests_served += 1
-      await ws.send(packb(reply))
+    from websockets.exceptions import ConnectionClosed
+    self.connections += 1
+    try:
+      await ws.send(packb(self.metadata))
+      while True:
+        try:
+          message = await asyncio.wait_for(ws.recv(), self.idle_timeout_s)
+        except asyncio.TimeoutError:
+          await ws.close(1000, f"idle for {self.idle_timeout_s:g} s (--idle-timeout-s)")
+          return
+        reply = await self._answer(message)
+        if reply.get("type") == "error":
+          self.errors += 1
+        else:
+          self.requests_served += 1
+        await ws.send(packb(reply))
+    except ConnectionClosed:
+      return
+    finally:
+      self.connections -= 1
 
   async def _answer(self, message) -> dict:
     rid = None
@@ -253,8 +326,12 @@ class PolicyServer:
           f"(batch buckets {list(self.queue.buckets)} x text widths {sorted(self.policy.text_widths)}, "
           f"images resized to {self.policy.image_size} px)", file=sys.stderr, flush=True)
     self.queue.start()
+    # max_queue: frames buffered per connection before reading pauses (a client that pipelines
+    # requests holds at most that many in the server's memory)
     async with serve(self._handler, self.host, self.port, process_request=self._process_request,
-                     max_size=4 * self.max_request_bytes, compression=None, ping_interval=None) as server:
+                     max_size=4 * self.max_request_bytes, max_queue=4, compression=None,
+                     ping_interval=self.ping_interval_s, ping_timeout=self.ping_timeout_s,
+                     open_timeout=self.handshake_timeout_s) as server:
       self._server = server
       self.port = server.sockets[0].getsockname()[1]
       if ready is not None:
@@ -335,24 +412,44 @@ def warmup(policy, buckets: Sequence[int]) -> None:
       policy.act_tokens(images, np.ones((b, width), np.int32), mask)
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+  """The module docstring as written, and each flag's default after its help."""
+
+
 def main(argv: Sequence[str] | None = None) -> None:
   from damvla_jax import config as config_lib
   name, overrides, rest = config_lib.split_argv(sys.argv[1:] if argv is None else list(argv))
   p = argparse.ArgumentParser(prog="python -m damvla_jax.serve", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+                              formatter_class=_HelpFormatter)
   p.add_argument("--checkpoint", default=None, help="WORKDIR, WORKDIR/checkpoints or .../<step>")
-  p.add_argument("--step", type=int, default=None)
+  p.add_argument("--step", type=int, default=None, help="checkpoint step (None: the latest)")
   p.add_argument("--random-init", action="store_true", help="random weights of --config=NAME")
-  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--seed", type=int, default=0, help="seed of --random-init and of the diffusion noise")
   p.add_argument("--tokenizer", default=None, help="SentencePiece model (overrides the checkpoint's)")
   p.add_argument("--unnorm-key", default=None, help="dataset whose statistics un-normalise actions")
   p.add_argument("--param-dtype", default=None, help="e.g. bfloat16 (heads and router stay fp32)")
-  p.add_argument("--host", default="0.0.0.0")
-  p.add_argument("--port", type=int, default=8000)
-  p.add_argument("--max-batch", type=int, default=8)
-  p.add_argument("--buckets", default="", help="batch sizes to compile, e.g. 1,4,8 (default: powers of 2)")
-  p.add_argument("--batch-wait-ms", type=float, default=2.0)
-  p.add_argument("--max-request-mb", type=float, default=16.0)
+  p.add_argument("--host", default=DEFAULT_HOST, help="interface to bind; any but loopback needs "
+                 f"--api-key or ${API_KEY_ENV}")
+  p.add_argument("--port", type=int, default=8000, help="TCP port (0: a free one)")
+  p.add_argument("--api-key", default=argparse.SUPPRESS, help="shared secret every websocket "
+                 f"handshake must carry ('Authorization: Bearer <key>'; default: ${API_KEY_ENV}, "
+                 "which keeps it out of the process list; unset: no key on loopback)")
+  p.add_argument("--idle-timeout-s", type=float, default=300.0,
+                 help="close a connection that sends no request for this long")
+  p.add_argument("--ping-interval-s", type=float, default=20.0,
+                 help="websocket ping period, to find half-open connections")
+  p.add_argument("--ping-timeout-s", type=float, default=20.0,
+                 help="close a connection whose pong is this late")
+  p.add_argument("--handshake-timeout-s", type=float, default=10.0,
+                 help="drop a connection that has not finished its handshake by then")
+  p.add_argument("--max-connections", type=int, default=64, help="handshakes past it get HTTP 503")
+  p.add_argument("--max-batch", type=int, default=8, help="most requests per model call")
+  p.add_argument("--buckets", default="", help="batch sizes to compile, e.g. 1,4,8 (empty: powers "
+                 "of 2 up to --max-batch)")
+  p.add_argument("--batch-wait-ms", type=float, default=2.0,
+                 help="how long a batch's first request waits for others")
+  p.add_argument("--max-request-mb", type=float, default=16.0,
+                 help="larger requests get an error reply; 4x this closes the connection")
   p.add_argument("--quantize", default=None, choices=("fp8",), help="fp8: the LLM's GEMMs in FP8, "
                  "the weights quantized at load (Policy(quantize=); effect on task success unmeasured)")
   args = p.parse_args(rest)
@@ -361,11 +458,20 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.error("give exactly one of --checkpoint=DIR or --config=NAME --random-init")
   if args.random_init and not name:
     p.error(f"--random-init needs --config=NAME; available: {', '.join(config_lib.available_configs())}")
+  api_key = getattr(args, "api_key", None) or os.environ.get(API_KEY_ENV) or None
+  if not is_loopback(args.host) and not api_key:
+    p.exit(2, f"{p.prog}: error: --host={args.host} accepts connections from other machines: set "
+              f"a shared secret with ${API_KEY_ENV} (or --api-key=KEY); clients send it with "
+              f"PolicyClient(api_key=) or ${API_KEY_ENV}\n")
   buckets = tuple(int(b) for b in args.buckets.split(",") if b.strip()) or None
   policy = make_policy(args, overrides)
   server = PolicyServer(policy, host=args.host, port=args.port, max_batch=args.max_batch,
                         batch_wait_ms=args.batch_wait_ms, buckets=buckets,
-                        max_request_bytes=int(args.max_request_mb * 2**20))
+                        max_request_bytes=int(args.max_request_mb * 2**20), api_key=api_key,
+                        idle_timeout_s=args.idle_timeout_s, ping_interval_s=args.ping_interval_s,
+                        ping_timeout_s=args.ping_timeout_s,
+                        handshake_timeout_s=args.handshake_timeout_s,
+                        max_connections=args.max_connections)
   try:
     asyncio.run(server.serve())
   except KeyboardInterrupt:

@@ -2,6 +2,7 @@
 requests, concurrent clients batched, and the real CLI in a subprocess. Servers listen on
 localhost on free ports."""
 
+import contextlib
 import os
 import re
 import socket
@@ -313,3 +314,88 @@ def test_instructions_past_the_text_field_are_refused_and_the_prompt_memo_is_bou
       assert texts[-1] in pol._token_cache and texts[0] not in pol._token_cache
     finally:
       pol._token_cache.maxsize = size
+
+
+@contextlib.contextmanager
+def _another_server(server, **kwargs):
+  """A second server around the fixture's policy, with the same buckets (its programs are
+  compiled already: the warm-up compiles nothing)."""
+  srv, stop = serve.start_in_thread(server.policy, port=0, buckets=server.queue.buckets, **kwargs)
+  try:
+    yield srv
+  finally:
+    stop()
+
+
+def test_loopback_by_default_and_a_shared_secret_in_the_handshake(server, monkeypatch):
+  monkeypatch.delenv(client_lib.API_KEY_ENV, raising=False)
+  assert serve.PolicyServer(server.policy).host == "127.0.0.1"
+  with pytest.raises(ValueError, match=r"host='0.0.0.0' accepts connections from other machines"):
+    serve.PolicyServer(server.policy, host="0.0.0.0")
+  with _another_server(server, api_key="s3cret") as srv:
+    with pytest.raises(client_lib.ServerError, match="refused the connection: HTTP 401 missing API key"):
+      client_lib.PolicyClient("127.0.0.1", srv.port)
+    with pytest.raises(client_lib.ServerError, match="HTTP 403 wrong API key"):
+      client_lib.PolicyClient("127.0.0.1", srv.port, api_key="guess")
+    with client_lib.PolicyClient("127.0.0.1", srv.port, api_key="s3cret") as c:
+      assert c.act(_image(7), sim_tasks.INSTRUCTIONS[0])["type"] == "result"
+    monkeypatch.setenv(client_lib.API_KEY_ENV, "s3cret")  # the client's default
+    with client_lib.PolicyClient(f"ws://127.0.0.1:{srv.port}") as c:
+      assert c.metadata["type"] == "metadata"
+    h = client_lib.health("127.0.0.1", srv.port)  # health checks need no key
+    assert h["status"] == "ok" and h["refused"] == 2
+
+
+def test_cli_help_shows_defaults_and_other_hosts_need_a_key():
+  env = {k: v for k, v in os.environ.items() if k != client_lib.API_KEY_ENV}
+  run = lambda *a: subprocess.run([sys.executable, "-m", "damvla_jax.serve", *a], cwd=REPO, env=env,
+                                  capture_output=True, text=True, timeout=300)
+  out = run("--help")
+  assert out.returncode == 0, out.stderr
+  text = " ".join(out.stdout.split())  # argparse wraps lines
+  for flag, default in [("--host", "127.0.0.1"), ("--idle-timeout-s", "300.0"),
+                        ("--ping-interval-s", "20.0"), ("--ping-timeout-s", "20.0"),
+                        ("--handshake-timeout-s", "10.0"), ("--max-connections", "64")]:
+    assert re.search(rf"{flag} \S+ .*?\(default: {re.escape(default)}\)", text), flag
+  assert "DAMVLA_API_KEY" in text
+  refused = run("--config=debug", "--random-init", "--host=0.0.0.0", "--port=0")
+  lines = refused.stderr.strip().splitlines()
+  assert refused.returncode == 2 and len(lines) == 1, refused.stderr
+  assert re.search(r"--host=0.0.0.0 accepts connections from other machines: set a shared secret "
+                   r"with \$DAMVLA_API_KEY \(or --api-key=KEY\)", lines[0]), lines
+
+
+_UPGRADE = ("GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+            "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n")
+
+
+def _read_until_closed(sock, limit_s=30.0):
+  """-> (bytes received, seconds until the server closed the connection)."""
+  t0, data = time.monotonic(), b""
+  sock.settimeout(limit_s)
+  while chunk := sock.recv(65536):
+    data += chunk
+  return data, time.monotonic() - t0
+
+
+def test_idle_half_open_and_unfinished_handshakes_are_closed(server):
+  from websockets.exceptions import ConnectionClosed
+  with _another_server(server, idle_timeout_s=2, ping_interval_s=0.3, ping_timeout_s=0.3,
+                       handshake_timeout_s=1) as srv:
+    # idle: a client that answers pings but sends no request is closed, with the reason
+    with client_lib.PolicyClient("127.0.0.1", srv.port) as c:
+      t0 = time.monotonic()
+      with pytest.raises(ConnectionClosed) as info:
+        c._ws.recv(timeout=30)
+      assert info.value.rcvd.code == 1000 and info.value.rcvd.reason == "idle for 2 s (--idle-timeout-s)"
+      assert 1.5 < time.monotonic() - t0 < 15
+    # half-open: a handshake, then silence (no pong, nothing sent): the keepalive closes it
+    with socket.create_connection(("127.0.0.1", srv.port)) as sock:
+      sock.sendall(_UPGRADE.encode())
+      data, seconds = _read_until_closed(sock)
+      assert b"101 Switching Protocols" in data and b"keepalive ping timeout" in data, data[-200:]
+    # a TCP connection that never starts its handshake
+    with socket.create_connection(("127.0.0.1", srv.port)) as sock:
+      data, seconds = _read_until_closed(sock)
+      assert seconds < 15, seconds
+    assert client_lib.health("127.0.0.1", srv.port)["connections"] == 0
