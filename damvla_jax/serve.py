@@ -10,7 +10,8 @@ whatever its image size. Requests from all connections go through a batching que
 request waits at most `--batch-wait-ms` for others, up to `--max-batch` are grouped into one
 `Policy.act_batch` call, padded to a power-of-two bucket (log2(max_batch) + 1 batch sizes). The
 model runs in a worker thread, so the event loop keeps accepting connections and answering
-health checks meanwhile.
+health checks meanwhile; a request without a result within --request-timeout-s gets an error
+reply. A checkpoint without a tokenizer is refused at start-up.
 
 Malformed requests (garbage bytes, text frames, wrong image shape / dtype, missing instruction,
 an instruction whose prompt overflows the model's text field, payloads over --max-request-mb)
@@ -139,10 +140,16 @@ class BatchingQueue:
         pass
     self._executor.shutdown(wait=True)
 
-  async def submit(self, image: np.ndarray, instruction: str) -> dict:
+  async def submit(self, image: np.ndarray, instruction: str, timeout_s: float | None = None) -> dict:
+    """The request's result; TimeoutError when it has none within timeout_s (queued or running:
+    a queued request is then dropped, a running one's result discarded)."""
     fut = asyncio.get_running_loop().create_future()
     await self._queue.put(_Request(image, instruction, fut, time.perf_counter()))
-    return await fut
+    try:
+      return await asyncio.wait_for(fut, timeout_s)
+    except TimeoutError:
+      raise TimeoutError(f"request: no result within {timeout_s:g} s (--request-timeout-s); the "
+                         f"server is busy or the model is stuck") from None
 
   async def _run(self) -> None:
     loop = asyncio.get_running_loop()
@@ -157,8 +164,9 @@ class BatchingQueue:
           items.append(await asyncio.wait_for(self._queue.get(), timeout))
         except asyncio.TimeoutError:
           break
-      # every image has the model's size (PolicyServer resizes them): one batch
-      await self._run_group(loop, items)
+      items = [r for r in items if not r.future.done()]  # past their deadline: dropped
+      if items:  # every image has the model's size (PolicyServer resizes them): one batch
+        await self._run_group(loop, items)
 
   async def _run_group(self, loop, group: list[_Request]) -> None:
     n = len(group)
@@ -190,7 +198,9 @@ class PolicyServer:
   none). idle_timeout_s: a connection that sends no request for that long is closed;
   ping_interval_s / ping_timeout_s: websocket pings that find a half-open connection (a peer
   that went away without closing); handshake_timeout_s: a connection that has not finished
-  its handshake by then is dropped; max_connections: handshakes past it are refused (503).
+  its handshake by then is dropped; max_connections: handshakes past it are refused (503);
+  request_timeout_s: a request without a result by then gets an error reply.
+  The policy must have a tokenizer (ValueError otherwise: no request could be answered).
   """
 
   def __init__(self, policy, *, host: str = DEFAULT_HOST, port: int = 8000, max_batch: int = 8,
@@ -198,7 +208,10 @@ class PolicyServer:
                buckets: Sequence[int] | None = None, api_key: str | None = None,
                idle_timeout_s: float = 300.0, ping_interval_s: float = 20.0,
                ping_timeout_s: float = 20.0, handshake_timeout_s: float = 10.0,
-               max_connections: int = 64):
+               max_connections: int = 64, request_timeout_s: float = 10.0):
+    if policy.tokenizer is None:
+      raise ValueError("the policy has no tokenizer, so no instruction could be tokenised: pass "
+                       "--tokenizer=PATH (the SentencePiece model it was trained with)")
     if not is_loopback(host) and not api_key:
       raise ValueError(f"host={host!r} accepts connections from other machines: it needs a shared "
                        f"secret (api_key=, --api-key or ${API_KEY_ENV})")
@@ -207,6 +220,7 @@ class PolicyServer:
     self.idle_timeout_s, self.handshake_timeout_s = float(idle_timeout_s), float(handshake_timeout_s)
     self.ping_interval_s, self.ping_timeout_s = float(ping_interval_s), float(ping_timeout_s)
     self.max_connections = int(max_connections)
+    self.request_timeout_s = float(request_timeout_s)
     self.max_request_bytes = int(max_request_bytes)
     self.queue = BatchingQueue(policy, max_batch=max_batch, max_wait_ms=batch_wait_ms, buckets=buckets)
     self.max_instruction_chars = CHARS_PER_TOKEN * int(policy.max_text_len)
@@ -287,7 +301,7 @@ class PolicyServer:
       rid = req.get("id") if isinstance(req, dict) else None
       image, instruction = validate_request(req)
       self._check_instruction(instruction)
-      out = await self.queue.submit(await self._model_size(image), instruction)
+      out = await self.queue.submit(await self._model_size(image), instruction, self.request_timeout_s)
       return dict(type="result", id=rid, **out)
     except Exception as e:  # every failure is a reply, never a dropped connection
       return dict(type="error", id=rid, error=f"{type(e).__name__}: {e}")
@@ -300,8 +314,7 @@ class PolicyServer:
       raise ValueError(f"instruction: {len(instruction)} characters, over the limit of "
                        f"{self.max_instruction_chars} ({CHARS_PER_TOKEN} per token of the model's "
                        f"{n_text}-token text field)")
-    if self.policy.tokenizer is not None:
-      self.policy.tokenizer.check_prompt(instruction, n_text)
+    self.policy.tokenizer.check_prompt(instruction, n_text)
 
   async def _model_size(self, image: np.ndarray) -> np.ndarray:
     """uint8[H, W, 3] -> uint8[S, S, 3], S = the model's image size (resized in a thread)."""
@@ -382,6 +395,11 @@ def make_policy(args, overrides: Sequence[str]):
   from damvla_jax import policy as policy_lib
   kw = dict(unnorm_key=args.unnorm_key, param_dtype=args.param_dtype, quantize=args.quantize)
   if args.checkpoint:
+    from damvla_jax import checkpoints as ckpt_lib
+    if args.tokenizer is None and ckpt_lib.load_assets(args.checkpoint, step=args.step)["tokenizer"] is None:
+      raise ValueError(f"--checkpoint={args.checkpoint} carries no tokenizer, so no instruction "
+                       f"could be tokenised: pass --tokenizer=PATH (the SentencePiece model it "
+                       f"was trained with)")
     # --config.* overrides change the checkpoint's config for inference (e.g. the attention)
     return policy_lib.Policy.from_checkpoint(args.checkpoint, step=args.step, tokenizer=args.tokenizer,
                                              overrides=overrides, **kw)
@@ -443,6 +461,8 @@ def main(argv: Sequence[str] | None = None) -> None:
   p.add_argument("--handshake-timeout-s", type=float, default=10.0,
                  help="drop a connection that has not finished its handshake by then")
   p.add_argument("--max-connections", type=int, default=64, help="handshakes past it get HTTP 503")
+  p.add_argument("--request-timeout-s", type=float, default=10.0,
+                 help="a request without a result by then (queued or running) gets an error reply")
   p.add_argument("--max-batch", type=int, default=8, help="most requests per model call")
   p.add_argument("--buckets", default="", help="batch sizes to compile, e.g. 1,4,8 (empty: powers "
                  "of 2 up to --max-batch)")
@@ -464,14 +484,18 @@ def main(argv: Sequence[str] | None = None) -> None:
               f"a shared secret with ${API_KEY_ENV} (or --api-key=KEY); clients send it with "
               f"PolicyClient(api_key=) or ${API_KEY_ENV}\n")
   buckets = tuple(int(b) for b in args.buckets.split(",") if b.strip()) or None
-  policy = make_policy(args, overrides)
-  server = PolicyServer(policy, host=args.host, port=args.port, max_batch=args.max_batch,
-                        batch_wait_ms=args.batch_wait_ms, buckets=buckets,
-                        max_request_bytes=int(args.max_request_mb * 2**20), api_key=api_key,
-                        idle_timeout_s=args.idle_timeout_s, ping_interval_s=args.ping_interval_s,
-                        ping_timeout_s=args.ping_timeout_s,
-                        handshake_timeout_s=args.handshake_timeout_s,
-                        max_connections=args.max_connections)
+  try:  # a checkpoint the server cannot answer with is refused here, in one line
+    policy = make_policy(args, overrides)
+    server = PolicyServer(policy, host=args.host, port=args.port, max_batch=args.max_batch,
+                          batch_wait_ms=args.batch_wait_ms, buckets=buckets,
+                          max_request_bytes=int(args.max_request_mb * 2**20), api_key=api_key,
+                          idle_timeout_s=args.idle_timeout_s, ping_interval_s=args.ping_interval_s,
+                          ping_timeout_s=args.ping_timeout_s,
+                          handshake_timeout_s=args.handshake_timeout_s,
+                          max_connections=args.max_connections,
+                          request_timeout_s=args.request_timeout_s)
+  except (ValueError, FileNotFoundError) as e:
+    p.exit(2, f"{p.prog}: error: {e}\n")
   try:
     asyncio.run(server.serve())
   except KeyboardInterrupt:

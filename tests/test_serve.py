@@ -19,7 +19,8 @@ import pytest
 
 import jax
 
-from damvla_jax import client as client_lib, config as C, lru, policy as P, serve
+from damvla_jax import checkpoints as ckpt_lib, client as client_lib, config as C, lru, policy as P
+from damvla_jax import serve, sharding, step as step_lib
 from damvla_jax import tokenizer as tok_lib
 from damvla_jax.sim import tasks as sim_tasks
 
@@ -399,3 +400,62 @@ def test_idle_half_open_and_unfinished_handshakes_are_closed(server):
       data, seconds = _read_until_closed(sock)
       assert seconds < 15, seconds
     assert client_lib.health("127.0.0.1", srv.port)["connections"] == 0
+
+
+def test_inference_runs_off_the_event_loop_and_a_late_request_gets_an_error(server):
+  """While a batch runs (here one held for as long as the test says), health checks and new
+  connections are answered at once; a request with no result within the deadline gets an
+  error reply, and the connection serves again once the model is back."""
+  pol = server.policy
+  gate = threading.Event()
+  act_batch = pol.act_batch
+
+  def held(images, instructions, keys=None):  # the real batch, once the test lets it go
+    gate.wait(60)
+    return act_batch(images, instructions, keys)
+
+  request = {"image": _image(9), "instruction": sim_tasks.INSTRUCTIONS[2], "id": "late"}
+  with _another_server(server, request_timeout_s=1.5) as srv:
+    pol.act_batch = held  # an instance attribute in front of the method
+    try:
+      with client_lib.PolicyClient("127.0.0.1", srv.port) as c:
+        t0 = time.monotonic()
+        c._ws.send(client_lib.packb(request))
+        time.sleep(0.3)  # the batch has started and holds the model's thread
+        t = time.monotonic()
+        assert client_lib.health("127.0.0.1", srv.port)["status"] == "ok"
+        with client_lib.PolicyClient("127.0.0.1", srv.port) as c2:
+          assert c2.metadata["type"] == "metadata"
+        assert time.monotonic() - t < 2.0
+        reply = client_lib.unpackb(c._ws.recv(timeout=30))
+        waited = time.monotonic() - t0
+        assert reply["type"] == "error" and reply["id"] == "late", reply
+        assert reply["error"] == ("TimeoutError: request: no result within 1.5 s (--request-timeout-s); "
+                                  "the server is busy or the model is stuck"), reply["error"]
+        assert 1.4 < waited < 10, waited
+        gate.set()
+        assert c.act(request["image"], request["instruction"])["type"] == "result"
+    finally:
+      gate.set()
+      del pol.act_batch
+
+
+def test_a_checkpoint_without_a_tokenizer_is_refused_at_start_up(debug_params, tmp_path):
+  """A real checkpoint of the debug config without a tokenizer (as synthetic-data training
+  writes it): the CLI exits with one line before loading the params, and PolicyServer refuses
+  such a policy, instead of an error reply to every request."""
+  cfg, params = debug_params
+  trainer = step_lib.Trainer(cfg, sharding.make_mesh(cfg.mesh, jax.devices()[:1]))
+  ckpt = ckpt_lib.Checkpointer(str(tmp_path), keep=1)
+  ckpt.save(1, trainer.init(jax.random.key(1)), data_state={"kind": "test"},
+            assets=ckpt_lib.make_assets(cfg.to_dict(), STATS))
+  ckpt.close()
+  out = subprocess.run([sys.executable, "-m", "damvla_jax.serve", f"--checkpoint={tmp_path}",
+                        f"--port={_free_port()}"], cwd=REPO, capture_output=True, text=True, timeout=300)
+  lines = out.stderr.strip().splitlines()
+  assert out.returncode == 2 and len(lines) == 1, out.stderr[-2000:]
+  assert lines[0] == (f"python -m damvla_jax.serve: error: --checkpoint={tmp_path} carries no tokenizer, "
+                      "so no instruction could be tokenised: pass --tokenizer=PATH (the SentencePiece "
+                      "model it was trained with)"), lines
+  with pytest.raises(ValueError, match="the policy has no tokenizer.*--tokenizer=PATH"):
+    serve.PolicyServer(P.Policy(cfg, params, STATS, None))
