@@ -15,8 +15,8 @@ reply. A checkpoint without a tokenizer is refused at start-up.
 
 Malformed requests (garbage bytes, text frames, wrong image shape / dtype, missing instruction,
 an instruction whose prompt overflows the model's text field, payloads over --max-request-mb)
-get {"type": "error"} replies and the connection stays open;
-frames over the hard websocket limit (4x that) close only that connection (code 1009).
+get {"type": "error"} replies and the connection stays open; frames over the hard websocket
+limit (4x that) close only that connection (code 1009).
 
 It binds 127.0.0.1 unless --host says otherwise; any other interface needs a shared secret
 (--api-key, or the environment variable DAMVLA_API_KEY) that every websocket handshake must
