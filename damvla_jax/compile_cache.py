@@ -1,4 +1,4 @@
-"""JAX's persistent compilation cache, on by default for the command-line entry points.
+"""JAX's persistent compilation cache, on by default for train, evaluate and serve.
 
 A re-run, a resume or a second `evaluate` of the same model then loads its compiled programs
 from disk instead of compiling them again. The cache lives in $DAMVLA_COMPILE_CACHE (default
