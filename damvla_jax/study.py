@@ -689,6 +689,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
   name, overrides, rest = config_lib.split_argv(sys.argv[1:] if argv is None else argv)
   p = argparse.ArgumentParser(prog="python -m damvla_jax.study", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
+  config_lib.add_config_argument(p, required=False)
   p.add_argument("--workdir", required=True, help="one training workdir per run, the JAX cache")
   p.add_argument("--out", default=None, help="results JSON (default WORKDIR/results.json); "
                  "a .md table and a _router.svg plot are written next to it")
@@ -718,6 +719,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
   p.add_argument("--pretrain-frames", type=int, default=32768)
   p.add_argument("--pretrain-steps", type=int, default=4000)
   a = p.parse_args(rest)
+  config_lib.load_config_for_cli("damvla_jax.study", name or "sim_study", overrides)  # checked first
   variants = [v for v in a.variants.split(",") if v]
   for v in variants:
     if v not in VARIANTS:

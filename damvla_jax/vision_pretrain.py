@@ -339,6 +339,7 @@ def main(argv=None) -> dict:
   name, overrides, rest = config_lib.split_argv(sys.argv[1:] if argv is None else argv)
   p = argparse.ArgumentParser(prog="python -m damvla_jax.vision_pretrain", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
+  config_lib.add_config_argument(p, required=False)
   p.add_argument("--out", required=True, help="the init_from directory to write (params + report.json)")
   p.add_argument("--frames", type=int, default=32768, help="training renders")
   p.add_argument("--test-frames", type=int, default=2048, help="held-out renders (another seed)")
@@ -347,7 +348,7 @@ def main(argv=None) -> dict:
   p.add_argument("--lr", type=float, default=1e-3)
   p.add_argument("--seed", type=int, default=0)
   a = p.parse_args(rest)
-  config = config_lib.load_config(name or "sim_study", overrides)
+  config = config_lib.load_config_for_cli("damvla_jax.vision_pretrain", name or "sim_study", overrides)
   s = config.model.image_size
   t0 = time.time()
   train = render_scenes(a.frames, s, seed=a.seed, verbose=True)
