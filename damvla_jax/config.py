@@ -82,6 +82,9 @@ def base_config() -> ConfigDict:
   c.checkpoint_every = 1000
   c.keep_checkpoints = 3
   c.eval_every = 0  # 0 = off
+  # After the last step: evaluate the final policy in the sim, write WORKDIR/eval/<step>.json
+  # (the `evaluate --out` schema) and one rollout video per task into WORKDIR/videos/.
+  c.eval_final = False
   c.eval_episodes = 8  # per MJX task
   c.eval_max_steps = 120  # control steps per episode (SIMPLER WidowX: 120 at 5 Hz)
   c.init_from = ""  # orbax params directory written by `python -m damvla_jax.convert`

@@ -135,10 +135,7 @@ def _write_videos(video_dir: str, name: str, res: dict, cols: Sequence[int]) -> 
   from damvla_jax.sim import render as render_lib
   os.makedirs(video_dir, exist_ok=True)
   obs = res["obs"]
-  vr = None
-  render_lib.setup_gl()
-  if render_lib.MujocoVideoRenderer.available():
-    vr = render_lib.MujocoVideoRenderer(256, 256)
+  vr = render_lib.video_renderer(256, 256)
   for j, i in enumerate(cols):
     if vr is not None:
       frames = vr.frames(np.asarray(obs["qpos"][:, i]), np.asarray(obs["mocap_pos"][:, i]))

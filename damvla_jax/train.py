@@ -33,7 +33,7 @@ from damvla_jax import step as step_lib
 # are lowered: remat policy and scan unrolling, docs/training.md "Speed on one GPU"). Anything else differing means
 # "another experiment".
 MAY_DIFFER = ("num_steps", "log_every", "checkpoint_every", "keep_checkpoints", "eval_every",
-              "eval_episodes", "eval_max_steps", "mesh", "data.num_workers", "init_from",
+              "eval_final", "eval_episodes", "eval_max_steps", "mesh", "data.num_workers", "init_from",
               "data.data_dir", "data.cache_dir", "model.remat", "model.scan_unroll")
 
 
@@ -203,9 +203,18 @@ def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | Non
         log.info(f"stopping at step {step} of {config.num_steps} (time limit); checkpointed, "
                  "re-run to resume")
         break
+    final = None
+    if finished and config.eval_final and evaluator is not None and step == config.num_steps:
+      params = state.eval_params if trainer.replicas == 1 else step_lib.replica(state.eval_params, 0)
+      log.info(f"final evaluation: {config.eval_episodes} episodes per task")
+      final = evaluator(params, step, out=os.path.join(workdir, "eval", f"{step}.json"),
+                        video_dir=os.path.join(workdir, "videos"))
+      log.log(step, {f"eval/{k}": v for k, v in final.items()})
   finally:
     ckpt.close()  # waits for the in-flight async save
     log.close()
+  if is_main and finished:
+    print(summary(workdir, config, step, final), file=sys.stderr, flush=True)
   return {**last, "step": step, "finished": finished}
 
 
@@ -341,7 +350,7 @@ def load_init_params(path: str, abstract_params, config):
 def make_evaluator(config, dataset_statistics, tokenizer_file, log):
   """In-loop validation in the tabletop suite (damvla_jax.evaluate; physics on C MuJoCo when JAX
   runs on the CPU, MJX elsewhere), or None with one log line saying why."""
-  if not config.eval_every:
+  if not (config.eval_every or config.eval_final):
     return None
   try:
     from damvla_jax import evaluate as eval_lib
@@ -354,14 +363,43 @@ def make_evaluator(config, dataset_statistics, tokenizer_file, log):
              f"instructions (data.name={config.data.name!r})")
     return None
 
-  def run(params, step: int) -> dict[str, float]:
+  def run(params, step: int, out: str | None = None, video_dir: str | None = None) -> dict[str, float]:
+    """Success rates of `params`' policy; `out`: also write the evaluate --out JSON there."""
     policy = policy_lib.Policy.from_params(config, params, dataset_statistics, tokenizer_file)
-    out = eval_lib.evaluate(policy, "all", config.eval_episodes,
+    res = eval_lib.evaluate(policy, "all", config.eval_episodes,
                             jax.random.fold_in(jax.random.key(config.seed + 1), step),
-                            config.model.image_size, config.eval_max_steps)
-    rates = {f"{name}/success": float(r["success"]) for name, r in out["tasks"].items()}
-    return {"success": float(out["average"]), **rates}
+                            eval_lib.trained_image_size(config), config.eval_max_steps,
+                            video_dir=video_dir)
+    if out is not None:
+      fileio.atomic_write_json(out, dict(res, policy=f"step {step}", step=step), indent=1)
+    rates = {f"{name}/success": float(r["success"]) for name, r in res["tasks"].items()}
+    return {"success": float(res["average"]), **rates}
   return run
+
+
+def summary(workdir: str, config, step: int, final: dict | None) -> str:
+  """What a finished run leaves and what to run next, for the person who started it."""
+  lines = [f"damvla_jax.train: finished {step} steps of config {config.name!r}."]
+  if final is not None:
+    tasks = ", ".join(f"{k.split('/')[0]} {v:.2f}" for k, v in final.items() if k != "success")
+    lines.append(f"  final policy, {config.eval_episodes} episodes per task: {tasks}; "
+                 f"average success {final['success']:.2f}")
+  have = lambda name: os.path.exists(os.path.join(workdir, name))
+  lines.append(f"  {workdir}/")
+  for name, what in (("checkpoints", "params/ (what a policy loads), state/ (resume), assets/"),
+                     ("metrics.jsonl", "one JSON row per logged step"),
+                     ("tensorboard", f"tensorboard --logdir {workdir}/tensorboard"),
+                     ("eval", "the final evaluation (the evaluate --out schema)"),
+                     ("videos", "one rollout per task")):
+    if have(name):
+      lines.append(f"    {name + ('/' if os.path.isdir(os.path.join(workdir, name)) else ''):16s}{what}")
+  lines += ["  next:",
+            f"    python -m damvla_jax.evaluate --checkpoint={workdir} --episodes=24 "
+            f"--out={workdir}/eval/more.json",
+            f"    python -m damvla_jax.serve --checkpoint={workdir}",
+            "    on a GPU, the study: python -m damvla_jax.study --config=sim_study "
+            "--workdir=runs/study --pretrain-vision (docs/results.md)"]
+  return "\n".join(lines)
 
 
 def _short(x) -> str:

@@ -25,12 +25,25 @@ def test_in_loop_evaluator_runs_the_learned_policy_in_the_sim(tmp_path):
   evaluator = train.make_evaluator(config, stats, str(tok_path), log)
   assert evaluator is not None, "the MJX evaluation and the policy are importable here"
   params = policy_lib.init_params(config, jax.random.key(0))
-  out = evaluator(params, 1)
+  out = evaluator(params, 1, out=str(tmp_path / "eval" / "1.json"), video_dir=str(tmp_path / "videos"))
   log.close()
   assert set(out) == {"success"} | {f"{t.name}/success" for t in sim_tasks.TASKS}
   assert np.isfinite(list(out.values())).all()
   # Three random-policy steps cannot finish a pick-and-place: nothing succeeds.
   assert all(v == 0.0 for v in out.values())
+  # The final evaluation's files: the evaluate --out schema, one video per task, the summary.
+  import json
+  written = json.loads((tmp_path / "eval" / "1.json").read_text())
+  assert written["step"] == 1 and written["average"] == out["success"]
+  assert set(written["tasks"]) == {t.name for t in sim_tasks.TASKS}
+  assert sorted(written["episode_task"]) == sorted(t.name for t in sim_tasks.TASKS)  # one each
+  assert all(len(v) == len(sim_tasks.TASKS) for v in written["episodes"].values())
+  videos = sorted(p.name for p in (tmp_path / "videos").iterdir())
+  assert [v.split("_0.")[0] for v in videos] == sorted(t.name for t in sim_tasks.TASKS), videos
+  assert all((tmp_path / "videos" / v).stat().st_size > 0 for v in videos)
+  text = train.summary(str(tmp_path), config, 1, out)
+  assert "average success 0.00" in text and "videos/" in text and "eval/" in text
+  assert f"python -m damvla_jax.evaluate --checkpoint={tmp_path}" in text
 
 
 def test_evaluate_renders_at_the_size_the_checkpoint_was_trained_on():

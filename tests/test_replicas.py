@@ -22,6 +22,9 @@ def _flat(tree):
   return {step_lib.path_str(p): np.asarray(x) for p, x in jax.tree_util.tree_leaves_with_path(tree)}
 
 
+pytestmark = pytest.mark.slow  # three debug-model train programs; a train() run
+
+
 def test_each_replica_is_the_run_of_its_seed():
   together = _trainer("--config.replicas=2", "--config.seed=3")
   alone = [_trainer(f"--config.seed={s}") for s in (3, 4)]
@@ -69,6 +72,9 @@ def test_a_replicated_checkpoint_serves_each_replica(tmp_path):
   from damvla_jax import policy as policy_lib
   pol = policy_lib.Policy.from_checkpoint(wd, replica=1)
   np.testing.assert_array_equal(_flat(pol.params)[embed], p1[embed])
-  image = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
-  out = pol.act(image, "pick up the block")
-  assert np.isfinite(np.asarray(out["actions"])).all()
+  image = np.random.default_rng(0).integers(0, 255, (1, 64, 64, 3), dtype=np.uint8)
+  n = config.data.max_text_len  # the synthetic data has no tokenizer: token ids directly
+  mask = np.arange(n)[None] < 6
+  out = pol.act_tokens(image, np.where(mask, 5, 0).astype(np.int32), mask)
+  assert out["actions"].shape == (1, config.model.horizon, config.model.action_dim)
+  assert np.isfinite(out["actions"]).all()

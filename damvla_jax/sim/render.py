@@ -192,7 +192,7 @@ class Renderer:
 # ----------------------------------------------------------------------------------------
 class MujocoVideoRenderer:
   """Renders recorded rollouts (qpos float[T, nq], mocap_pos float[T, nmocap, 3]) with
-  MuJoCo's OpenGL renderer. `available()` says whether a headless GL backend works."""
+  MuJoCo's OpenGL renderer (video_renderer: the one per process, or None without GL)."""
 
   def __init__(self, height: int = 256, width: int = 256):
     import mujoco
@@ -200,16 +200,6 @@ class MujocoVideoRenderer:
     self.model = scene.mj_model()
     self.data = mujoco.MjData(self.model)
     self.renderer = mujoco.Renderer(self.model, height, width)
-
-  @staticmethod
-  def available() -> bool:
-    """True when a headless GL context can be made (tries MUJOCO_GL=egl, then osmesa)."""
-    try:
-      r = MujocoVideoRenderer(32, 32)
-      r.renderer.close()
-      return True
-    except Exception:  # no GL backend: videos are skipped, the caller says so
-      return False
 
   def frames(self, qpos: np.ndarray, mocap_pos: np.ndarray) -> np.ndarray:
     out = []
@@ -220,6 +210,21 @@ class MujocoVideoRenderer:
       self.renderer.update_scene(self.data, camera="third_person")
       out.append(self.renderer.render().copy())
     return np.stack(out)
+
+
+_VIDEO_RENDERERS: dict = {}
+
+
+def video_renderer(height: int = 256, width: int = 256) -> "MujocoVideoRenderer | None":
+  """The process's one MuJoCo video renderer of this size, or None without a headless GL
+  backend. Made once and reused: a second GL context in the same process can abort it."""
+  if (height, width) not in _VIDEO_RENDERERS:
+    setup_gl()
+    try:
+      _VIDEO_RENDERERS[(height, width)] = MujocoVideoRenderer(height, width)
+    except Exception:  # no GL backend: the caller falls back to the rollout's own frames
+      _VIDEO_RENDERERS[(height, width)] = None
+  return _VIDEO_RENDERERS[(height, width)]
 
 
 def setup_gl() -> None:
