@@ -39,7 +39,7 @@ import jax.numpy as jnp  # noqa: E402
 
 from damvla_jax import config as config_lib  # noqa: E402
 from damvla_jax import policy as policy_lib  # noqa: E402
-from damvla_jax.model import damvla, layers  # noqa: E402
+from damvla_jax.model import damvla, quant  # noqa: E402
 
 import profile_trace  # noqa: E402  (benchmarks/)
 
@@ -190,7 +190,7 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
     return jax.tree.unflatten(treedef, leaves)
   params = jax.jit(random_params)(jax.random.key(seed))
   if layout.fused_qkv:  # as Policy converts them (program_params)
-    params = {k: layers.fuse_qkv(v) for k, v in params.items()}
+    params = {k: quant.fuse_qkv(v) for k, v in params.items()}
   if base.model.scan_layers and not layout.scan_layers:
     params = policy_lib.unstack_layers(params)
   n_params = sum(int(p.size) for p in jax.tree.leaves(params))

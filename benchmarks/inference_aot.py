@@ -31,7 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from damvla_jax import config as config_lib  # noqa: E402
 from damvla_jax import policy as policy_lib  # noqa: E402
-from damvla_jax.model import layers  # noqa: E402
+from damvla_jax.model import attention  # noqa: E402
 
 GIB = 1024 ** 3
 
@@ -75,7 +75,7 @@ def main(argv=None):
   param_dtype = None if a.param_dtype in ("float32", "fp32", "none", "") else a.param_dtype
   dev = gpu_aot.devices(a.gpu_target)[0]
   fn, args = program_args(config, a.batch, param_dtype, dev, a.quantize)
-  with layers.target_platform("gpu"):
+  with attention.target_platform("gpu"):
     compiled = jax.jit(fn.__call__).lower(*args).compile(
         compiler_options=compiler_options(a.compiler_option) or None)
   ma = compiled.memory_analysis()

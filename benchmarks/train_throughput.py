@@ -48,7 +48,7 @@ from damvla_jax import batch as batch_lib  # noqa: E402
 from damvla_jax import config as config_lib  # noqa: E402
 from damvla_jax import flops as flops_lib  # noqa: E402
 from damvla_jax import losses, sharding, step as step_lib  # noqa: E402
-from damvla_jax.model import layers  # noqa: E402
+from damvla_jax.model import attention  # noqa: E402
 
 GIB = 1024 ** 3
 
@@ -143,7 +143,7 @@ def run(name: str, overrides: list[str], args) -> dict:
 
   # -- mesh, trainer, AOT compile ----------------------------------------------------------
   mesh = sharding.make_mesh(config.mesh, devices)
-  target = lambda: layers.target_platform("gpu") if args.gpu_target else contextlib.nullcontext()
+  target = lambda: attention.target_platform("gpu") if args.gpu_target else contextlib.nullcontext()
   t0 = time.perf_counter()
   with target():
     trainer = step_lib.Trainer(config, mesh)

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from damvla_jax import config as config_lib
-from damvla_jax.model import damvla, layers, llm as llm_lib, vision as vision_lib
+from damvla_jax.model import damvla, llm as llm_lib, quant, vision as vision_lib
 from damvla_jax.model.layout import Layout
 
 HEAD_NAMES = {0: damvla.ARM_HEAD, 1: damvla.GRIPPER_HEAD}
@@ -172,7 +172,7 @@ def check_quantize(quantize: str | None) -> str | None:
 
 def quantize_params(config, params, layout: Layout):
   """Trained params -> the params a program of `layout` reads: with layout.llm_matmul "fp8" the
-  LLM layers' kernels become float8 with per-column scales (layers.quantize_fp8; params already
+  LLM layers' kernels become float8 with per-column scales (quant.quantize_fp8; params already
   in that layout pass through). Otherwise unchanged."""
   if layout.llm_matmul != "fp8":
     return params
@@ -187,7 +187,7 @@ def quantize_params(config, params, layout: Layout):
   target = jax.eval_shape(lambda r: nn.meta.unbox(lm.init(r, jnp.zeros((1, 2), jnp.int32))["params"]),
                           jax.random.key(0))
   out = dict(params)
-  out["llm"] = layers.quantize_fp8(params["llm"], target)
+  out["llm"] = quant.quantize_fp8(params["llm"], target)
   return out
 
 
@@ -447,9 +447,9 @@ def program_params(config, layout: Layout, params, param_dtype: str | None, put=
   params = put(cast_params(quantize_params(config, params, layout), param_dtype,
                            fp32_subtrees(config, param_dtype)))
   fused = fused_subtrees(config, layout)  # separate q / k / v -> one projection per layer
-  params = {k: layers.fuse_qkv(v) if k in fused else v for k, v in params.items()}
+  params = {k: quant.fuse_qkv(v) if k in fused else v for k, v in params.items()}
   if layout.fused_gate_up and "llm" in params:
-    params["llm"] = layers.fuse_gate_up(params["llm"])
+    params["llm"] = quant.fuse_gate_up(params["llm"])
   if config.model.scan_layers and not layout.scan_layers:
     params = unstack_layers(params)
   return params
@@ -489,14 +489,14 @@ def inference_fn(config, layout: Layout,
 
 def fused_subtrees(config, layout: Layout) -> tuple[str, ...]:
   """The top-level param subtrees whose q / k / v projections a program of `layout` reads fused
-  (layers.fuse_qkv's layout), so Policy fuses the trained params there."""
+  (quant.fuse_qkv's layout), so Policy fuses the trained params there."""
   if not layout.fused_qkv:
     return ()
   return HEAD_SUBTREES + ("vision",) + (("llm",) if llm_lib.fuses_qkv(config.model, layout) else ())
 
 
 def _is_stack(k, v) -> bool:
-  # layers.Stack's scanned body is named "layers"; a Stack module may itself be named
+  # stack.Stack's scanned body is named "layers"; a Stack module may itself be named
   # "layers" (the LLM's), in which case its body is one level further down.
   return k == "layers" and isinstance(v, Mapping) and "layers" not in v
 

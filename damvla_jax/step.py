@@ -18,8 +18,8 @@ import optax
 
 from damvla_jax import batch as batch_lib
 from damvla_jax import losses, sharding
-from damvla_jax.tree_paths import path_str
-from damvla_jax.model import damvla, layers
+from damvla_jax.tree_paths import path_keys, path_str
+from damvla_jax.model import damvla
 
 SHIFT_STREAM = 1000  # fold_in index of the augmentation's key (the loss folds in 0, 1 per head)
 
@@ -82,9 +82,43 @@ def trainable_mask(params, freeze: str):
   return jax.tree_util.tree_map_with_path(lambda p, _: pat.search(path_str(p)) is None, params)
 
 
+def _is_stacked_kernel(path) -> bool:
+  """A `kernel` inside a layer stack: a `layers` subtree (scanned) or `layers_<i>` (unrolled).
+  A trailing `.value` (flax's boxed Partitioned leaves, before unboxing) is skipped."""
+  keys = path_keys(path)
+  if keys and keys[-1] == "value" and not hasattr(path[-1], "key"):
+    keys = keys[:-1]
+  return bool(keys) and keys[-1] == "kernel" and any(
+      k == "layers" or k.startswith("layers_") for k in keys[:-1])
+
+
+def stacked_kernel_shadow(params, dtype):
+  """Every float32 `kernel` inside a layer stack of `params` (a `layers` subtree, scanned, or
+  `layers_<i>` with model.scan_layers=False) cast to `dtype`, in a tree of params' structure
+  with `optax.MaskedNode()` at every other leaf (an empty pytree: it holds no memory and
+  checkpoints as nothing). Boxed (nn.Partitioned) leaves stay boxed, so the shadow's logical
+  sharding is its kernels'. The optimizer state keeps this for a low-precision model
+  (kernel_shadow)."""
+  dt = jnp.dtype(dtype)
+  is_box = lambda x: isinstance(x, nn.meta.AxisMetadata)
+
+  def pick(path, x):
+    value = x.unbox() if is_box(x) else x
+    if not (_is_stacked_kernel(path) and value.dtype == jnp.float32):
+      return optax.MaskedNode()
+    return x.replace_boxed(value.astype(dt)) if is_box(x) else value.astype(dt)
+  return jax.tree_util.tree_map_with_path(pick, params, is_leaf=is_box)
+
+
+def with_stacked_kernels(params, shadow):
+  """`params` with each stacked kernel replaced by the shadow's (stacked_kernel_shadow)."""
+  return jax.tree.map(lambda s, p: p if isinstance(s, optax.MaskedNode) else s, shadow, params,
+                      is_leaf=lambda x: isinstance(x, optax.MaskedNode))
+
+
 class KernelShadowState(NamedTuple):
   inner: Any  # the wrapped optimizer's state
-  kernels: Any  # the current params' stacked kernels in model.dtype (layers.stacked_kernel_shadow)
+  kernels: Any  # the current params' stacked kernels in model.dtype (stacked_kernel_shadow)
 
 
 def kernel_shadow(inner: optax.GradientTransformation, dtype) -> optax.GradientTransformation:
@@ -98,13 +132,13 @@ def kernel_shadow(inner: optax.GradientTransformation, dtype) -> optax.GradientT
   loss, gradients and params are those of casting in every layer. The copy is part of the
   checkpointed state (+2 bytes per stacked kernel parameter): a restored run continues exactly."""
   def init(params):
-    return KernelShadowState(inner.init(params), layers.stacked_kernel_shadow(params, dtype))
+    return KernelShadowState(inner.init(params), stacked_kernel_shadow(params, dtype))
 
   def update(updates, state, params=None):
     if params is None:
       raise ValueError("kernel_shadow needs the params in update() (to cast the updated ones)")
     updates, inner_state = inner.update(updates, state.inner, params)
-    new = layers.stacked_kernel_shadow(optax.apply_updates(params, updates), dtype)
+    new = stacked_kernel_shadow(optax.apply_updates(params, updates), dtype)
     return updates, KernelShadowState(inner_state, new)
   return optax.GradientTransformation(init, update)
 
@@ -195,7 +229,7 @@ class Trainer:
     with the shadow of its params: the values the update would have written."""
     dtype = self.config.model.dtype
     add = lambda s: s.replace(opt_state=KernelShadowState(
-        s.opt_state, layers.stacked_kernel_shadow(s.params, dtype)))
+        s.opt_state, stacked_kernel_shadow(s.params, dtype)))
     return jax.jit(add, out_shardings=self.state_shardings)(state)
 
   def init_from_params(self, params):
@@ -210,7 +244,7 @@ class Trainer:
     layer casts its float32 kernels where it uses them."""
     loss = lambda p, *args: losses.compute_loss(self.model, p, *args)
     grad_fn = jax.value_and_grad(loss, has_aux=True)
-    p = params if kernels is None else layers.with_stacked_kernels(params, kernels)
+    p = params if kernels is None else with_stacked_kernels(params, kernels)
     (_, metrics), grads = grad_fn(p, batch, rng, self.config)
     if kernels is not None:  # d/d(bf16 kernel) upcast: what the per-layer cast's transpose gives
       grads = jax.tree.map(lambda g, q: g.astype(q.dtype), grads, params)

@@ -16,7 +16,6 @@ import jax.numpy as jnp
 
 from damvla_jax import batch as batch_lib
 from damvla_jax import checkpoints, config as config_lib, sharding, step as step_lib
-from damvla_jax.model import layers
 
 BASE = ["--config.model.dtype=bfloat16", "--config.model.remat=dots_attention_norms", "--config.batch_size=2"]
 
@@ -125,7 +124,7 @@ def test_unrolled_layers_are_stacks_too():
   model = damvla.build_model(config)
   abstract = jax.eval_shape(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(config, 1))["params"]),
                             jax.random.key(0))
-  shadow = jax.eval_shape(lambda q: layers.stacked_kernel_shadow(q, "bfloat16"), abstract)
+  shadow = jax.eval_shape(lambda q: step_lib.stacked_kernel_shadow(q, "bfloat16"), abstract)
   assert shadow["vision"]["dino"]["blocks"]["layers_1"]["block"]["attn"]["q"]["dense"]["kernel"].dtype == jnp.bfloat16
   assert shadow["llm"]["layers"]["layers_0"]["block"]["mlp"]["up"]["dense"]["kernel"].dtype == jnp.bfloat16
   assert isinstance(shadow["llm"]["layers"]["layers_0"]["block"]["norm1"]["scale"], optax.MaskedNode)

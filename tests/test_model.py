@@ -197,10 +197,10 @@ def test_cfg_dropout_uses_the_null_vector(debug):
 
 
 def test_fused_qkv_dit_equals_separate_projections():
-  """Layout.fused_qkv in a head: one [E, 3, N, H] projection per layer; layers.fuse_qkv maps the
+  """Layout.fused_qkv in a head: one [E, 3, N, H] projection per layer; quant.fuse_qkv maps the
   separate q / k / v params onto it (here the scanned training layout, the one Policy converts
   before unstacking) and the output is the same."""
-  from damvla_jax.model import dit, layers
+  from damvla_jax.model import dit, quant
   kw = dict(width=32, depth=2, heads=4, num_vis_tokens=2, scan=True)
   sep, fused = dit.DiT(**kw), dit.DiT(**kw, fused_qkv=True)
   rng = np.random.default_rng(0)
@@ -210,21 +210,21 @@ def test_fused_qkv_dit_equals_separate_projections():
   vis = jnp.asarray(rng.standard_normal((3, 2, 40)), jnp.float32)
   params = flax.core.unfreeze(nn.meta.unbox(sep.init(jax.random.key(0), x, t, f, vis)["params"]))
   params["final_proj"]["dense"]["kernel"] = jnp.asarray(rng.standard_normal((32, 7)) * 0.1, jnp.float32)
-  converted = layers.fuse_qkv(params)
+  converted = quant.fuse_qkv(params)
   shapes = jax.tree.map(jnp.shape, nn.meta.unbox(fused.init(jax.random.key(1), x, t, f, vis)["params"]))
   assert jax.tree.map(jnp.shape, converted) == shapes  # exactly the fused module's layout
   a = sep.apply({"params": params}, x, t, f, vis)
   b = fused.apply({"params": converted}, x, t, f, vis)
   assert float(jnp.abs(a).max()) > 1e-2
   np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
-  assert layers.fuse_qkv(converted) == converted  # already fused: unchanged
+  assert quant.fuse_qkv(converted) == converted  # already fused: unchanged
 
 
 def test_fused_qkv_llm_and_towers_equal_separate_projections():
   """Layout.fused_qkv (the unrolled inference layout): the LLM without grouped-query attention,
   the vision towers and the heads read one q/k/v projection per layer; fuse_qkv maps the
   trained params onto it and the whole VLM's latents are the same. GQA LLMs keep theirs."""
-  from damvla_jax.model import layers
+  from damvla_jax.model import quant
   cfg = C.load_config("debug", ["--config.model.llm.kv_heads=4", "--config.model.scan_layers=false"])
   flat, fused_layout = Layout(scan_layers=False), Layout(scan_layers=False, fused_qkv=True)
   assert llm.fuses_qkv(cfg.model, fused_layout) and not llm.fuses_qkv(cfg.model, flat)
@@ -233,7 +233,7 @@ def test_fused_qkv_llm_and_towers_equal_separate_projections():
   sep, fused = damvla.build_model(cfg), damvla.build_model(cfg, fused_layout)
   inputs = damvla.init_inputs(cfg, 2)
   params = nn.meta.unbox(sep.init(jax.random.key(0), *inputs)["params"])
-  converted = {k: layers.fuse_qkv(v) for k, v in params.items()}
+  converted = {k: quant.fuse_qkv(v) for k, v in params.items()}
   want = jax.tree.map(jnp.shape, nn.meta.unbox(jax.eval_shape(fused.init, jax.random.key(1), *inputs)["params"]))
   assert jax.tree.map(jnp.shape, converted) == want
   assert "qkv" in converted["llm"]["layers"]["layers_0"]["block"]["attn"]
@@ -257,14 +257,14 @@ def test_fused_qkv_llm_and_towers_equal_separate_projections():
                                             (9, 9, 4, 2, True)])     # causal self-attention
 def test_even_length_attention_pads_odd_lengths_without_changing_the_result(t, s, n, k, causal,
                                                                            monkeypatch):
-  """The padding that lets cuDNN take odd lengths (layers.even_length_attention), run through
+  """The padding that lets cuDNN take odd lengths (attention.even_length_attention), run through
   XLA here: the same outputs and the same gradients as the unpadded attention."""
-  from damvla_jax.model import layers
+  from damvla_jax.model import attention
   rng = np.random.default_rng(t * 100 + s)
   q, kk, v = (jnp.asarray(rng.normal(size=sh), jnp.float32)
               for sh in ((2, t, n, 8), (2, s, k, 8), (2, s, k, 8)))
   ref = lambda q, kk, v: jax.nn.dot_product_attention(q, kk, v, is_causal=causal, implementation="xla")
-  pad = lambda q, kk, v: layers.even_length_attention(q, kk, v, causal=causal, implementation="xla")
+  pad = lambda q, kk, v: attention.even_length_attention(q, kk, v, causal=causal, implementation="xla")
   seen = []  # what reaches the attention kernel: even lengths only
   real = jax.nn.dot_product_attention
   spy = lambda q, k, v, **kw: seen.append((q.shape[1], k.shape[1])) or real(q, k, v, **kw)
@@ -279,20 +279,20 @@ def test_even_length_attention_pads_odd_lengths_without_changing_the_result(t, s
 
 
 def test_fp8_matmul_is_one_product_of_row_and_column_scaled_fp8_operands():
-  """layers.fp8_matmul: exactly (x_q * s_row) @ (w_q * s_col)^T, each e4m3 value within its
+  """quant.fp8_matmul: exactly (x_q * s_row) @ (w_q * s_col)^T, each e4m3 value within its
   rounding (2^-4 relative) of the input, and one outlier token leaves the others' precision."""
-  from damvla_jax.model import layers
+  from damvla_jax.model import quant
   rng = np.random.default_rng(0)
   x = rng.normal(size=(2, 24, 64)).astype(np.float32)
   x[0, 0] *= 1000.0  # a BOS-like massive activation: per-tensor scaling would flush the rest
   w = (rng.normal(size=(64, 4, 8)) * 0.02).astype(np.float32)  # [K, *features] like q's kernel
-  q, s = layers.fp8_kernel(jnp.asarray(w), 0, 32)
+  q, s = quant.fp8_kernel(jnp.asarray(w), 0, 32)
   assert q.dtype == jnp.float8_e4m3fn and q.shape == (32, 64) and s.shape == (32,)
   w_deq = np.asarray(q, np.float64) * np.asarray(s, np.float64)[:, None]  # [F, K]
   w2 = w.reshape(64, 32).T
   assert np.all(np.abs(w_deq - w2) <= np.abs(w2) * 2.0 ** -4 + np.abs(w2).max(1, keepdims=True) * 2.0 ** -9)
-  y = np.asarray(layers.fp8_matmul(jnp.asarray(x), q, s, 1, jnp.float32), np.float64)
-  xq, xs = layers.fp8_quantize(jnp.asarray(x.reshape(2, 24, 64)), axis=-1)
+  y = np.asarray(quant.fp8_matmul(jnp.asarray(x), q, s, 1, jnp.float32), np.float64)
+  xq, xs = quant.fp8_quantize(jnp.asarray(x.reshape(2, 24, 64)), axis=-1)
   x_deq = np.asarray(xq, np.float64) * np.asarray(xs, np.float64)
   np.testing.assert_allclose(y, x_deq @ w_deq.T, rtol=1e-5, atol=1e-6)
   exact = x.astype(np.float64) @ w2.T
@@ -300,7 +300,7 @@ def test_fp8_matmul_is_one_product_of_row_and_column_scaled_fp8_operands():
   assert err.max() < 0.08 and np.median(err) < 0.05, err  # every token, the outlier's neighbours too
   # a stacked o-projection kernel [L, heads, head_dim, E] (two contracted axes)
   wo = jnp.asarray(rng.normal(size=(3, 4, 8, 16)), jnp.float32)
-  qo, so = layers.fp8_kernel(wo, 1, 16)
+  qo, so = quant.fp8_kernel(wo, 1, 16)
   assert qo.shape == (3, 16, 32) and so.shape == (3, 16)
   back = np.asarray(qo, np.float32) * np.asarray(so)[..., None]
   np.testing.assert_allclose(np.swapaxes(back, 1, 2).reshape(wo.shape), wo, rtol=0.07, atol=0.02)
@@ -308,14 +308,14 @@ def test_fp8_matmul_is_one_product_of_row_and_column_scaled_fp8_operands():
 
 def test_fp8_llm_runs_fp8_products_on_converted_params_and_fails_clearly_otherwise():
   """Layout.llm_matmul=fp8: every decoder projection is a float8 x float8 dot_general on params
-  layers.quantize_fp8 converts; outputs stay near the float model's; unconverted params fail."""
-  from damvla_jax.model import layers
+  quant.quantize_fp8 converts; outputs stay near the float model's; unconverted params fail."""
+  from damvla_jax.model import quant
   cfg = C.load_config("debug")
   m, m8 = llm.make_llm(cfg.model), llm.make_llm(cfg.model, layout=Layout(llm_matmul="fp8"))
   tok = jax.random.randint(jax.random.key(1), (2, 12), 0, 1000)
   p = nn.meta.unbox(m.init(jax.random.key(0), tok)["params"])
   target = nn.meta.unbox(jax.eval_shape(lambda: m8.init(jax.random.key(0), tok)["params"]))
-  p8 = layers.quantize_fp8(p, target)
+  p8 = quant.quantize_fp8(p, target)
   attn = p8["layers"]["layers"]["block"]["attn"]
   assert attn["q"]["dense"]["kernel_fp8"].dtype == jnp.float8_e4m3fn
   assert attn["o"]["dense"]["kernel_fp8"].shape == (3, 64, 64)  # [L, E, heads * head_dim]
@@ -333,16 +333,16 @@ def test_fp8_llm_runs_fp8_products_on_converted_params_and_fails_clearly_otherwi
   broken = jax.tree.map(lambda x: x, p)
   del broken["layers"]["layers"]["block"]["mlp"]["up"]["dense"]["kernel"]
   with pytest.raises(ValueError, match="layers/layers/block/mlp/up/dense has no 'kernel'"):
-    layers.quantize_fp8(broken, target)
+    quant.quantize_fp8(broken, target)
 
 
 def test_fused_projections_equal_separate_ones_float_and_fp8():
-  """Layout.fused_gate_up and fused q/k/v, in float and fp8: layers.fuse_gate_up / fuse_qkv map
+  """Layout.fused_gate_up and fused q/k/v, in float and fp8: quant.fuse_gate_up / fuse_qkv map
   separate projections (fp8: quantized kernels and their column scales, joined without
   requantizing) onto one projection each, and the LLM's output is the same. The fp8 layer body
   then holds 4 fp8 products (qkv, o, gate_up, down), not 7: nothing left for XLA's dot merger
   to concatenate on every call. Projections of different shapes (GQA) do not fuse."""
-  from damvla_jax.model import layers
+  from damvla_jax.model import quant
   mha = C.load_config("debug", ["--config.model.llm.kv_heads=4"]).model
   fuse = dict(fused_qkv=True, fused_gate_up=True)
   make = lambda **kw: llm.make_llm(mha, layout=Layout(**kw))
@@ -350,7 +350,7 @@ def test_fused_projections_equal_separate_ones_float_and_fp8():
   tok = jax.random.randint(jax.random.key(1), (2, 12), 0, 1000)
   shapes = lambda mod: nn.meta.unbox(jax.eval_shape(lambda: mod.init(jax.random.key(0), tok)["params"]))
   p = nn.meta.unbox(m.init(jax.random.key(0), tok)["params"])
-  fuse_all = lambda t: layers.fuse_gate_up(layers.fuse_qkv(t))
+  fuse_all = lambda t: quant.fuse_gate_up(quant.fuse_qkv(t))
   pf = fuse_all(p)
   block = pf["layers"]["layers"]["block"]
   assert sorted(block["mlp"]) == ["down", "gate_up"] and sorted(block["attn"]) == ["o", "qkv"]
@@ -360,7 +360,7 @@ def test_fused_projections_equal_separate_ones_float_and_fp8():
   assert jax.tree.map(jnp.shape, pf) == jax.tree.map(jnp.shape, shapes(mf))
   h = np.asarray(m.apply({"params": p}, tok)[0])
   np.testing.assert_allclose(np.asarray(mf.apply({"params": pf}, tok)[0]), h, atol=2e-5, rtol=1e-5)
-  p8 = layers.quantize_fp8(p, shapes(m8))
+  p8 = quant.quantize_fp8(p, shapes(m8))
   p8f = fuse_all(p8)
   g8 = p8f["layers"]["layers"]["block"]["mlp"]["gate_up"]["dense"]
   assert g8["kernel_fp8"].dtype == jnp.float8_e4m3fn and g8["kernel_fp8"].shape == (3, 320, 64)
@@ -376,7 +376,7 @@ def test_fused_projections_equal_separate_ones_float_and_fp8():
   assert len(f8_dots) == 4, f8_dots  # qkv o gate_up down, once in the scanned layer body
   gqa = nn.meta.unbox(llm.make_llm(C.load_config("debug").model).init(jax.random.key(0), tok)["params"])
   with pytest.raises(ValueError, match="grouped-query attention"):
-    layers.fuse_qkv(gqa)
+    quant.fuse_qkv(gqa)
 
 
 def _count_eqns(jaxpr, pred) -> int:
@@ -417,7 +417,7 @@ def test_remat_dots_attention_runs_the_cudnn_attention_forward_once(monkeypatch)
   Traced with jax's real cuDNN primitives; only the cuDNN version probe, which needs a GPU, is
   answered, and nothing is compiled or run."""
   from jax._src.cudnn import fused_attention_stablehlo as fa
-  from damvla_jax.model import layers
+  from damvla_jax.model import attention, stack
   monkeypatch.setattr(fa, "check_cudnn_version", lambda: 91000)
   q = k = v = jnp.ones((2, 16, 4, 64), jnp.bfloat16)
 
@@ -426,13 +426,13 @@ def test_remat_dots_attention_runs_the_cudnn_attention_forward_once(monkeypatch)
                             .astype(jnp.float32)))
   counts = {}
   for pol in ("dots", "dots_attention", "dots_attention_norms"):
-    g = jax.grad(jax.checkpoint(f, policy=layers.REMAT_POLICIES[pol]), argnums=(0, 1, 2))
+    g = jax.grad(jax.checkpoint(f, policy=stack.REMAT_POLICIES[pol]), argnums=(0, 1, 2))
     jaxpr = jax.make_jaxpr(g)(q, k, v).jaxpr
     counts[pol] = tuple(_count_eqns(jaxpr, lambda e, s=s: e.primitive.name.startswith(
         f"dot_product_attention_{s}")) for s in ("fwd", "bwd"))
   assert counts == {"dots": (2, 1), "dots_attention": (1, 1), "dots_attention_norms": (1, 1)}
   assert {fa._dot_product_attention_fwd_p.name,
-          fa._dot_product_attention_fwd_p_wrapper.name} <= layers.ATTENTION_FWD_PRIMITIVES
+          fa._dot_product_attention_fwd_p_wrapper.name} <= attention.ATTENTION_FWD_PRIMITIVES
 
 
 @pytest.mark.parametrize("overrides", [

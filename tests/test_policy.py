@@ -17,7 +17,6 @@ import jax.numpy as jnp
 from damvla_jax import checkpoints as ckpt_lib, config as C, policy as P, step as step_lib, sharding
 from damvla_jax import tokenizer as tok_lib
 from damvla_jax.data import transforms
-from damvla_jax.model import layers
 
 INSTRUCTIONS = ("put the spoon on the towel", "put carrot on plate",
                 "stack the green block on the yellow block", "put eggplant into yellow basket")

@@ -16,8 +16,9 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-from damvla_jax.model.layers import Dense, Norm, Stack, _dtype, partitioned
+from damvla_jax.model.layers import Dense, Norm, _dtype, partitioned
 from damvla_jax.model.layout import Layout
+from damvla_jax.model.stack import Stack
 
 
 def timestep_embedding(t: jax.Array, dim: int = 256, max_period: float = 10000.0) -> jax.Array:

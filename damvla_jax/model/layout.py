@@ -20,12 +20,12 @@ class Layout:
   # With scan_layers: every scan unrolled into a straight-line program over the stacked params.
   scan_unroll: bool = False
   # The towers', the heads' and (without grouped-query attention) the LLM's q / k / v as one
-  # [D, 3, N, H] projection per layer (layers.fuse_qkv's layout).
+  # [D, 3, N, H] projection per layer (quant.fuse_qkv's layout).
   fused_qkv: bool = False
-  # The LLM's SwiGLU gate and up as one [D, 2, F] projection per layer (layers.fuse_gate_up).
+  # The LLM's SwiGLU gate and up as one [D, 2, F] projection per layer (quant.fuse_gate_up).
   fused_gate_up: bool = False
-  # The LLM decoder layers' projections: "" (model.dtype) or "fp8" (layers.fp8_matmul on float8
-  # kernels that layers.quantize_fp8 converts from the trained ones; inference only).
+  # The LLM decoder layers' projections: "" (model.dtype) or "fp8" (quant.fp8_matmul on float8
+  # kernels that quant.quantize_fp8 converts from the trained ones; inference only).
   llm_matmul: str = ""
   # The DDIM sampler's loop unrolled (diffusion.ddim_sample).
   ddim_unroll: bool = False

@@ -5,7 +5,7 @@
 
 Only those two rows of the last layer are read, so (llm.prune_last_layer, the default) that
 layer computes only them past its keys and values: its q/o projections and MLP on 2 rows
-instead of ~300 (layers.Stack out_rows). The latents are the same numbers either way.
+instead of ~300 (stack.Stack out_rows). The latents are the same numbers either way.
 
 Batches are right padded; each example's latents are gathered at its own positions, so
 padding never reaches them (attention is causal and padding sits after the latents).
@@ -19,8 +19,9 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from damvla_jax import sharding
-from damvla_jax.model.layers import Dense, Norm, Stack, _dtype, partitioned
+from damvla_jax.model.layers import Dense, Norm, _dtype, partitioned
 from damvla_jax.model.layout import Layout
+from damvla_jax.model.stack import Stack
 
 
 def multimodal_sequence(text_embeds, token_mask, vis_embeds, rea_embed, cog_embed):
@@ -114,7 +115,7 @@ class Llama(nn.Module):
 
 def fuses_qkv(model_cfg, layout: Layout) -> bool:
   """Whether the LLM runs one q/k/v projection per layer: Layout.fused_qkv, where the LLM has as
-  many kv heads as heads (no grouped-query attention). fp8 too: layers.fuse_qkv joins the
+  many kv heads as heads (no grouped-query attention). fp8 too: quant.fuse_qkv joins the
   quantized kernels and their column scales."""
   l = model_cfg.llm
   return layout.fused_qkv and int(l.kv_heads) == int(l.heads)

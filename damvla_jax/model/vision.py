@@ -14,8 +14,9 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from damvla_jax import sharding
-from damvla_jax.model.layers import Dense, Stack, _dtype, partitioned
+from damvla_jax.model.layers import Dense, _dtype, partitioned
 from damvla_jax.model.layout import Layout
+from damvla_jax.model.stack import Stack
 
 
 def patchify(images: jax.Array, patch: int) -> jax.Array:
