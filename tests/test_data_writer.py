@@ -12,7 +12,7 @@ import simplejpeg
 import tensorflow_datasets as tfds
 from tensorflow_datasets.core import example_parser
 
-from damvla_jax.data import rlds_writer
+from damvla_jax.data import rlds_writer, tfrecord
 
 OXE_DEBUG = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "oxe_debug"
 BRIDGE_DIR = OXE_DEBUG / "bridge_dataset" / "1.0.0"
@@ -45,7 +45,7 @@ def test_tfrecord_framing_reproduces_a_real_shard_byte_for_byte():
   records = list(grain.experimental.TFRecordIterDataset(
       str(BRIDGE_DIR / "bridge_dataset-train.tfrecord-00000-of-00001")))
   # TensorFlow wrote this file: our framing (crc32c masking included) must give the same bytes.
-  assert b"".join(rlds_writer.tfrecord_frame(r) for r in records) == raw
+  assert b"".join(tfrecord.tfrecord_frame(r) for r in records) == raw
 
 
 def test_write_bridge_layout_reads_back_through_tfds_and_grain(tmp_path):

@@ -26,7 +26,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from damvla_jax.data.rlds_writer import masked_crc32c
+from damvla_jax.data.tfrecord import masked_crc32c
 
 
 class RLDSError(ValueError):
@@ -218,8 +218,7 @@ class RLDSDataset:
     return tfds_utils.flatten_nest_dict(self.features.get_serialized_info())
 
   def image_keys(self) -> dict[str, tuple[int, ...]]:
-    from damvla_jax.data.rlds_writer import _image_feature_shapes
-    return _image_feature_shapes(self.features)
+    return image_feature_shapes(self.features)
 
   def parse(self, record: bytes, index: int | None = None) -> dict:
     """Serialized episode -> nested numpy dict; images stay JPEG bytes (object[T])."""
@@ -299,6 +298,23 @@ def open_rlds(data_dir: str | os.PathLike, name: str, split: str = "train", *,
   return RLDSDataset(directory=directory, split=split, name=dataset_name,
                      version=info.get("version", directory.name), file_format=file_format,
                      shard_paths=paths, shard_lengths=lengths, features=features)
+
+
+def image_feature_shapes(features) -> dict[str, tuple[int, ...]]:
+  """Flat key -> (H, W, C) for every Image feature inside `steps` of a tfds FeaturesDict."""
+  from tensorflow_datasets.core import features as tfds_features
+  out = {}
+  steps = features["steps"].feature
+
+  def walk(node, prefix):
+    if isinstance(node, tfds_features.FeaturesDict):
+      for k in node.keys():
+        walk(node[k], f"{prefix}/{k}")
+    elif isinstance(node, tfds_features.Image):
+      out[prefix] = tuple(node.shape)
+
+  walk(steps, "steps")
+  return out
 
 
 def get_key(tree: dict, key: str, where: str) -> Any:

@@ -11,11 +11,7 @@ One record is a serialized `tf.train.Example` holding the whole episode; the nes
 sequence is stored flat (`steps/observation/state` is a float list of T*7 values, each image a
 JPEG in a bytes list of length T), exactly as TFDS serializes a `tfds.features.Dataset`. We build
 the proto with TFDS's own serializer (`example_serializer.ExampleSerializer`, which uses TFDS's
-vendored protos, not TensorFlow) and frame TFRecord files ourselves:
-
-  uint64 length (little endian) | uint32 masked_crc32c(length) | data | uint32 masked_crc32c(data)
-
-with `masked_crc32c(x) = ((crc >> 15) | (crc << 17)) + 0xa282ead8 (mod 2**32)`.
+vendored protos, not TensorFlow) and frame TFRecord files ourselves (tfrecord.py).
 
 Used by the MJX recorder (sim/) to store its demonstrations and by tests to build synthetic
 Bridge / Fractal datasets.
@@ -26,13 +22,11 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import struct
 import tempfile
 import uuid
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
-import google_crc32c
 import numpy as np
 import simplejpeg
 
@@ -40,37 +34,15 @@ from tensorflow_datasets.core import example_serializer
 from tensorflow_datasets.core import features as tfds_features
 from tensorflow_datasets.core import utils as tfds_utils
 
+from damvla_jax.data import rlds
+from damvla_jax.data.tfrecord import write_tfrecord_file
+
 FILE_FORMATS = ("tfrecord", "array_record")
-_CRC_MASK_DELTA = 0xA282EAD8
 
 
 # ----------------------------------------------------------------------------------------
-# TFRecord framing.
+# Record files.
 # ----------------------------------------------------------------------------------------
-def masked_crc32c(data: bytes) -> int:
-  """The TFRecord checksum: crc32c rotated right by 15 bits plus a constant, mod 2**32."""
-  crc = google_crc32c.value(bytes(data))
-  return (((crc >> 15) | (crc << 17)) + _CRC_MASK_DELTA) & 0xFFFFFFFF
-
-
-def tfrecord_frame(record: bytes) -> bytes:
-  """One TFRecord frame: length, masked crc of the length, data, masked crc of the data."""
-  header = struct.pack("<Q", len(record))
-  return b"".join((header, struct.pack("<I", masked_crc32c(header)), record,
-                   struct.pack("<I", masked_crc32c(record))))
-
-
-def write_tfrecord_file(path: str | os.PathLike, records: Iterable[bytes]) -> int:
-  """Writes `records` to a TFRecord file (no compression). Returns the number of bytes."""
-  n = 0
-  with open(path, "wb") as f:
-    for rec in records:
-      frame = tfrecord_frame(rec)
-      f.write(frame)
-      n += len(frame)
-  return n
-
-
 def write_array_record_file(path: str | os.PathLike, records: Iterable[bytes]) -> int:
   """Writes `records` to an ArrayRecord file with group_size 1 (fast random access)."""
   from array_record.python.array_record_module import ArrayRecordWriter
@@ -230,22 +202,6 @@ def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
   return out
 
 
-def _image_feature_shapes(features: tfds_features.FeaturesDict) -> dict[str, tuple[int, ...]]:
-  """Flat key -> (H, W, C) for every Image feature inside `steps`."""
-  out = {}
-  steps = features["steps"].feature
-
-  def walk(node, prefix):
-    if isinstance(node, tfds_features.FeaturesDict):
-      for k in node.keys():
-        walk(node[k], f"{prefix}/{k}")
-    elif isinstance(node, tfds_features.Image):
-      out[prefix] = tuple(node.shape)
-
-  walk(steps, "steps")
-  return out
-
-
 def _encode_images(key: str, value, shape: tuple[int, ...], length: int, where: str) -> np.ndarray:
   """uint8[T,H,W,3] -> object[T] of JPEG bytes (or passes through a list of JPEG bytes)."""
   if isinstance(value, (list, tuple)) and (len(value) == 0 or isinstance(value[0], (bytes, bytearray))):
@@ -272,7 +228,7 @@ def episode_to_serialized(features: tfds_features.FeaturesDict, episode: Mapping
   """
   where = where or f"episode {index}"
   specs = tfds_utils.flatten_nest_dict(features.get_serialized_info())
-  images = _image_feature_shapes(features)
+  images = rlds.image_feature_shapes(features)
   given = _flatten(episode)
   unknown = sorted(set(given) - set(specs))
   if unknown:
@@ -480,7 +436,6 @@ def convert_to_array_record(src_dir: str | os.PathLike, out_root: str | os.PathL
   with `"fileFormat": "array_record"`. Records are copied byte for byte (CRCs checked), so the
   decoded episodes are identical. Atomic like `write_rlds_dataset`.
   """
-  from damvla_jax.data import rlds  # the reader; imported here to keep this module low level
   src_dir = Path(src_dir)
   info = json.loads((src_dir / "dataset_info.json").read_text())
   if info.get("fileFormat", "tfrecord") != "tfrecord":
