@@ -39,7 +39,7 @@ import jax.numpy as jnp  # noqa: E402
 
 from damvla_jax import config as config_lib  # noqa: E402
 from damvla_jax import policy as policy_lib  # noqa: E402
-from damvla_jax.model import damvla, quant  # noqa: E402
+from damvla_jax.model import damvla, params as params_lib, quant  # noqa: E402
 
 import profile_trace  # noqa: E402  (benchmarks/)
 
@@ -175,7 +175,7 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
   dtype = jnp.dtype(param_dtype)
   # Params in the training (scanned) layout, re-laid out for the unrolled program as Policy does,
   # so both programs run the same weights.
-  init = lambda k: policy_lib.checkpoint_model(base).init(k, head, x, t, f2, v2, drop,
+  init = lambda k: params_lib.checkpoint_model(base).init(k, head, x, t, f2, v2, drop,
                                                           method=damvla.DAMVLA.denoise)["params"]
 
   def random_params(k):

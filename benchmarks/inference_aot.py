@@ -31,7 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from damvla_jax import config as config_lib  # noqa: E402
 from damvla_jax import policy as policy_lib  # noqa: E402
-from damvla_jax.model import attention  # noqa: E402
+from damvla_jax.model import attention, params as params_lib  # noqa: E402
 
 GIB = 1024 ** 3
 
@@ -42,7 +42,7 @@ def program_args(config, batch: int, param_dtype: str | None, device, quantize: 
   fn = policy_lib.inference_fn(config, policy_lib.inference_layout(config, policy_lib.ACCELERATED,
                                                                    quantize))
   prepare = lambda p: policy_lib.program_params(config, fn.layout, p, param_dtype)
-  params = jax.eval_shape(prepare, policy_lib.abstract_params(config))
+  params = jax.eval_shape(prepare, params_lib.abstract_params(config))
   s = jax.sharding.SingleDeviceSharding(device)
   put = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s)
   m, t = config.model, int(config.data.max_text_len)

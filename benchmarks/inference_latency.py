@@ -41,7 +41,7 @@ import jax  # noqa: E402
 from damvla_jax import config as config_lib  # noqa: E402
 from damvla_jax import fileio  # noqa: E402
 from damvla_jax import policy as policy_lib  # noqa: E402
-from damvla_jax.model import damvla  # noqa: E402
+from damvla_jax.model import damvla, params as params_lib  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import profile_trace  # noqa: E402  (benchmarks/)
@@ -279,7 +279,7 @@ def main(argv=None) -> list[dict]:
     for label, v_over, va in variants:
       if params is not None and v_over != overrides:  # only --config.* can change the shapes
         cfg = config_lib.load_config(name, v_over)
-        if jax.tree.map(lambda x: x.shape, policy_lib.abstract_params(cfg)) != shapes:
+        if jax.tree.map(lambda x: x.shape, params_lib.abstract_params(cfg)) != shapes:
           raise SystemExit(f"--variant {label}: {' '.join(v_over)} changes the params' shapes; "
                            "run it as its own command")
       try:

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from damvla_jax import config as config_lib
-from damvla_jax.model import damvla, llm as llm_lib, quant, vision as vision_lib
+from damvla_jax.model import damvla, llm as llm_lib, params as params_lib, quant, vision as vision_lib
 from damvla_jax.model.layout import Layout
 
 HEAD_NAMES = {0: damvla.ARM_HEAD, 1: damvla.GRIPPER_HEAD}
@@ -183,9 +183,8 @@ def quantize_params(config, params, layout: Layout):
   # the fp8 LLM's param shapes in the checkpoint layout (separate projections: program_params
   # fuses them after quantizing): an abstract init of the LLM alone (not the towers and heads)
   m = config.model
-  lm = llm_lib.make_llm(m, layout=Layout(scan_layers=bool(m.scan_layers), llm_matmul="fp8"))
-  target = jax.eval_shape(lambda r: nn.meta.unbox(lm.init(r, jnp.zeros((1, 2), jnp.int32))["params"]),
-                          jax.random.key(0))
+  target = params_lib.abstract_llm_params(
+      m, Layout(scan_layers=bool(m.scan_layers), llm_matmul="fp8"))
   out = dict(params)
   out["llm"] = quant.quantize_fp8(params["llm"], target)
   return out
@@ -681,7 +680,8 @@ class Policy:
     config = as_config(assets["config"])
     if overrides:
       config = config_lib.apply_overrides(config, list(overrides))
-    abstract = cast_params(abstract_params(config), param_dtype, fp32_subtrees(config, param_dtype))
+    abstract = cast_params(params_lib.abstract_params(config), param_dtype,
+                           fp32_subtrees(config, param_dtype))
     dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev), abstract)
     try:
@@ -844,30 +844,12 @@ class Policy:
                 quantize=self.quantize, checkpoint_step=getattr(self, "checkpoint_step", None))
 
 
-def checkpoint_model(config):
-  """The model in the checkpoint layout with every scan rolled (the same params as any
-  model.scan_unroll; a small init program)."""
-  return damvla.build_model(config, Layout(scan_layers=bool(config.model.scan_layers)))
-
-
-def abstract_params(config, batch_size: int = 1):
-  """ShapeDtypeStructs of the model params in the checkpoint layout (no memory)."""
-  model = checkpoint_model(config)
-  return jax.eval_shape(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(config, batch_size))["params"]),
-                        jax.random.key(0))
-
-
 def init_params(config, key: jax.Array, *, param_dtype: str | None = None, device=None):
-  """Random params initialised directly on one device (jit with out_shardings: a 7B model never
-  materialises on the host), optionally cast to `param_dtype` inside the same program."""
-  model = checkpoint_model(config)
-  dev = device or jax.local_devices()[0]
+  """Random params for a Policy (a random-weight server, benchmarks): model.params.init_params,
+  cast to `param_dtype` inside the same program (cast_params, keeping fp32_subtrees)."""
   keep = fp32_subtrees(config, param_dtype)
-  abstract = cast_params(abstract_params(config), param_dtype, keep)
-  shardings = jax.tree.map(lambda _: jax.sharding.SingleDeviceSharding(dev), abstract)
-  fn = lambda r: cast_params(nn.meta.unbox(model.init(r, *damvla.init_inputs(config, 1))["params"]),
-                             param_dtype, keep)
-  return jax.jit(fn, out_shardings=shardings)(key)
+  return params_lib.init_params(config, key, device=device,
+                                transform=lambda p: cast_params(p, param_dtype, keep))
 
 
 # ----------------------------------------------------------------------------------------

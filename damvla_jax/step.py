@@ -1,8 +1,9 @@
-"""Train state, optimiser, sharded init and the jitted train step.
+"""Train state, optimiser (with the bf16 kernel shadow), sharded init and the jitted train step.
 
-openpi/MaxText pattern: `jax.eval_shape(init)` -> logical specs -> NamedShardings ->
-`jax.jit(init, out_shardings=...)`; the step is jitted with explicit in/out shardings and
-the state donated. train.py and the benchmarks call exactly these functions.
+openpi/MaxText pattern: the abstract params (model.params) -> the state's shapes -> logical
+specs -> NamedShardings -> `jax.jit(init, out_shardings=...)`; the step is jitted with explicit
+in/out shardings and the state donated. train.py and the benchmarks call exactly these
+functions.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import optax
 from damvla_jax import batch as batch_lib
 from damvla_jax import losses, sharding
 from damvla_jax.tree_paths import path_keys, path_str
-from damvla_jax.model import damvla
+from damvla_jax.model import damvla, params as params_lib
 
 SHIFT_STREAM = 1000  # fold_in index of the augmentation's key (the loss folds in 0, 1 per head)
 
@@ -198,9 +199,11 @@ class Trainer:
     # Init builds the same params with every scan rolled: unrolling only changes the lowering
     # (config.py, scan_unroll), and an unrolled init program is minutes of XLA fusion work.
     self.init_model = damvla.build_model(rolled_config(config))
+    self._init_params = params_lib.model_init(self.init_model, config, boxed=True)
     self.tx = make_optimizer(config)
     with sharding.use_mesh(mesh):
-      abstract = jax.eval_shape(self._init_boxed, jax.random.key(0))
+      params = params_lib.abstract_params(config, self.init_model.layout, boxed=True)
+      abstract = jax.eval_shape(self._new_state, params)
     logical = nn.get_partition_spec(abstract)
     self.state_shardings = nn.logical_to_mesh_sharding(logical, mesh, sharding.RULES)
     self.abstract_state = nn.meta.unbox(abstract)
@@ -218,7 +221,7 @@ class Trainer:
                       ema=ema)
 
   def _init_boxed(self, rng):
-    return self._new_state(self.init_model.init(rng, *damvla.init_inputs(self.config, 1))["params"])
+    return self._new_state(self._init_params(rng))
 
   def _init(self, rng):
     with sharding.use_mesh(self.mesh):
@@ -273,18 +276,3 @@ class Trainer:
 def count_params(tree) -> int:
   return int(sum(x.size for x in jax.tree.leaves(tree)))
 
-
-def param_counts(config) -> dict[str, int]:
-  """Parameter counts per top-level module from an abstract init (no memory)."""
-  model = damvla.build_model(config)
-  shapes = jax.eval_shape(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(config, 1))["params"]),
-                          jax.random.key(0))
-  counts = {}
-  for name, sub in shapes.items():
-    if name == "vision":
-      for tower, t in sub.items():
-        counts[f"vision/{tower}"] = count_params(t)
-    else:
-      counts[name] = count_params(sub)
-  counts["total"] = count_params(shapes)
-  return counts

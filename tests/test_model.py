@@ -11,8 +11,8 @@ import jax.numpy as jnp
 import flax
 import flax.linen as nn
 
-from damvla_jax import batch as B, config as C, losses, step
-from damvla_jax.model import damvla, llm, router
+from damvla_jax import batch as B, config as C, losses
+from damvla_jax.model import damvla, llm, params as params_lib, router
 from damvla_jax.model.layout import Layout
 
 
@@ -29,7 +29,7 @@ def debug():
 
 
 def test_bridge_config_has_the_papers_parameter_counts():
-  counts = step.param_counts(C.get_config("bridge"))
+  counts = params_lib.param_counts(C.get_config("bridge"))
   print({k: f"{v / 1e6:.1f}M" for k, v in counts.items()})
   # LLaMA-2-7B without the LM head, vocab padded to 32064: 6.607B.
   assert counts["llm"] == 32064 * 4096 + 32 * (4 * 4096 * 4096 + 3 * 4096 * 11008 + 2 * 4096) + 4096 + 2 * 4096
