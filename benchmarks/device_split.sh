@@ -3,7 +3,7 @@
 # once and times every row with them (inference_latency --variant): each row then costs its
 # compile (~40-60 s on an H100) instead of an init plus a compile. Every row logs its stages to
 # stderr and lands in $OUT/inf.json as soon as it is timed, so a cut-off call keeps what finished.
-# Every row runs the accelerator program (policy.program_for: unrolled, staged, packed, the text
+# Every row runs the accelerator program (inference.layout.program_for: unrolled, staged, packed, the text
 # field cut per call to a multiple of 16 LLM positions). Rows, in order:
 #  base     the defaults, profiled (every row is). With BASE_ARGS= (empty) the router program
 #           (towers + LLM layers 1-2) and the whole VLM (every LLM layer) are timed and

@@ -5,7 +5,7 @@ The program does almost nothing (one leaf + 1), so a call's time is jit dispatch
 the params pytree, checking each leaf's device / sharding / dtype, and handing every buffer to
 PjRt. Leaves are small and kept as program parameters (`keep_unused=True`), so the argument
 count is what varies. The counts are the 7B policy's layouts: 1,454 (unrolled, separate q/k/v),
-1,098 (fused q/k/v), 470 (packed: policy.PackedParams), 115 (stacked params).
+1,098 (fused q/k/v), 470 (packed: inference.layout.PackedParams), 115 (stacked params).
 
   python benchmarks/dispatch_overhead.py                    # this machine's default backend
   python benchmarks/dispatch_overhead.py --counts 1,100,1000 --calls 2000 --json out.json

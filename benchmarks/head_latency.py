@@ -5,7 +5,7 @@ steps with CFG are ~4 ms (docs/benchmarks.md, session 8: the ~14 ms once put on 
 mostly LLM layers). The loop is launch bound (~1,900 kernels of ~2 us), although its weights
 (90M, fp32) take ~0.1 ms per step to read. This benchmark isolates that loop, with
 random weights and random conditioning (f_cog, f_cls / f_reg), and reports per program
-(scanned or unrolled, laid out as `policy.inference_layout` derives them for the CPU and the
+(scanned or unrolled, laid out as `inference.layout.inference_layout` derives them for the CPU and the
 accelerator programs) and head param dtype:
 
   forward_ms   one DiT call on the CFG pair (batch 2B): the floor of one DDIM step
@@ -38,7 +38,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from damvla_jax import config as config_lib  # noqa: E402
-from damvla_jax import policy as policy_lib  # noqa: E402
+from damvla_jax.inference import layout as layout_lib  # noqa: E402
 from damvla_jax.model import damvla, params as params_lib, quant  # noqa: E402
 
 import profile_trace  # noqa: E402  (benchmarks/)
@@ -157,7 +157,7 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
                profile_calls: int = 5, dump_hlo: str = "") -> dict:
   base = config_lib.load_config(name, overrides)
   config = base
-  layout = policy_lib.inference_layout(base, policy_lib.ACCELERATED if unroll else policy_lib.SCANNED)
+  layout = layout_lib.inference_layout(base, layout_lib.ACCELERATED if unroll else layout_lib.SCANNED)
   model = damvla.build_model(config, layout)
   m = config.model
   rng = np.random.default_rng(seed)
@@ -192,7 +192,7 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
   if layout.fused_qkv:  # as Policy converts them (program_params)
     params = {k: quant.fuse_qkv(v) for k, v in params.items()}
   if base.model.scan_layers and not layout.scan_layers:
-    params = policy_lib.unstack_layers(params)
+    params = layout_lib.unstack_layers(params)
   n_params = sum(int(p.size) for p in jax.tree.leaves(params))
 
   fwd = jax.jit(lambda p, x: model.apply({"params": p}, head, x, t, f2, v2, drop,

@@ -5,7 +5,7 @@ and FLOPs behind it and an estimate per kind of kernel. Nothing runs.
   python benchmarks/inference_aot.py --config=bridge --gpu-target=h100 [--batch 1] \\
       [--quantize=fp8] [--compiler-option NAME=VALUE] [--hlo-out f.hlo] [--json f]
 
-The program is Policy's on an accelerator (policy.ACCELERATED's layout) in one piece: unrolled
+The program is Policy's on an accelerator (inference.layout.ACCELERATED's layout) in one piece: unrolled
 stacks and DDIM loop, the params cast to --param-dtype (heads and router kept in float32 as
 Policy keeps them), q/k/v fused, fp8 layers quantized with --quantize, built from abstract
 params (jax.eval_shape: no weights are made). The text field is the full data.max_text_len.
@@ -30,7 +30,7 @@ import jax.numpy as jnp  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from damvla_jax import config as config_lib  # noqa: E402
-from damvla_jax import policy as policy_lib  # noqa: E402
+from damvla_jax.inference import layout as layout_lib, program as program_lib  # noqa: E402
 from damvla_jax.model import attention, params as params_lib  # noqa: E402
 
 GIB = 1024 ** 3
@@ -39,9 +39,9 @@ GIB = 1024 ** 3
 def program_args(config, batch: int, param_dtype: str | None, device, quantize: str | None = None):
   """Abstract (params, images, tokens, token_mask, keys, q01, q99, identity) of Policy's
   unrolled program, on `device`."""
-  fn = policy_lib.inference_fn(config, policy_lib.inference_layout(config, policy_lib.ACCELERATED,
-                                                                   quantize))
-  prepare = lambda p: policy_lib.program_params(config, fn.layout, p, param_dtype)
+  fn = program_lib.inference_fn(config, layout_lib.inference_layout(config, layout_lib.ACCELERATED,
+                                                                    quantize))
+  prepare = lambda p: layout_lib.program_params(config, fn.layout, p, param_dtype)
   params = jax.eval_shape(prepare, params_lib.abstract_params(config))
   s = jax.sharding.SingleDeviceSharding(device)
   put = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s)

@@ -40,7 +40,7 @@ import jax  # noqa: E402
 
 from damvla_jax import config as config_lib  # noqa: E402
 from damvla_jax import fileio  # noqa: E402
-from damvla_jax import policy as policy_lib  # noqa: E402
+from damvla_jax.inference import policy as policy_lib, program as program_lib  # noqa: E402
 from damvla_jax.model import damvla, params as params_lib  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -159,7 +159,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
       # f_rea, the second with dual latents: XLA drops the rest) and the whole VLM (every LLM
       # layer: f_cog, f_rea, f_cls, f_reg). The policy minus the VLM is the head's DDIM loop.
       vlm_jit = jax.jit(lambda p, im, tok, m: pol.model.apply(
-          {"params": pol._fn.model_params(p)}, policy_lib.resize_images(im, pol.image_size), tok, m,
+          {"params": pol._fn.model_params(p)}, program_lib.resize_images(im, pol.image_size), tok, m,
           method=damvla.DAMVLA.encode), compiler_options=compiler_options or None)
       programs = {"router": lambda: pol.router_weight(images, tokens, mask),
                   "vlm": lambda: vlm_jit(pol.params, images, tokens, mask)}

@@ -53,7 +53,8 @@ def make_policy(name: str, image_size: int):
   if name == "scripted":
     return experts.ScriptedExpert()
   import tempfile
-  from damvla_jax import config as config_lib, policy as policy_lib, tokenizer as tok_lib
+  from damvla_jax import config as config_lib, tokenizer as tok_lib
+  from damvla_jax.inference import policy as policy_lib
   from damvla_jax.sim import tasks
   cfg = config_lib.load_config(name)
   tok = tok_lib.Tokenizer.train_from_corpus(tasks.INSTRUCTIONS, 256,

@@ -53,7 +53,7 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
   """Runs `episodes` randomised episodes of each task with `policy` and returns success rates.
 
   Args:
-    policy: any object with the init/step interface above, or a damvla_jax.policy.Policy.
+    policy: any object with the init/step interface above, or an inference.policy.Policy.
     tasks: "all", a comma list or a list of task names (tasks_lib.TASK_NAMES).
     episodes: episodes per task (SIMPLER uses 24).
     key: PRNG key or int seed. Episode e of task k starts from the poses of
@@ -119,16 +119,16 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
 
 
 def as_sim_policy(policy):
-  """A damvla_jax.policy.Policy (params + stats + tokenizer, e.g. from train.py's in-loop
+  """An inference.policy.Policy (params + stats + tokenizer, e.g. from train.py's in-loop
   validation) becomes its SimPolicy (the suite's instructions); other objects with init/step
   (pytrees, e.g. the scripted expert) pass through."""
-  from damvla_jax import policy as policy_lib
+  from damvla_jax.inference import policy as policy_lib
   if isinstance(policy, policy_lib.Policy):
     return policy.sim_policy()
   if hasattr(policy, "init") and hasattr(policy, "step"):
     return policy
   raise TypeError(f"evaluate: policy must have init(num_envs) and step(state, obs, key), or be a "
-                  f"damvla_jax.policy.Policy; got {type(policy).__name__}")
+                  f"damvla_jax.inference.policy.Policy; got {type(policy).__name__}")
 
 
 def _write_videos(video_dir: str, name: str, res: dict, cols: Sequence[int]) -> None:
@@ -150,13 +150,13 @@ def _write_videos(video_dir: str, name: str, res: dict, cols: Sequence[int]) -> 
 
 def load_checkpoint_policy(checkpoint: str, *, step: int | None = None,
                            replan_every: int = 1) -> rollout_lib.Policy:
-  """A learned policy from a checkpoint, through damvla_jax.policy (the inference engineer's
-  module). Raises a clear error when that module is not importable."""
+  """A learned policy from a checkpoint, through damvla_jax.inference.policy. Raises a clear
+  error when that module is not importable."""
   try:
-    from damvla_jax import policy as policy_lib
+    from damvla_jax.inference import policy as policy_lib
   except ImportError as e:
-    raise SystemExit(f"--checkpoint needs damvla_jax.policy, which cannot be imported ({e}); "
-                     f"use --policy=scripted for now") from e
+    raise SystemExit(f"--checkpoint needs damvla_jax.inference.policy, which cannot be imported "
+                     f"({e}); use --policy=scripted for now") from e
   pol = policy_lib.Policy.from_checkpoint(checkpoint, step=step)
   return policy_lib.make_sim_policy(pol, tasks_lib.INSTRUCTIONS, replan_every=replan_every)
 

@@ -258,7 +258,7 @@ def start_in_thread(policy, **kwargs) -> tuple[PolicyServer, Any]:
 # CLI.
 # ----------------------------------------------------------------------------------------
 def make_policy(args, overrides: Sequence[str]):
-  from damvla_jax import policy as policy_lib
+  from damvla_jax.inference import policy as policy_lib
   kw = dict(unnorm_key=args.unnorm_key, param_dtype=args.param_dtype, quantize=args.quantize)
   if args.checkpoint:
     # --config.* overrides change the checkpoint's config for inference (e.g. the attention)

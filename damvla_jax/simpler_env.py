@@ -23,12 +23,13 @@ from typing import Any
 
 import numpy as np
 
-from damvla_jax import policy as policy_lib
+from damvla_jax.inference import actions as actions_lib, policy as policy_lib
 
 SETUPS = {
-    # policy_setup: (statistics key, ensemble K, sticky repeat)
-    "widowx_bridge": ("bridge_dataset", 7, 1),
-    "google_robot": ("fractal20220817_data", 2, 10),
+    # policy_setup: (statistics key, sticky repeat); the ensemble K is the dataset's
+    # (actions_lib.ensemble_horizon_for: 7 Bridge, 2 Fractal)
+    "widowx_bridge": ("bridge_dataset", 1),
+    "google_robot": ("fractal20220817_data", 10),
 }
 
 
@@ -93,7 +94,7 @@ class SimplerPolicy:
   """`reset(task_description)`, `step(image) -> (raw_action, action)` around a Policy.
 
   Args:
-    policy: a damvla_jax.policy.Policy (its statistics must include the setup's dataset, or be
+    policy: a damvla_jax.inference.policy.Policy (its statistics must include the setup's dataset, or be
       a single dataset's / "normalised" statistics).
     policy_setup: "widowx_bridge" or "google_robot".
     action_ensemble: CogACT's adaptive ensemble on (K from the setup unless ensemble_horizon).
@@ -107,13 +108,14 @@ class SimplerPolicy:
                sticky_gripper_num_repeat: int | None = None, action_scale: float = 1.0):
     if policy_setup not in SETUPS:
       raise ValueError(f"policy_setup={policy_setup!r}; expected one of {sorted(SETUPS)}")
-    key, k_default, sticky_default = SETUPS[policy_setup]
+    key, sticky_default = SETUPS[policy_setup]
+    k_default = actions_lib.ensemble_horizon_for(key)
     self.policy, self.policy_setup = policy, policy_setup
     stats = policy.statistics or {}
     if unnorm_key is not None or (key in stats and policy.unnorm_key != key):
       policy.set_unnorm_key(unnorm_key or key)
     self.action_scale = float(action_scale)
-    self.ensembler = (policy_lib.ActionEnsembler(ensemble_horizon or k_default, ensemble_alpha)
+    self.ensembler = (actions_lib.ActionEnsembler(ensemble_horizon or k_default, ensemble_alpha)
                       if action_ensemble else None)
     self.sticky = StickyGripper(sticky_default if sticky_gripper_num_repeat is None else sticky_gripper_num_repeat)
     self.task_description: str | None = None

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 import optax
 
-from damvla_jax import policy as policy_lib
+from damvla_jax.inference import actions as policy_lib
 
 def state_features(obs: dict[str, jax.Array]) -> jax.Array:
   """Rollout observations (or the recorded privileged arrays) -> float32[N, 28]: ee xyz, sin of

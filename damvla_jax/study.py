@@ -475,7 +475,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
               pretrain_steps: int = 4000, eval_seed: int = EVAL_SEED,
               eval_unfinished: bool = False) -> dict[str, Any]:
   from damvla_jax import evaluate as eval_lib
-  from damvla_jax import policy as policy_lib
+  from damvla_jax.inference import policy as policy_lib
   from damvla_jax import train as train_lib
   from damvla_jax import vision_pretrain
 

@@ -307,7 +307,7 @@ def make_evaluator(config, dataset_statistics, tokenizer_file, log):
     return None
   try:
     from damvla_jax import evaluate as eval_lib
-    from damvla_jax import policy as policy_lib
+    from damvla_jax.inference import policy as policy_lib
   except ImportError as e:
     log.info(f"in-loop validation skipped: the sim evaluation is not available yet ({e})")
     return None

@@ -7,7 +7,8 @@ import numpy as np
 import jax
 
 from damvla_jax import config as config_lib, logging_utils, train
-from damvla_jax import policy as policy_lib, tokenizer as tok_lib
+from damvla_jax import tokenizer as tok_lib
+from damvla_jax.inference import policy as policy_lib
 from damvla_jax.sim import tasks as sim_tasks
 
 

@@ -2,7 +2,7 @@
 the adaptive action ensemble, the MJX policy interface and the checkpoint round trip.
 
 One debug config throughout; every Policy of that config shares its programs
-(policy.inference_fn's cache). The accelerator path (unrolled, staged, packed) is checked on
+(program.inference_fn's cache). The accelerator path (unrolled, staged, packed) is checked on
 this CPU by making program_for return it (`on_accelerator`).
 """
 
@@ -14,7 +14,8 @@ import pytest
 import jax
 import jax.numpy as jnp
 
-from damvla_jax import checkpoints as ckpt_lib, config as C, policy as P, step as step_lib, sharding
+from damvla_jax import checkpoints as ckpt_lib, config as C, step as step_lib, sharding
+from damvla_jax.inference import actions as A, layout as L, policy as P, program
 from damvla_jax import tokenizer as tok_lib
 from damvla_jax.data import transforms
 
@@ -35,7 +36,7 @@ def tokenizer_path(tmp_path_factory):
 @pytest.fixture
 def on_accelerator(monkeypatch):
   """Policies built in the test take the accelerator program (program_for's non-CPU path)."""
-  monkeypatch.setattr(P, "program_for", lambda platform, llm_width=0: P.ACCELERATED)
+  monkeypatch.setattr(P, "program_for", lambda platform, llm_width=0: L.ACCELERATED)
 
 
 @pytest.fixture(scope="module")
@@ -68,12 +69,12 @@ def test_postprocess_matches_hand_computation():
   expected = np.array([[0.0, 1.0, 0.0, 1.0, 0.6, 0.0, 0.0],
                        [-1.0, -2.0, 4.0, 0.0, 0.4, 0.5, 1.0],
                        [0.3, 0.0, 2.0, 0.5, 0.5, 0.0, 0.0]], np.float32)
-  got = np.asarray(P.postprocess_actions(norm, q01, q99))
+  got = np.asarray(A.postprocess_actions(norm, q01, q99))
   np.testing.assert_allclose(got, expected, atol=1e-6)
   # Same arm formula as the data side's inverse of its normalisation.
   np.testing.assert_allclose(got[:, :6], transforms.unnormalize_actions(norm, q01, q99)[:, :6], atol=1e-6)
   # Statistics marked "normalised" leave the arm dims as they are; the gripper is still binarised.
-  ident = np.asarray(P.postprocess_actions(norm, q01, q99, True))
+  ident = np.asarray(A.postprocess_actions(norm, q01, q99, True))
   np.testing.assert_allclose(ident[:, :6], norm[:, :6])
   np.testing.assert_array_equal(ident[:, 6], [0, 1, 0])
 
@@ -125,11 +126,11 @@ def test_batched_equals_single(setup):
 
 
 def test_one_program_per_backend():
-  assert P.program_for("cpu") == P.SCANNED == P.Program(unrolled=False, staged=False, packed=False)
+  assert L.program_for("cpu") == L.SCANNED == L.Program(unrolled=False, staged=False, packed=False)
   for platform in ("gpu", "cuda", "tpu"):
-    assert P.program_for(platform) == P.ACCELERATED == P.Program(unrolled=True, staged=True, packed=True)
-    assert P.program_for(platform, llm_width=4096) == P.ACCELERATED
-    assert P.program_for(platform, llm_width=256) == P.SCANNED  # the sim study's model
+    assert L.program_for(platform) == L.ACCELERATED == L.Program(unrolled=True, staged=True, packed=True)
+    assert L.program_for(platform, llm_width=4096) == L.ACCELERATED
+    assert L.program_for(platform, llm_width=256) == L.SCANNED  # the sim study's model
 
 
 def test_accelerator_program_acts_like_the_cpu_program(setup, on_accelerator):
@@ -140,12 +141,12 @@ def test_accelerator_program_acts_like_the_cpu_program(setup, on_accelerator):
   from damvla_jax.model import damvla
   import flax.linen as nn
   cfg, params, pol = setup
-  assert pol.program == P.SCANNED  # this machine's own path (program_for("cpu"))
+  assert pol.program == L.SCANNED  # this machine's own path (program_for("cpu"))
   fast = P.Policy(cfg, params, STATS, pol.tokenizer)
-  assert fast.program == P.ACCELERATED
+  assert fast.program == L.ACCELERATED
   layout = fast._fn.layout
   assert not layout.scan_layers and layout.ddim_unroll and layout.fused_qkv and not layout.scan_unroll
-  assert isinstance(fast.params, P.PackedParams)
+  assert isinstance(fast.params, L.PackedParams)
   tree = jax.jit(fast._fn.model_params)(fast.params)  # unpacked inside a program: leaf for leaf
   want = jax.eval_shape(lambda r: nn.meta.unbox(fast.model.init(r, *damvla.init_inputs(cfg, 1))["params"]),
                         jax.random.key(0))
@@ -159,14 +160,14 @@ def test_accelerator_program_acts_like_the_cpu_program(setup, on_accelerator):
   assert "qkv" in tree["vision"]["dino"]["blocks"]["layers_0"]["block"]["attn"]
   # packed: the small leaves (biases, norm scales, ...) of each dtype in one 1-D buffer
   leaves = jax.tree.leaves(tree)
-  n_small = sum(x.size <= P.PACK_MAX_SIZE for x in leaves)
-  dtypes = {x.dtype for x in leaves if x.size <= P.PACK_MAX_SIZE}
+  n_small = sum(x.size <= L.PACK_MAX_SIZE for x in leaves)
+  dtypes = {x.dtype for x in leaves if x.size <= L.PACK_MAX_SIZE}
   assert n_small > 50 and len(jax.tree.leaves(fast.params)) == len(leaves) - n_small + len(dtypes)
-  assert P.pack_params(fast.params) is fast.params  # packing twice is a no-op
+  assert L.pack_params(fast.params) is fast.params  # packing twice is a no-op
   # staged: the DINOv2 tower; SigLIP and the projector; the LLM and the router; the heads.
   # Every big leaf in exactly one program, none copied.
   stages = fast.program_params
-  assert len(stages) == len(P.STAGES) == 4 and all(isinstance(t, P.PackedParams) for t in stages)
+  assert len(stages) == len(L.STAGES) == 4 and all(isinstance(t, L.PackedParams) for t in stages)
   parts = [jax.jit(fast._fn.model_params)(t) for t in stages]
   assert list(parts[0]["vision"]) == ["dino"] and sorted(parts[1]["vision"]) == ["projector", "siglip"]
   assert sorted(parts[2]) == ["llm", "router"] and sorted(parts[3]) == ["arm_head", "gripper_head"]
@@ -187,9 +188,9 @@ def test_accelerator_program_acts_like_the_cpu_program(setup, on_accelerator):
   np.testing.assert_allclose(fast.router_weight(images[:1], toks, mask),
                              pol.router_weight(images[:1], toks, mask), atol=1e-6)
   with pytest.raises(ValueError, match="vision/dino"):
-    P.split_stages({"llm": {}})
+    L.split_stages({"llm": {}})
   # the bf16 inference layout keeps two dtypes (the router and heads stay fp32): two buffers
-  bf16 = P.pack_params(P.cast_params(params, "bfloat16"))
+  bf16 = L.pack_params(L.cast_params(params, "bfloat16"))
   assert sorted(b.dtype.name for b in bf16.buffers.values()) == ["bfloat16", "float32"]
 
 
@@ -202,12 +203,12 @@ def test_adaptive_ensemble_hand_values():
   hist[1, 0] = hist[2, 0] = hist[2, 1] = [100.0, 100.0]  # entries that must not be used
   e1, e0, em1 = math.exp(0.1), 1.0, math.exp(-0.1)
   want = (e1 * np.array([2.0, 0.0]) + e0 * np.array([0.0, 3.0]) + em1 * np.array([-1.0, 0.0])) / (e1 + e0 + em1)
-  np.testing.assert_allclose(P.adaptive_ensemble(hist, 3, 0.1), want, rtol=1e-6)
-  np.testing.assert_allclose(P.adaptive_ensemble(hist, 1, 0.1), [2.0, 0.0])  # only the newest is valid
-  np.testing.assert_allclose(P.adaptive_ensemble(hist, 2, 0.0), [1.0, 1.5])  # alpha 0: plain mean
-  batched = P.adaptive_ensemble(np.stack([hist, hist]), 3, 0.1)  # leading env axis
+  np.testing.assert_allclose(A.adaptive_ensemble(hist, 3, 0.1), want, rtol=1e-6)
+  np.testing.assert_allclose(A.adaptive_ensemble(hist, 1, 0.1), [2.0, 0.0])  # only the newest is valid
+  np.testing.assert_allclose(A.adaptive_ensemble(hist, 2, 0.0), [1.0, 1.5])  # alpha 0: plain mean
+  batched = A.adaptive_ensemble(np.stack([hist, hist]), 3, 0.1)  # leading env axis
   np.testing.assert_allclose(batched, np.stack([want, want]), rtol=1e-6)
-  pushed = P.push_chunk(jnp.asarray(hist), jnp.full((4, 2), 9.0))
+  pushed = A.push_chunk(jnp.asarray(hist), jnp.full((4, 2), 9.0))
   np.testing.assert_array_equal(pushed[0], np.full((4, 2), 9.0))
   np.testing.assert_array_equal(pushed[1:], hist[:2])
 
@@ -216,7 +217,7 @@ def test_ensembler_matches_cogact_history_rule():
   """ActionEnsembler over a stream of chunks == the rule written out with a plain list."""
   rng = np.random.default_rng(0)
   chunks = rng.normal(size=(9, 16, 7)).astype(np.float32)
-  ens = P.ActionEnsembler(horizon=7, alpha=0.1)
+  ens = A.ActionEnsembler(horizon=7, alpha=0.1)
   history = []
   for t, c in enumerate(chunks):
     history.append(c)
@@ -265,12 +266,12 @@ def test_bad_inputs_name_the_problem(setup):
     pol.act_batch(np.stack([_image(0)] * 2), ["only one"])
   two = {"bridge_dataset": STATS["bridge_dataset"], "fractal20220817_data": STATS["bridge_dataset"]}
   with pytest.raises(ValueError, match="unnorm_key"):
-    P.resolve_stats(two, None, 7)
-  assert P.resolve_stats(two, "bridge_orig", 7)[0] == "bridge_dataset"  # the alias works
+    A.resolve_stats(two, None, 7)
+  assert A.resolve_stats(two, "bridge_orig", 7)[0] == "bridge_dataset"  # the alias works
   with pytest.raises(KeyError, match="no statistics"):
-    P.resolve_stats(two, "nope", 7)
+    A.resolve_stats(two, "nope", 7)
   with pytest.raises(ValueError, match=r"q01/q99 have shapes"):
-    P.resolve_stats({"d": {"action": {"q01": [0] * 6, "q99": [1] * 6}}}, None, 7)
+    A.resolve_stats({"d": {"action": {"q01": [0] * 6, "q99": [1] * 6}}}, None, 7)
   with pytest.raises(ValueError, match="no tokenizer"):
     P.Policy(cfg, params, STATS).act(_image(0), "x")
 
@@ -290,7 +291,7 @@ def test_sim_policy_step_matches_act_and_ensembles(setup):
   c0 = pol.act_tokens(images, tokens, mask, keys=jax.random.split(key0, 3))["actions"]
   c1 = pol.act_tokens(images[::-1].copy(), tokens, mask, keys=jax.random.split(key1, 3))["actions"]
   np.testing.assert_allclose(a0, c0[:, 0], atol=2e-5)
-  want = np.asarray(P.adaptive_ensemble(np.stack([c1, c0], axis=1), 2, 0.1))
+  want = np.asarray(A.adaptive_ensemble(np.stack([c1, c0], axis=1), 2, 0.1))
   np.testing.assert_allclose(a1[:, :6], want[:, :6], atol=2e-5)
   np.testing.assert_array_equal(a1[:, 6], (want[:, 6] >= 0.5).astype(np.float32))  # re-binarised
 
@@ -373,12 +374,12 @@ def test_bf16_policy_casts_bf16_heads_without_changing_a_bit(tokenizer_path):
   proj["kernel"] = 0.05 * jax.random.normal(jax.random.key(2), proj["kernel"].shape)
   grip = params["gripper_head"]["final_proj"]["dense"]
   grip["kernel"] = 0.05 * jax.random.normal(jax.random.key(3), grip["kernel"].shape)
-  assert P.fp32_subtrees(cfg, "bfloat16") == ("router",)
-  assert P.fp32_subtrees(C.load_config("debug"), "bfloat16") == P.FP32_SUBTREES  # fp32 compute
+  assert L.fp32_subtrees(cfg, "bfloat16") == ("router",)
+  assert L.fp32_subtrees(C.load_config("debug"), "bfloat16") == L.FP32_SUBTREES  # fp32 compute
   for bias in (-4.0, 4.0):  # both heads
     p = _with_router_bias(params, bias)
     narrow = P.Policy(cfg, p, STATS, tokenizer_path, param_dtype="bfloat16")
-    wide = P.Policy(cfg, P.cast_params(p, "bfloat16", P.FP32_SUBTREES), STATS, tokenizer_path)
+    wide = P.Policy(cfg, L.cast_params(p, "bfloat16", L.FP32_SUBTREES), STATS, tokenizer_path)
     assert narrow.params["arm_head"]["final_proj"]["dense"]["kernel"].dtype == jnp.bfloat16
     assert wide.params["arm_head"]["final_proj"]["dense"]["kernel"].dtype == jnp.float32
     assert narrow.params["router"]["fc"]["dense"]["kernel"].dtype == jnp.float32
@@ -435,7 +436,7 @@ def test_the_training_lowering_does_not_reach_the_inference_program(setup):
   cfg, params, pol = setup
   c = P.as_config(cfg.to_dict())
   c.model.scan_unroll = True
-  assert P.inference_layout(c, P.SCANNED) == P.inference_layout(cfg, P.SCANNED)
+  assert L.inference_layout(c, L.SCANNED) == L.inference_layout(cfg, L.SCANNED)
   rolled = P.Policy(c, params, STATS, pol.tokenizer)
   assert jax.tree.structure(rolled.params) == jax.tree.structure(pol.params)  # stacked
   images = np.stack([_image(40 + i) for i in range(2)])
@@ -466,7 +467,7 @@ def test_router_program_computes_only_the_llm_layers_up_to_f_rea(setup, on_accel
     c.model.llm.reasoning_layer = layer
     p = P.Policy(c, params, STATS, pol.tokenizer)  # unrolled: one dot per op and layer
     vlm = jax.jit(lambda q, im, t, m: p.model.apply(
-        {"params": p._fn.model_params(q)}, P.resize_images(im, p.image_size), t, m,
+        {"params": p._fn.model_params(q)}, program.resize_images(im, p.image_size), t, m,
         method=damvla.DAMVLA.encode))
     whole = dots(vlm.lower(p.params, images, tokens, mask).compile())
     router = dots(p._fn.router_jitted.lower(p.params, images, tokens, mask).compile())

@@ -18,7 +18,8 @@ import pytest
 
 import jax
 
-from damvla_jax import client as client_lib, config as C, policy as P, serve
+from damvla_jax import client as client_lib, config as C, serve
+from damvla_jax.inference import policy as P
 from damvla_jax import tokenizer as tok_lib
 from damvla_jax.sim import tasks as sim_tasks
 

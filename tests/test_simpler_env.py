@@ -10,7 +10,8 @@ import pytest
 import jax
 import jax.numpy as jnp
 
-from damvla_jax import config as C, policy as P, simpler_env as S
+from damvla_jax import config as C, simpler_env as S
+from damvla_jax.inference import policy as P
 from damvla_jax import tokenizer as tok_lib
 
 STATS = {"bridge_dataset": {"action": {"q01": [-0.02] * 6 + [0.0], "q99": [0.02] * 6 + [1.0]}},

@@ -249,12 +249,18 @@ def normalize_actions(actions: np.ndarray, q01, q99) -> np.ndarray:
   return np.concatenate([arm, a[..., ARM_DIMS:]], axis=-1).astype(np.float32)
 
 
+def unnormalize_arm(arm, q01, q99):
+  """a = 0.5 (a + 1) (q99 - q01) + q01 (SPEC §1.7), elementwise: numpy or jax arrays (the
+  policy's program un-normalises with it, data.transforms.unnormalize_actions on the host)."""
+  return 0.5 * (arm + 1.0) * (q99 - q01) + q01
+
+
 def unnormalize_actions(actions: np.ndarray, q01, q99) -> np.ndarray:
-  """Inverse on the arm dims: a = 0.5 (a + 1) (q99 - q01) + q01 (SPEC §1.7); gripper as is."""
+  """Inverse on the arm dims (unnormalize_arm); gripper as is."""
   a = np.asarray(actions, np.float32)
   q01 = np.asarray(q01, np.float32)[:ARM_DIMS]
   q99 = np.asarray(q99, np.float32)[:ARM_DIMS]
-  arm = 0.5 * (a[..., :ARM_DIMS] + 1.0) * (q99 - q01) + q01
+  arm = unnormalize_arm(a[..., :ARM_DIMS], q01, q99)
   return np.concatenate([arm, a[..., ARM_DIMS:]], axis=-1).astype(np.float32)
 
 

@@ -2,9 +2,9 @@
 
 Training and checkpoints use `Layout.of(model_cfg)` (the config's model.scan_layers and
 model.scan_unroll, every projection separate, float matmuls). The inference program derives its
-own from the trained config in one place (policy.inference_layout): layer stacks unrolled into
-per-layer params, q / k / v fused, fp8 LLM projections. The params are converted to that layout
-at load (policy.program_params); no user config field chooses it.
+own from the trained config in one place (inference.layout.inference_layout): layer stacks
+unrolled into per-layer params, q / k / v fused, fp8 LLM projections. The params are converted
+to that layout at load (inference.layout.program_params); no user config field chooses it.
 """
 
 from __future__ import annotations
