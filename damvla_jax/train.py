@@ -292,7 +292,7 @@ def load_init_params(path: str, abstract_params, config):
   if ckpt_lib.is_checkpoint(path):
     return ckpt_lib.load_inference_params(path, abstract_params=abstract_params)
   try:
-    from damvla_jax import convert
+    from damvla_jax.convert import store as convert
   except ImportError as e:
     raise SystemExit(f"--config.init_from={path!r}: not a damvla-jax checkpoint, and "
                      f"damvla_jax.convert (converted weights) is not available: {e}") from None

@@ -1,6 +1,6 @@
 """Names for pytree key paths: the '/'-joined parameter paths that freezing regexes, converted
 checkpoints and the stacked-kernel rule of the kernel shadow (step.kernel_shadow) read.
-No jax import: convert.py uses it before it imports jax."""
+No jax import: damvla_jax/convert uses it before it imports jax."""
 
 from __future__ import annotations
 

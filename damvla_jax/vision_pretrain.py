@@ -312,7 +312,7 @@ def probe(config, vision_params, train: dict[str, np.ndarray], test: dict[str, n
 
 def save_towers(towers: dict, out_dir: str, config, report: dict) -> str:
   """The towers as an init_from directory (the VLA's `vision/dino`, `vision/siglip` leaves)."""
-  from damvla_jax import convert
+  from damvla_jax.convert import store as convert
   flat = {f"vision/{k}": np.asarray(v) for k, v in convert.flatten_tree(towers).items()}
   info = {"source": "damvla_jax.vision_pretrain", "report": report,
           "config": {"name": config.name, "model": config.model.to_dict(),
@@ -324,7 +324,7 @@ def load_towers(directory: str) -> dict:
   """The towers `save_towers` wrote: {"dino": ..., "siglip": ...} on the first device."""
   import os
   import orbax.checkpoint as ocp
-  from damvla_jax import convert
+  from damvla_jax.convert import store as convert
   info = convert.read_info(directory)
   dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
   target = convert.unflatten({k: jax.ShapeDtypeStruct(tuple(shape), np.dtype(dtype), sharding=dev)

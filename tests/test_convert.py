@@ -18,7 +18,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import flax.linen as nn  # noqa: E402
 
-from damvla_jax import config as C, convert  # noqa: E402
+from damvla_jax import config as C  # noqa: E402
+from damvla_jax.convert import __main__ as convert_cli  # noqa: E402
+from damvla_jax.convert import hf, readers, resampling, store, weights, writer  # noqa: E402
 from damvla_jax.model import damvla, llm, vision  # noqa: E402
 
 TOL = 1e-4
@@ -98,7 +100,7 @@ def to_nchw(x):
 
 
 def tower_apply(cfg, name, flat, x):
-  sub = convert.unflatten({k[len(f"vision/{name}/"):]: v for k, v in flat.items()
+  sub = store.unflatten({k[len(f"vision/{name}/"):]: v for k, v in flat.items()
                            if k.startswith(f"vision/{name}/")})
   tower = vision.make_tower(cfg.model[name], cfg.model, name)
   return tower.apply({"params": jax.tree.map(jnp.asarray, sub)}, jnp.asarray(x))
@@ -129,7 +131,7 @@ def dirs(tmp_path_factory):
 @pytest.mark.parametrize("src,dst", [((37, 37), (16, 16)), ((4, 4), (7, 7)), ((5, 7), (3, 9))])
 def test_resample_matches_torch_bicubic(src, dst, antialias):
   pos = np.random.default_rng(0).normal(size=src + (6,)).astype(np.float32)
-  ours = convert.resample_pos_embed(pos, dst, antialias=antialias)
+  ours = resampling.resample_pos_embed(pos, dst, antialias=antialias)
   ref = F.interpolate(torch.from_numpy(pos).permute(2, 0, 1)[None], size=dst, mode="bicubic",
                       align_corners=False, antialias=antialias)[0].permute(1, 2, 0).numpy()
   assert ours.shape == dst + (6,)
@@ -138,11 +140,11 @@ def test_resample_matches_torch_bicubic(src, dst, antialias):
 
 def test_pad_vocab_uses_mean_row():
   t = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
-  p = convert.pad_vocab(t, 8, "t")
+  p = hf.pad_vocab(t, 8, "t")
   np.testing.assert_array_equal(p[:5], t)
   np.testing.assert_allclose(p[5:], np.broadcast_to(t.mean(0), (3, 3)), rtol=1e-6)
-  with pytest.raises(convert.ConversionError, match=r"vocabulary 5 is larger.*\(5, 3\) vs \(4, 3\)"):
-    convert.pad_vocab(t, 4, "t")
+  with pytest.raises(readers.ConversionError, match=r"vocabulary 5 is larger.*\(5, 3\) vs \(4, 3\)"):
+    hf.pad_vocab(t, 4, "t")
 
 
 # ------------------------------------------------------------------------------------------
@@ -151,7 +153,7 @@ def test_pad_vocab_uses_mean_row():
 def test_dinov2_reg_features_match_hf(dirs):
   d, models = dirs
   cfg = tiny_config()
-  flat, info = convert.convert_params(cfg, dinov2=d["dinov2"])
+  flat, info = weights.convert_params(cfg, dinov2=d["dinov2"])
   assert all(k.startswith("vision/dino/") for k in flat)
   x = images(0)
   with torch.no_grad():
@@ -170,7 +172,7 @@ def test_dinov2_hf_interpolated_position_embedding(tmp_path):
     warnings.simplefilter("ignore")
     m.save_pretrained(tmp_path / "d70")
   cfg = tiny_config()
-  flat, _ = convert.convert_params(cfg, dinov2=str(tmp_path / "d70"))
+  flat, _ = weights.convert_params(cfg, dinov2=str(tmp_path / "d70"))
   assert flat["vision/dino/pos_embed"].shape == (1, 9, 40)
   x = images(1)
   with torch.no_grad():
@@ -183,7 +185,7 @@ def test_dinov2_hf_interpolated_position_embedding(tmp_path):
 def test_siglip_patch_features_match_hf(dirs):
   d, models = dirs
   cfg = tiny_config()
-  flat, _ = convert.convert_params(cfg, siglip=d["siglip"])
+  flat, _ = weights.convert_params(cfg, siglip=d["siglip"])
   x = images(2)
   with torch.no_grad():
     hs = models["siglip"](pixel_values=to_nchw(x), output_hidden_states=True).hidden_states[-2].numpy()
@@ -194,8 +196,8 @@ def test_llama_logits_and_hidden_states_match_hf(dirs):
   """GQA (7 query heads, 1 KV head), sharded safetensors, vocab 100 padded to 128."""
   d, models = dirs
   cfg = tiny_config()
-  flat, _ = convert.convert_params(cfg, llama=d["llama"], lm_head=True)
-  params = convert.unflatten({k[4:]: jnp.asarray(v) for k, v in flat.items() if k.startswith("llm/")})
+  flat, _ = weights.convert_params(cfg, llama=d["llama"], lm_head=True)
+  params = store.unflatten({k[4:]: jnp.asarray(v) for k, v in flat.items() if k.startswith("llm/")})
   params["reasoning_token"] = jnp.zeros((cfg.model.llm.width,))  # DAM-VLA's own, not converted
   lm = llm.make_llm(cfg.model, lm_head=True)
   tokens = np.random.default_rng(0).integers(0, 100, (2, 11))
@@ -236,34 +238,34 @@ def test_mismatched_checkpoints_name_the_tensor_and_both_shapes(dirs, tmp_path):
   d, _ = dirs
   # Wrong size: the model is configured 44 wide, the checkpoint is 40 wide.
   wide = tiny_config(["--config.model.dino.width=44"])
-  with pytest.raises(convert.ConversionError) as e:
-    convert.convert_params(wide, dinov2=_edit_safetensors(d["dinov2"], tmp_path / "nocfg", lambda sd: None))
+  with pytest.raises(readers.ConversionError) as e:
+    weights.convert_params(wide, dinov2=_edit_safetensors(d["dinov2"], tmp_path / "nocfg", lambda sd: None))
   msg = str(e.value)
   print(msg)
   assert "embeddings.position_embeddings" in msg and "(1, 10, 40)" in msg and "44" in msg
   # ... and with config.json present the disagreeing field is named first.
-  with pytest.raises(convert.ConversionError, match=r"hidden_size=40 .*model.dino.width=44"):
-    convert.convert_params(wide, dinov2=d["dinov2"])
+  with pytest.raises(readers.ConversionError, match=r"hidden_size=40 .*model.dino.width=44"):
+    weights.convert_params(wide, dinov2=d["dinov2"])
   cfg = tiny_config()
   # Wrong size inside a block.
   def shrink(sd):
     sd["encoder.layer.1.mlp.fc1.weight"] = sd["encoder.layer.1.mlp.fc1.weight"][:50].clone()
-  with pytest.raises(convert.ConversionError,
+  with pytest.raises(readers.ConversionError,
                      match=r"encoder\.layer\.1\.mlp\.fc1\.weight' has shape \(50, 40\).*needs \(80, 40\)"):
-    convert.convert_params(cfg, dinov2=_edit_safetensors(d["dinov2"], tmp_path / "small", shrink))
+    weights.convert_params(cfg, dinov2=_edit_safetensors(d["dinov2"], tmp_path / "small", shrink))
   # Missing tensor.
   def drop(sd):
     del sd["encoder.layer.0.layer_scale2.lambda1"]
-  with pytest.raises(convert.ConversionError, match=r"missing tensor 'encoder\.layer\.0\.layer_scale2\.lambda1'"):
-    convert.convert_params(cfg, dinov2=_edit_safetensors(d["dinov2"], tmp_path / "missing", drop))
+  with pytest.raises(readers.ConversionError, match=r"missing tensor 'encoder\.layer\.0\.layer_scale2\.lambda1'"):
+    weights.convert_params(cfg, dinov2=_edit_safetensors(d["dinov2"], tmp_path / "missing", drop))
   # Extra tensor.
   def add(sd):
     sd["encoder.layer.0.attention.extra.weight"] = torch.zeros(3, 5)
-  with pytest.raises(convert.ConversionError, match=r"unexpected tensor.*encoder\.layer\.0\.attention\.extra\.weight \(3, 5\)"):
-    convert.convert_params(cfg, dinov2=_edit_safetensors(d["dinov2"], tmp_path / "extra", add))
+  with pytest.raises(readers.ConversionError, match=r"unexpected tensor.*encoder\.layer\.0\.attention\.extra\.weight \(3, 5\)"):
+    weights.convert_params(cfg, dinov2=_edit_safetensors(d["dinov2"], tmp_path / "extra", add))
   # Wrong depth (LLaMA: 3 layers in the checkpoint, 4 in the model).
-  with pytest.raises(convert.ConversionError, match=r"num_hidden_layers=3 .*model.llm.depth=4"):
-    convert.convert_params(tiny_config(["--config.model.llm.depth=4"]), llama=d["llama"])
+  with pytest.raises(readers.ConversionError, match=r"num_hidden_layers=3 .*model.llm.depth=4"):
+    weights.convert_params(tiny_config(["--config.model.llm.depth=4"]), llama=d["llama"])
 
 
 # ------------------------------------------------------------------------------------------
@@ -394,28 +396,28 @@ def test_cogact_checkpoint_converts_and_matches(cogact, tmp_path):
   cfg = tiny_config(["--config.ablation.vt=false"])  # heads see f_cog only = CogACT's DiT
   out_dir = tmp_path / "init"
   with pytest.warns(UserWarning, match="exact GELU"):
-    convert.convert_to_dir(cfg, str(out_dir), cogact=path)
+    weights.convert_to_dir(cfg, str(out_dir), cogact=path)
   assert sorted(os.listdir(out_dir)) == ["convert.json", "params"]
-  info = convert.read_info(str(out_dir))
+  info = store.read_info(str(out_dir))
   assert info["cogact"]["heads"] == ["arm_head", "gripper_head"]
   # load_params: onto the model's abstract params (dtype float32, device 0); the leaves CogACT
   # has no counterpart for get the model's own init (seed 0), as Trainer.init would give them.
   model = damvla.build_model(cfg)
   init = jax.jit(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(cfg, 1))["params"]))
   abstract = jax.eval_shape(init, jax.random.key(0))
-  params = convert.load_params(str(out_dir), abstract)
+  params = store.load_params(str(out_dir), abstract)
   assert jax.tree.structure(params) == jax.tree.structure(abstract)
   assert sorted(info["not_converted"]) == ["llm/reasoning_token", "router/fc/dense/bias",
                                            "router/fc/dense/kernel"]
   fresh = init(jax.random.key(0))
   np.testing.assert_array_equal(params["llm"]["reasoning_token"], fresh["llm"]["reasoning_token"])
-  partial = convert.load_params(str(out_dir), abstract, partial=True)
+  partial = store.load_params(str(out_dir), abstract, partial=True)
   assert "router" not in partial and "reasoning_token" not in partial["llm"]
-  merged = convert.merge_params(fresh, partial)
+  merged = store.merge_params(fresh, partial)
   assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(merged), jax.tree.leaves(params)))
   # Vision through timm names equals HF's features.
   x = images(3)
-  flat = convert.flatten_tree(params)
+  flat = store.flatten_tree(params)
   dino_out = tower_apply(cfg, "dino", flat, x)
   sig_out = tower_apply(cfg, "siglip", flat, x)
   with torch.no_grad():
@@ -457,7 +459,7 @@ def test_cogact_with_visual_tokens_keeps_vis_proj_initialised(cogact, tmp_path):
   cfg = tiny_config(["--config.model.siglip.act=gelu"])  # CogACT's timm SigLIP: exact GELU
   with warnings.catch_warnings():
     warnings.simplefilter("error")  # no GELU warning now
-    flat, info = convert.convert_params(cfg, cogact=path, dtype="bfloat16")
+    flat, info = weights.convert_params(cfg, cogact=path, dtype="bfloat16")
   assert not any("vis_proj" in k for k in flat)
   assert all(v.dtype == jnp.bfloat16 for v in flat.values())
   sd = mods["ref"].state_dict()
@@ -470,11 +472,11 @@ def test_cogact_with_visual_tokens_keeps_vis_proj_initialised(cogact, tmp_path):
     np.testing.assert_array_equal(flat[f"{head}/blocks/layers/block/attn/q/dense/kernel"],
                                   flat["arm_head/blocks/layers/block/attn/q/dense/kernel"])
   # A bf16 checkpoint restores as the model's float32.
-  d = convert.save_params(flat, str(tmp_path / "bf16"), info)
+  d = store.save_params(flat, str(tmp_path / "bf16"), info)
   model = damvla.build_model(cfg)
   abstract = jax.eval_shape(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(cfg, 1))["params"]),
                             jax.random.key(0))
-  loaded = convert.load_params(d, abstract, config=cfg)
+  loaded = store.load_params(d, abstract, config=cfg)
   k = loaded["arm_head"]["final_proj"]["dense"]["kernel"]
   fresh = jax.jit(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(cfg, 1))["params"]))(
       jax.random.key(0))
@@ -487,8 +489,8 @@ def test_cogact_with_visual_tokens_keeps_vis_proj_initialised(cogact, tmp_path):
   om = damvla.build_model(other)
   oabs = jax.eval_shape(lambda r: nn.meta.unbox(om.init(r, *damvla.init_inputs(other, 1))["params"]),
                         jax.random.key(0))
-  with pytest.raises(convert.ConversionError, match=r"arm_head/.* has shape .*expects"):
-    convert.load_params(d, oabs, partial=True)
+  with pytest.raises(readers.ConversionError, match=r"arm_head/.* has shape .*expects"):
+    store.load_params(d, oabs, partial=True)
 
 
 def test_cli_writes_atomically(dirs, tmp_path, capsys):
@@ -496,16 +498,16 @@ def test_cli_writes_atomically(dirs, tmp_path, capsys):
   out = tmp_path / "ckpt"
   over = ["--config.model.image_size=42", "--config.model.dino.width=40", "--config.model.dino.heads=2",
           "--config.model.dino.mlp_dim=80"]
-  rc = convert.main(["--config=debug", *over, f"--out={out}", f"--dinov2={d['dinov2']}"])
+  rc = convert_cli.main(["--config=debug", *over, f"--out={out}", f"--dinov2={d['dinov2']}"])
   assert rc == 0 and (out / "params").is_dir()
   assert "init_from" in capsys.readouterr().out
   assert not [p for p in os.listdir(tmp_path) if ".tmp-" in p]
   with pytest.raises(FileExistsError):
-    convert.main(["--config=debug", *over, f"--out={out}", f"--dinov2={d['dinov2']}"])
+    convert_cli.main(["--config=debug", *over, f"--out={out}", f"--dinov2={d['dinov2']}"])
   # A failed conversion leaves neither the output nor a temp folder behind.
   bad = tmp_path / "bad"
-  with pytest.raises(convert.ConversionError):
-    convert.main(["--config=debug", f"--out={bad}", f"--dinov2={d['dinov2']}"])
+  with pytest.raises(readers.ConversionError):
+    convert_cli.main(["--config=debug", f"--out={bad}", f"--dinov2={d['dinov2']}"])
   assert not bad.exists() and not [p for p in os.listdir(tmp_path) if ".tmp-" in p]
   info = json.loads((out / "convert.json").read_text())
   assert info["leaves"]["vision/dino/pos_embed"] == [[1, 9, 40], "float32"]
@@ -523,10 +525,10 @@ def test_init_from_restores_onto_fsdp_shardings(dirs, tmp_path):
   over = ["--config.model.image_size=42", "--config.model.dino.width=40", "--config.model.dino.heads=2",
           "--config.model.dino.mlp_dim=80", "--config.mesh.data=1", "--config.mesh.fsdp=4"]
   cfg = C.load_config("debug", over)
-  out = convert.convert_to_dir(cfg, str(tmp_path / "init"), dinov2=d["dinov2"])
+  out = weights.convert_to_dir(cfg, str(tmp_path / "init"), dinov2=d["dinov2"])
   mesh = sharding.make_mesh(cfg.mesh, jax.devices()[:4])
   trainer = step.Trainer(cfg, mesh)
-  state = convert.init_state_from(trainer, out)
+  state = store.init_state_from(trainer, out)
   kernel = state.params["vision"]["dino"]["blocks"]["layers"]["block"]["mlp"]["up"]["dense"]["kernel"]
   assert kernel.sharding == trainer.state_shardings.params["vision"]["dino"]["blocks"]["layers"][
       "block"]["mlp"]["up"]["dense"]["kernel"]
@@ -542,19 +544,19 @@ def test_memmap_stacking_round_trips(dirs, tmp_path, monkeypatch):
   """The streaming path (stacked leaves in np.memmap scratch files) saves the same numbers."""
   d, _ = dirs
   cfg = tiny_config()
-  ram, _ = convert.convert_params(cfg, llama=d["llama"])
-  monkeypatch.setattr(convert, "MEMMAP_MIN_BYTES", 0)
+  ram, _ = weights.convert_params(cfg, llama=d["llama"])
+  monkeypatch.setattr(writer, "MEMMAP_MIN_BYTES", 0)
   seen = []
-  orig = convert.ParamWriter.finish
+  orig = writer.ParamWriter.finish
   def finish(self):
     out = orig(self)
     seen.extend(k for k, v in out.items() if isinstance(v, np.memmap))
     return out
-  monkeypatch.setattr(convert.ParamWriter, "finish", finish)
-  out = convert.convert_to_dir(cfg, str(tmp_path / "mm"), llama=d["llama"])
+  monkeypatch.setattr(writer.ParamWriter, "finish", finish)
+  out = weights.convert_to_dir(cfg, str(tmp_path / "mm"), llama=d["llama"])
   assert "llm/layers/layers/block/mlp/up/dense/kernel" in seen
   assert sorted(os.listdir(out)) == ["convert.json", "params"]  # scratch removed
   abstract = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in ram.items()}
-  loaded = convert.flatten_tree(convert.load_params(out, convert.unflatten(abstract), partial=True))
+  loaded = store.flatten_tree(store.load_params(out, store.unflatten(abstract), partial=True))
   for k, v in ram.items():
     np.testing.assert_array_equal(np.asarray(loaded[k]), v, err_msg=k)

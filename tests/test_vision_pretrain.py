@@ -7,7 +7,8 @@ import pytest
 
 import jax
 
-from damvla_jax import config as C, convert, sharding, step as step_lib, train as train_lib
+from damvla_jax import config as C, sharding, step as step_lib, train as train_lib
+from damvla_jax.convert import store
 from damvla_jax import vision_pretrain as vp
 from damvla_jax.sim import scene, tasks
 
@@ -74,17 +75,17 @@ def test_pretraining_learns_and_its_towers_load_through_init_from(renders, tmp_p
   for name in ("dino", "siglip"):
     assert np.isfinite(report[f"readout_{name}"]["group/ee_xyz"])
   out = vp.save_towers(towers, str(tmp_path / "vision"), config, report)
-  info = convert.read_info(out)
+  info = store.read_info(out)
   assert info["leaves"] and all(k.startswith(("vision/dino/", "vision/siglip/")) for k in info["leaves"])
   # train.py's init_from path: the towers' leaves exactly, every other leaf freshly initialised
   trainer = step_lib.Trainer(config, sharding.make_mesh(config.mesh, jax.devices()[:1]))
   params = train_lib.load_init_params(out, trainer.abstract_state.params, config)
-  flat, saved = convert.flatten_tree(params), convert.flatten_tree({"vision": towers})
+  flat, saved = store.flatten_tree(params), store.flatten_tree({"vision": towers})
   assert set(saved) < set(flat)
   for k, v in saved.items():
     np.testing.assert_array_equal(np.asarray(flat[k]), np.asarray(v))
   assert "vision/projector/fc1/dense/kernel" in flat and "router/fc/dense/kernel" in flat
-  back = convert.flatten_tree(vp.load_towers(out))
+  back = store.flatten_tree(vp.load_towers(out))
   assert set(back) == {k[len("vision/"):] for k in saved}
   for k, v in back.items():
     np.testing.assert_array_equal(np.asarray(v), np.asarray(saved["vision/" + k]))
