@@ -1,16 +1,24 @@
 """damvla-jax: DAM-VLA (dynamic action model VLA) in JAX/Flax.
 
-Importing the package adds `--xla_cpu_enable_concurrency_optimized_scheduler=false` to
-XLA_FLAGS when it is not set yet (ENV-NOTES: the batched Cholesky solves of MJX otherwise
-deadlock XLA:CPU at 0% CPU, e.g. when train.py records the embedded MJX dataset or runs the
-in-loop validation). It only takes effect before JAX's backend starts, which is why it lives
-here: every entry point (`python -m damvla_jax.*`) imports this first. It changes nothing on GPU.
+Ground floor (imports nothing of ours but the small helpers fileio.py and tree_paths.py):
+  config.py      configs by name (`configs/*.py`), typed command-line overrides
+  sharding.py    the mesh and the logical-axis rules table
+  checkpoints.py orbax items: train state, params, assets
+  diffusion.py   noise schedule, q_sample, DDIM with CFG
+  weighting.py   the dual-scale trajectory / chunk weights
+  tokenizer.py   SentencePiece and the prompt
+  batch.py       the train batch's fields and shapes
+  distributed.py process start: XLA flags, multi-host initialisation
+Above it:
+  model/         the paper's network, one module per section; model/params.py its params
+  losses.py      the weighted diffusion losses and the router loss
+  step.py        optimiser, sharded init and the jitted train step
+  data/          RLDS readers and writer, per-dataset transforms, statistics, the Grain pipeline
+  inference/     params + statistics + tokenizer -> actions (Policy)
+  convert/       pretrained weights -> an init_from directory
+  sim/           the MJX tabletop suite (scene, tasks, renderer, rollouts, experts)
+Entry points (`python -m damvla_jax.<name>`): train, evaluate, serve, convert, study,
+vision_pretrain, data.stats. Only their main() changes the process environment.
 """
 
-import os as _os
-
 __version__ = "0.1.0"
-
-_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
-if _FLAG not in _os.environ.get("XLA_FLAGS", ""):
-  _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + f" {_FLAG}=false").strip()

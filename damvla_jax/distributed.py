@@ -1,7 +1,9 @@
-"""Multi-host start (MaxText style): `jax.distributed.initialize()` auto-detects SLURM, Open MPI
-and Cloud TPU; explicit coordinator / process count / process id are the fallback.
+"""Process start: the XLA flags a process needs, then the multi-host start (MaxText style):
+`jax.distributed.initialize()` auto-detects SLURM, Open MPI and Cloud TPU; explicit
+coordinator / process count / process id are the fallback.
 
-Call `initialize(...)` before anything touches a JAX backend. On CPU the cross-process
+Call `initialize(...)` (or `set_xla_flags()` in a single-process tool) before anything touches
+a JAX backend: XLA reads XLA_FLAGS once, when its backend starts. On CPU the cross-process
 collectives go through gloo (`jax_cpu_collectives_implementation`).
 """
 
@@ -10,6 +12,20 @@ from __future__ import annotations
 import os
 
 import jax
+
+# XLA:CPU's concurrency-optimised scheduler deadlocks the batched Cholesky solves of MJX (at 0%
+# CPU, e.g. when train.py records the embedded MJX dataset or runs the in-loop validation).
+MJX_CPU_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
+
+
+def set_xla_flags() -> None:
+  """Adds `MJX_CPU_FLAG=false` to XLA_FLAGS unless the flag is set already. Effective only
+  before JAX's backend starts, so the entry points call it first (train.py through
+  `initialize`), and the sim does where it builds the MJX model (sim.scene.mjx_model). It
+  changes nothing on GPU."""
+  flags = os.environ.get("XLA_FLAGS", "")
+  if MJX_CPU_FLAG not in flags:
+    os.environ["XLA_FLAGS"] = f"{flags} {MJX_CPU_FLAG}=false".strip()
 
 
 def detected_cluster() -> str | None:
@@ -27,11 +43,13 @@ def detected_cluster() -> str | None:
 
 def initialize(coordinator: str | None = None, num_processes: int | None = None,
                process_id: int | None = None) -> bool:
-  """Starts jax.distributed when this is a multi-process job. Returns True if it did.
+  """Sets the process's XLA flags (set_xla_flags), then starts jax.distributed when this is a
+  multi-process job. Returns True if it did.
 
   Explicit flags win (all three must be given); otherwise a SLURM / Open MPI / TPU job is
   detected from the environment and JAX reads the coordinator from it.
   """
+  set_xla_flags()
   explicit = {"--coordinator": coordinator, "--num-processes": num_processes,
               "--process-id": process_id}
   given = {k for k, v in explicit.items() if v is not None}

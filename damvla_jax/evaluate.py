@@ -30,10 +30,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-import damvla_jax.sim  # noqa: F401  (sets the XLA:CPU flag against the MJX Cholesky hang first)
 import jax
 import jax.numpy as jnp
 
+from damvla_jax import distributed
 from damvla_jax.sim import rollout as rollout_lib
 from damvla_jax.sim import tasks as tasks_lib
 
@@ -162,6 +162,7 @@ def load_checkpoint_policy(checkpoint: str, *, step: int | None = None,
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
+  distributed.set_xla_flags()  # before anything starts JAX's backend
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--checkpoint", default=None, help="checkpoint directory of a trained policy")
   p.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")

@@ -88,7 +88,7 @@ def llm_flops(config, batch: int, causal_full: bool = False) -> float:
   t = llm_sequence_length(config)
   kw = dict(width=l.width, heads=l.heads, kv_heads=l.kv_heads, mlp_dim=l.mlp_dim, mlp="swiglu",
             causal=True, causal_full=causal_full)
-  if not l.get("prune_last_layer", True):
+  if not l.prune_last_layer:
     return batch * _sum_block(t, l.depth, **kw)
   # The last layer computes the latents' two rows only (f_rea's and f_cog's: model/llm.py).
   return batch * (_sum_block(t, l.depth - 1, **kw) + _sum_block(t, 1, query_rows=2, **kw))

@@ -41,7 +41,7 @@ class TrainState:
 def ema_decay(config, step: jax.Array) -> jax.Array:
   """The EMA's decay at `step` (0-based count of updates done): optim.ema_decay, warmed up as
   min(decay, (1 + step) / (10 + step)) so early averages do not remember the random init."""
-  d = float(config.optim.get("ema_decay", 0.0))
+  d = float(config.optim.ema_decay)
   s = step.astype(jnp.float32)
   return jnp.minimum(d, (1.0 + s) / (10.0 + s))
 
@@ -53,7 +53,7 @@ def update_ema(ema, params, decay: jax.Array):
 
 
 def uses_ema(config) -> bool:
-  d = float(config.optim.get("ema_decay", 0.0))
+  d = float(config.optim.ema_decay)
   if not 0.0 <= d < 1.0:
     raise ValueError(f"config.optim.ema_decay must be in [0, 1) (0 = no EMA), got {d}")
   return d > 0.0
@@ -63,11 +63,11 @@ def learning_rate(config):
   """Linear warm-up over optim.warmup_steps, then constant (SPEC §1.8) or, with
   optim.decay="cosine", a cosine decay to optim.lr * optim.final_lr_ratio at num_steps."""
   o = config.optim
-  decay = o.get("decay", "constant")
+  decay = o.decay
   if decay == "cosine":
     return optax.warmup_cosine_decay_schedule(0.0, o.lr, max(int(o.warmup_steps), 0),
                                               max(int(config.num_steps), int(o.warmup_steps) + 1),
-                                              end_value=o.lr * o.get("final_lr_ratio", 0.1))
+                                              end_value=o.lr * o.final_lr_ratio)
   if decay != "constant":
     raise ValueError(f"config.optim.decay must be 'constant' or 'cosine', got {decay!r}")
   if o.warmup_steps > 0:
@@ -154,7 +154,7 @@ def adamw(config) -> optax.GradientTransformation:
   """AdamW (constant lr 2e-5, wd 0) after global-norm clipping at 1.0; frozen params get 0.
   optim.mu_dtype stores the first moment in that dtype (big_vision's bf16 option)."""
   o = config.optim
-  mu_dtype = o.get("mu_dtype", "") or None
+  mu_dtype = o.mu_dtype or None
   if mu_dtype is not None:
     try:
       mu_dtype = jnp.dtype(mu_dtype)

@@ -34,7 +34,6 @@ from typing import Any, Sequence
 
 import numpy as np
 
-import damvla_jax.sim  # noqa: F401  (sets the XLA:CPU flag against the MJX Cholesky hang first)
 import jax
 
 from damvla_jax import config as config_lib

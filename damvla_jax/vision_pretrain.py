@@ -34,7 +34,6 @@ from typing import Any
 
 import numpy as np
 
-import damvla_jax.sim  # noqa: F401  (sets the XLA:CPU flag against the MJX Cholesky hang first)
 import jax
 import jax.numpy as jnp
 import flax.linen as nn

@@ -25,10 +25,12 @@ from __future__ import annotations
 
 import argparse
 
+from damvla_jax import distributed
 from damvla_jax.sim.demos import DATASET_NAME, DATASET_VERSION, MAX_STEPS, record_dataset
 
 
 def main(argv=None) -> str:
+  distributed.set_xla_flags()  # before anything starts JAX's backend
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--out", required=True, help="root directory; writes OUT/mjx_widowx/1.0.0/")
   p.add_argument("--episodes-per-task", "--episodes_per_task", type=int, default=8)

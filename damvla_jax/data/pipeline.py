@@ -77,7 +77,7 @@ def open_datasets(config, split: str | None = None) -> list[DatasetHandle]:
   if not d.data_dir:
     raise ValueError("config.data.data_dir is empty: set it to the directory holding "
                      "<dataset>/<version>/ RLDS folders")
-  cache = d.get("cache_dir", "") or None
+  cache = d.cache_dir or None
   fixed = {}
   if d.stats_path:
     fixed = load_stats_file(d.stats_path)
@@ -121,8 +121,8 @@ def make_tokenizer(config, handles: Sequence[DatasetHandle]) -> Tokenizer:
     tok = Tokenizer.load(d.tokenizer)
   else:
     texts = sorted({t for h in handles for t in h.instructions})
-    cache = Path(d.get("cache_dir", "") or stats_lib.default_cache_dir()) / "tokenizers"
-    tok = Tokenizer.from_corpus_cached(texts, min(int(d.get("tokenizer_vocab_size", 512)), vocab), cache)
+    cache = Path(d.cache_dir or stats_lib.default_cache_dir()) / "tokenizers"
+    tok = Tokenizer.from_corpus_cached(texts, min(int(d.tokenizer_vocab_size), vocab), cache)
   if tok.vocab_size > vocab:
     raise ValueError(f"tokenizer {tok.path} has {tok.vocab_size} ids but config.model.llm.vocab_size "
                      f"is {vocab}")
@@ -331,7 +331,7 @@ def make_dataset(config, *, split: str | None = None, process_index: int = 0, pr
   iterator's `get_state()` is a small dict to save with the checkpoint; `set_state(state)` on a
   fresh iterator from the same config continues the exact same sequence.
   """
-  if config.data.get("in_memory", False):
+  if config.data.in_memory:
     kwargs.pop("num_workers", None)
     return make_in_memory_dataset(config, split=split, process_index=process_index,
                                   process_count=process_count, seed=seed, **kwargs)

@@ -129,5 +129,5 @@ def make_llm(model_cfg, lm_head: bool = False, layout: Layout | None = None) -> 
                dtype=_dtype(m.dtype), scan=lay.scan_layers, remat=m.remat, attention=m.attention,
                scan_unroll=lay.scan_unroll, matmul=lay.llm_matmul, fused_qkv=fuses_qkv(m, lay),
                fused_gate_up=lay.fused_gate_up,
-               prune_last_layer=bool(l.get("prune_last_layer", True)),
+               prune_last_layer=bool(l.prune_last_layer),
                name="llm")

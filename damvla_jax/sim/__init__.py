@@ -6,8 +6,9 @@ choice) and mujoco_rollout.py (the same rollout with C MuJoCo's physics, the CPU
 experts.py (scripted experts). `damvla_jax.evaluate` runs policies;
 `data_pipelines.record_mjx_demos` records the expert demonstrations as an RLDS dataset.
 
-The XLA:CPU scheduler flag MJX needs (ENV-NOTES: batched Cholesky hang) is set by the
-package root, `damvla_jax/__init__.py`, before any JAX backend starts.
+The XLA:CPU scheduler flag MJX needs (ENV-NOTES: batched Cholesky hang) is set by
+`distributed.set_xla_flags`: the entry points call it first, and `scene.mjx_model` does before
+it builds the MJX model. Importing the sim sets nothing.
 """
 
 import contextlib

@@ -33,8 +33,6 @@ from typing import Iterator
 
 import numpy as np
 
-import damvla_jax.sim  # noqa: F401  (sets the XLA:CPU flag against the MJX Cholesky hang first)
-
 DATASET_NAME = "mjx_widowx"
 DATASET_VERSION = "1.0.0"
 RECORDING_FILE = "recording.json"

@@ -255,8 +255,11 @@ def mj_model():
 
 @functools.lru_cache(maxsize=None)
 def mjx_model():
-  """The MJX model (JAX backend), cached."""
+  """The MJX model (JAX backend), cached. Sets the XLA:CPU flag MJX needs first
+  (distributed.set_xla_flags), which takes effect when no JAX backend has started yet."""
+  from damvla_jax import distributed
   from damvla_jax.sim import import_mjx
+  distributed.set_xla_flags()
   return import_mjx().put_model(mj_model())
 
 
