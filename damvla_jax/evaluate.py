@@ -1,4 +1,4 @@
-"""Policy evaluation on the tabletop suite (issue 6; the stand-in for SIMPLER's WidowX
+"""Policy evaluation on the tabletop suite (the stand-in for SIMPLER's WidowX
 visual-matching protocol, SPEC §3: 5 Hz, 120 steps, success judged at the final step).
 
   python -m damvla_jax.evaluate --policy=scripted --tasks=all --episodes=24 --out=eval.json

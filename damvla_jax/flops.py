@@ -1,4 +1,4 @@
-"""Analytic model FLOPs of one DAM-VLA train step, for MFU (issue 8).
+"""Analytic model FLOPs of one DAM-VLA train step, for MFU.
 
 Counts the matrix products the model must do (2 * m * n * k each), the standard way MFU is
 reported (PaLM appendix B; MaxText `calculate_tflops_training_per_device`):

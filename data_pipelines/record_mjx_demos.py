@@ -1,5 +1,5 @@
 """Record scripted-expert demonstrations in the MJX tabletop suite as an RLDS dataset in the
-Bridge layout (SPEC §2; issue 6), so the data pipeline reads it exactly like bridge_dataset.
+Bridge layout (SPEC §2), so the data pipeline reads it exactly like bridge_dataset.
 
   python -m data_pipelines.record_mjx_demos --out DIR --episodes-per-task 8 --image-size 64
 

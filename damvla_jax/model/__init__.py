@@ -11,4 +11,6 @@
   dit.py        §1.4 one DiT action-head class (instantiated twice)
   damvla.py     the wiring of Figure 3: VLM -> router -> routed head
   layout.py     how a program lowers the model (training's, or the one inference derives)
+  params.py     its params without data: abstract shapes, the init program, random init on a
+                device, counts per module
 """

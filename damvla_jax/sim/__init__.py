@@ -1,4 +1,4 @@
-"""The tabletop suite: SIMPLER's WidowX tasks rebuilt from primitive geoms (issue 6).
+"""The tabletop suite: SIMPLER's WidowX tasks rebuilt from primitive geoms.
 
 scene.py (MJCF, kinematics, IK) -> tasks.py (the four tasks, success) -> render.py (pure-JAX
 ray caster; MuJoCo videos) -> rollout.py (env + jitted vmapped rollout on MJX; the backend

@@ -1,5 +1,5 @@
 """Scripted-expert demonstrations of the tabletop suite as an RLDS dataset in the Bridge
-layout (SPEC §2; issue 6): the embedded default dataset the README's main command trains on.
+layout (SPEC §2): the embedded default dataset the README's main command trains on.
 
 The expert runs batched on the physics backend `backend` picks (`sim.rollout.resolve_backend`:
 "auto" is C MuJoCo, `sim.mujoco_rollout`, when JAX runs on the CPU and MJX on accelerators).
