@@ -4,7 +4,7 @@ At batch 1 the routed head's 10 DDIM steps with CFG take ~4 ms of the 7B policy'
 an H100 (the towers and the LLM take the rest). The loop is launch bound (~1,900 kernels of
 ~2 us), although its weights (90M, fp32) take ~0.1 ms per step to read. This benchmark isolates
 that loop, with random weights and random conditioning (f_cog, f_cls / f_reg), and reports per
-program (scanned or unrolled, laid out as `policy.inference_layout` derives them for the CPU and
+program (scanned or unrolled, laid out as `inference.layout.inference_layout` derives them for the CPU and
 the accelerator programs) and head param dtype:
 
   forward_ms   one DiT call on the CFG pair (batch 2B): the floor of one DDIM step
@@ -37,8 +37,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from damvla_jax import config as config_lib  # noqa: E402
-from damvla_jax import policy as policy_lib  # noqa: E402
-from damvla_jax.model import damvla, layers  # noqa: E402
+from damvla_jax.inference import layout as layout_lib  # noqa: E402
+from damvla_jax.model import damvla, params as params_lib, quant  # noqa: E402
 
 import profile_trace  # noqa: E402  (benchmarks/)
 
@@ -156,7 +156,7 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
                profile_calls: int = 5, dump_hlo: str = "") -> dict:
   base = config_lib.load_config(name, overrides)
   config = base
-  layout = policy_lib.inference_layout(base, policy_lib.ACCELERATED if unroll else policy_lib.SCANNED)
+  layout = layout_lib.inference_layout(base, layout_lib.ACCELERATED if unroll else layout_lib.SCANNED)
   model = damvla.build_model(config, layout)
   m = config.model
   rng = np.random.default_rng(seed)
@@ -174,7 +174,7 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
   dtype = jnp.dtype(param_dtype)
   # Params in the training (scanned) layout, re-laid out for the unrolled program as Policy does,
   # so both programs run the same weights.
-  init = lambda k: policy_lib.checkpoint_model(base).init(k, head, x, t, f2, v2, drop,
+  init = lambda k: params_lib.checkpoint_model(base).init(k, head, x, t, f2, v2, drop,
                                                           method=damvla.DAMVLA.denoise)["params"]
 
   def random_params(k):
@@ -189,9 +189,9 @@ def bench_head(name: str, overrides: list[str], *, unroll: bool, param_dtype: st
     return jax.tree.unflatten(treedef, leaves)
   params = jax.jit(random_params)(jax.random.key(seed))
   if layout.fused_qkv:  # as Policy converts them (program_params)
-    params = {k: layers.fuse_qkv(v) for k, v in params.items()}
+    params = {k: quant.fuse_qkv(v) for k, v in params.items()}
   if base.model.scan_layers and not layout.scan_layers:
-    params = policy_lib.unstack_layers(params)
+    params = layout_lib.unstack_layers(params)
   n_params = sum(int(p.size) for p in jax.tree.leaves(params))
 
   fwd = jax.jit(lambda p, x: model.apply({"params": p}, head, x, t, f2, v2, drop,

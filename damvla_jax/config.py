@@ -325,8 +325,8 @@ def validate(config: ConfigDict) -> ConfigDict:
 
 
 # Fields older checkpoints' config.json may hold that this code no longer has. Each chose how the
-# same model was lowered (now fixed, automatic or derived by policy.inference_layout), so a stored
-# config that holds one is read without it.
+# same model was lowered (now fixed, automatic or derived by inference.layout.inference_layout),
+# so a stored config that holds one is read without it.
 REMOVED_KEYS = frozenset({
     "model.cast_kernels_once", "model.kernel_shadow", "model.routed_head", "model.fused_qkv",
     "model.head.kernel", "model.head.attention", "model.head.fused_qkv", "model.llm.matmul",

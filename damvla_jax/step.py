@@ -1,8 +1,9 @@
-"""Train state, optimiser, sharded init and the jitted train step.
+"""Train state, optimiser (with the bf16 kernel shadow), sharded init and the jitted train step.
 
-openpi/MaxText pattern: `jax.eval_shape(init)` -> logical specs -> NamedShardings ->
-`jax.jit(init, out_shardings=...)`; the step is jitted with explicit in/out shardings and
-the state donated. train.py and the benchmarks call exactly these functions.
+openpi/MaxText pattern: the abstract params (model.params) -> the state's shapes -> logical
+specs -> NamedShardings -> `jax.jit(init, out_shardings=...)`; the step is jitted with explicit
+in/out shardings and the state donated. train.py and the benchmarks call exactly these
+functions.
 """
 
 from __future__ import annotations
@@ -18,8 +19,8 @@ import optax
 
 from damvla_jax import batch as batch_lib
 from damvla_jax import losses, sharding
-from damvla_jax.tree_paths import path_str
-from damvla_jax.model import damvla, layers
+from damvla_jax.tree_paths import path_keys, path_str
+from damvla_jax.model import damvla, params as params_lib
 
 SHIFT_STREAM = 1000  # fold_in index of the augmentation's key (the loss folds in 0, 1 per head)
 
@@ -40,7 +41,7 @@ class TrainState:
 def ema_decay(config, step: jax.Array) -> jax.Array:
   """The EMA's decay at `step` (0-based count of updates done): optim.ema_decay, warmed up as
   min(decay, (1 + step) / (10 + step)) so early averages do not remember the random init."""
-  d = float(config.optim.get("ema_decay", 0.0))
+  d = float(config.optim.ema_decay)
   s = step.astype(jnp.float32)
   return jnp.minimum(d, (1.0 + s) / (10.0 + s))
 
@@ -52,7 +53,7 @@ def update_ema(ema, params, decay: jax.Array):
 
 
 def uses_ema(config) -> bool:
-  d = float(config.optim.get("ema_decay", 0.0))
+  d = float(config.optim.ema_decay)
   if not 0.0 <= d < 1.0:
     raise ValueError(f"config.optim.ema_decay must be in [0, 1) (0 = no EMA), got {d}")
   return d > 0.0
@@ -62,11 +63,11 @@ def learning_rate(config):
   """Linear warm-up over optim.warmup_steps, then constant (SPEC §1.8) or, with
   optim.decay="cosine", a cosine decay to optim.lr * optim.final_lr_ratio at num_steps."""
   o = config.optim
-  decay = o.get("decay", "constant")
+  decay = o.decay
   if decay == "cosine":
     return optax.warmup_cosine_decay_schedule(0.0, o.lr, max(int(o.warmup_steps), 0),
                                               max(int(config.num_steps), int(o.warmup_steps) + 1),
-                                              end_value=o.lr * o.get("final_lr_ratio", 0.1))
+                                              end_value=o.lr * o.final_lr_ratio)
   if decay != "constant":
     raise ValueError(f"config.optim.decay must be 'constant' or 'cosine', got {decay!r}")
   if o.warmup_steps > 0:
@@ -82,9 +83,43 @@ def trainable_mask(params, freeze: str):
   return jax.tree_util.tree_map_with_path(lambda p, _: pat.search(path_str(p)) is None, params)
 
 
+def _is_stacked_kernel(path) -> bool:
+  """A `kernel` inside a layer stack: a `layers` subtree (scanned) or `layers_<i>` (unrolled).
+  A trailing `.value` (flax's boxed Partitioned leaves, before unboxing) is skipped."""
+  keys = path_keys(path)
+  if keys and keys[-1] == "value" and not hasattr(path[-1], "key"):
+    keys = keys[:-1]
+  return bool(keys) and keys[-1] == "kernel" and any(
+      k == "layers" or k.startswith("layers_") for k in keys[:-1])
+
+
+def stacked_kernel_shadow(params, dtype):
+  """Every float32 `kernel` inside a layer stack of `params` (a `layers` subtree, scanned, or
+  `layers_<i>` with model.scan_layers=False) cast to `dtype`, in a tree of params' structure
+  with `optax.MaskedNode()` at every other leaf (an empty pytree: it holds no memory and
+  checkpoints as nothing). Boxed (nn.Partitioned) leaves stay boxed, so the shadow's logical
+  sharding is its kernels'. The optimizer state keeps this for a low-precision model
+  (kernel_shadow)."""
+  dt = jnp.dtype(dtype)
+  is_box = lambda x: isinstance(x, nn.meta.AxisMetadata)
+
+  def pick(path, x):
+    value = x.unbox() if is_box(x) else x
+    if not (_is_stacked_kernel(path) and value.dtype == jnp.float32):
+      return optax.MaskedNode()
+    return x.replace_boxed(value.astype(dt)) if is_box(x) else value.astype(dt)
+  return jax.tree_util.tree_map_with_path(pick, params, is_leaf=is_box)
+
+
+def with_stacked_kernels(params, shadow):
+  """`params` with each stacked kernel replaced by the shadow's (stacked_kernel_shadow)."""
+  return jax.tree.map(lambda s, p: p if isinstance(s, optax.MaskedNode) else s, shadow, params,
+                      is_leaf=lambda x: isinstance(x, optax.MaskedNode))
+
+
 class KernelShadowState(NamedTuple):
   inner: Any  # the wrapped optimizer's state
-  kernels: Any  # the current params' stacked kernels in model.dtype (layers.stacked_kernel_shadow)
+  kernels: Any  # the current params' stacked kernels in model.dtype (stacked_kernel_shadow)
 
 
 def kernel_shadow(inner: optax.GradientTransformation, dtype) -> optax.GradientTransformation:
@@ -98,13 +133,13 @@ def kernel_shadow(inner: optax.GradientTransformation, dtype) -> optax.GradientT
   loss, gradients and params are those of casting in every layer. The copy is part of the
   checkpointed state (+2 bytes per stacked kernel parameter): a restored run continues exactly."""
   def init(params):
-    return KernelShadowState(inner.init(params), layers.stacked_kernel_shadow(params, dtype))
+    return KernelShadowState(inner.init(params), stacked_kernel_shadow(params, dtype))
 
   def update(updates, state, params=None):
     if params is None:
       raise ValueError("kernel_shadow needs the params in update() (to cast the updated ones)")
     updates, inner_state = inner.update(updates, state.inner, params)
-    new = layers.stacked_kernel_shadow(optax.apply_updates(params, updates), dtype)
+    new = stacked_kernel_shadow(optax.apply_updates(params, updates), dtype)
     return updates, KernelShadowState(inner_state, new)
   return optax.GradientTransformation(init, update)
 
@@ -119,7 +154,7 @@ def adamw(config) -> optax.GradientTransformation:
   """AdamW (constant lr 2e-5, wd 0) after global-norm clipping at 1.0; frozen params get 0.
   optim.mu_dtype stores the first moment in that dtype (big_vision's bf16 option)."""
   o = config.optim
-  mu_dtype = o.get("mu_dtype", "") or None
+  mu_dtype = o.mu_dtype or None
   if mu_dtype is not None:
     try:
       mu_dtype = jnp.dtype(mu_dtype)
@@ -189,9 +224,11 @@ class Trainer:
     # Init builds the same params with every scan rolled: unrolling only changes the lowering
     # (config.py, scan_unroll), and an unrolled init program is minutes of XLA fusion work.
     self.init_model = damvla.build_model(rolled_config(config))
+    self._init_params = params_lib.model_init(self.init_model, config, boxed=True)
     self.tx = make_optimizer(config)
     with sharding.use_mesh(mesh):
-      abstract = jax.eval_shape(self._init_boxed, jax.random.key(0))
+      params = params_lib.abstract_params(config, self.init_model.layout, boxed=True)
+      abstract = jax.eval_shape(self._new_state, params)
     logical = nn.get_partition_spec(abstract)
     # One run's abstract state (the shapes init_from's params are read onto).
     self.abstract_run_state = nn.meta.unbox(abstract)
@@ -217,7 +254,7 @@ class Trainer:
                       ema=ema)
 
   def _init_boxed(self, rng):
-    return self._new_state(self.init_model.init(rng, *damvla.init_inputs(self.config, 1))["params"])
+    return self._new_state(self._init_params(rng))
 
   def _init(self, rng):
     with sharding.use_mesh(self.mesh):
@@ -229,7 +266,7 @@ class Trainer:
     with the shadow of its params: the values the update would have written."""
     dtype = self.config.model.dtype
     add = lambda s: s.replace(opt_state=KernelShadowState(
-        s.opt_state, layers.stacked_kernel_shadow(s.params, dtype)))
+        s.opt_state, stacked_kernel_shadow(s.params, dtype)))
     return jax.jit(add, out_shardings=self.state_shardings)(state)
 
   def init_from_params(self, params):
@@ -246,7 +283,7 @@ class Trainer:
     layer casts its float32 kernels where it uses them."""
     loss = lambda p, *args: losses.compute_loss(self.model, p, *args)
     grad_fn = jax.value_and_grad(loss, has_aux=True)
-    p = params if kernels is None else layers.with_stacked_kernels(params, kernels)
+    p = params if kernels is None else with_stacked_kernels(params, kernels)
     (_, metrics), grads = grad_fn(p, batch, rng, self.config)
     if kernels is not None:  # d/d(bf16 kernel) upcast: what the per-layer cast's transpose gives
       grads = jax.tree.map(lambda g, q: g.astype(q.dtype), grads, params)
@@ -283,18 +320,3 @@ class Trainer:
 def count_params(tree) -> int:
   return int(sum(x.size for x in jax.tree.leaves(tree)))
 
-
-def param_counts(config) -> dict[str, int]:
-  """Parameter counts per top-level module from an abstract init (no memory)."""
-  model = damvla.build_model(config)
-  shapes = jax.eval_shape(lambda r: nn.meta.unbox(model.init(r, *damvla.init_inputs(config, 1))["params"]),
-                          jax.random.key(0))
-  counts = {}
-  for name, sub in shapes.items():
-    if name == "vision":
-      for tower, t in sub.items():
-        counts[f"vision/{tower}"] = count_params(t)
-    else:
-      counts[name] = count_params(sub)
-  counts["total"] = count_params(shapes)
-  return counts

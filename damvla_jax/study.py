@@ -34,7 +34,6 @@ from typing import Any, Sequence
 
 import numpy as np
 
-import damvla_jax.sim  # noqa: F401  (sets the XLA:CPU flag against the MJX Cholesky hang first)
 import jax
 
 from damvla_jax import config as config_lib
@@ -491,7 +490,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
               pretrain_steps: int = 4000, eval_seed: int = EVAL_SEED,
               eval_unfinished: bool = False, replicas: int = 1) -> dict[str, Any]:
   from damvla_jax import evaluate as eval_lib
-  from damvla_jax import policy as policy_lib
+  from damvla_jax.inference import policy as policy_lib
   from damvla_jax import train as train_lib
   from damvla_jax import vision_pretrain
 

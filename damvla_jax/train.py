@@ -335,11 +335,11 @@ def init_params(config, trainer, abstract_state):
 
 
 def load_init_params(path: str, abstract_params, config):
-  """Params for --config.init_from: a damvla-jax checkpoint, else converted weights (convert.py)."""
+  """Params for --config.init_from: a damvla-jax checkpoint, else converted weights (damvla_jax.convert)."""
   if ckpt_lib.is_checkpoint(path):
     return ckpt_lib.load_inference_params(path, abstract_params=abstract_params)
   try:
-    from damvla_jax import convert
+    from damvla_jax.convert import store as convert
   except ImportError as e:
     raise SystemExit(f"--config.init_from={path!r}: not a damvla-jax checkpoint, and "
                      f"damvla_jax.convert (converted weights) is not available: {e}") from None
@@ -354,7 +354,7 @@ def make_evaluator(config, dataset_statistics, tokenizer_file, log):
     return None
   try:
     from damvla_jax import evaluate as eval_lib
-    from damvla_jax import policy as policy_lib
+    from damvla_jax.inference import policy as policy_lib
   except ImportError as e:
     log.info(f"in-loop validation skipped: the sim evaluation is not available yet ({e})")
     return None

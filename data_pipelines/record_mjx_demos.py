@@ -1,5 +1,5 @@
 """Record scripted-expert demonstrations in the MJX tabletop suite as an RLDS dataset in the
-Bridge layout (SPEC §2; issue 6), so the data pipeline reads it exactly like bridge_dataset.
+Bridge layout (SPEC §2), so the data pipeline reads it exactly like bridge_dataset.
 
   python -m data_pipelines.record_mjx_demos --out DIR --episodes-per-task 8 --image-size 64
 
@@ -25,10 +25,12 @@ from __future__ import annotations
 
 import argparse
 
+from damvla_jax import distributed
 from damvla_jax.sim.demos import DATASET_NAME, DATASET_VERSION, MAX_STEPS, record_dataset
 
 
 def main(argv=None) -> str:
+  distributed.set_xla_flags()  # before anything starts JAX's backend
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--out", required=True, help="root directory; writes OUT/mjx_widowx/1.0.0/")
   p.add_argument("--episodes-per-task", "--episodes_per_task", type=int, default=8)

@@ -69,7 +69,7 @@ def test_a_replicated_checkpoint_serves_each_replica(tmp_path):
   assert p0[embed].ndim == 2  # one run's shapes
   with pytest.raises(ValueError, match="replica 2 asked for, but the checkpoint holds 2 runs"):
     checkpoints.load_inference_params(wd, replica=2)
-  from damvla_jax import policy as policy_lib
+  from damvla_jax.inference import policy as policy_lib
   pol = policy_lib.Policy.from_checkpoint(wd, replica=1)
   np.testing.assert_array_equal(_flat(pol.params)[embed], p1[embed])
   image = np.random.default_rng(0).integers(0, 255, (1, 64, 64, 3), dtype=np.uint8)

@@ -19,8 +19,9 @@ import pytest
 
 import jax
 
-from damvla_jax import checkpoints as ckpt_lib, client as client_lib, config as C, lru, policy as P
+from damvla_jax import checkpoints as ckpt_lib, client as client_lib, config as C, lru
 from damvla_jax import serve, sharding, step as step_lib
+from damvla_jax.inference import policy as P
 from damvla_jax import tokenizer as tok_lib
 from damvla_jax.sim import tasks as sim_tasks
 

@@ -1,4 +1,4 @@
-"""The tabletop suite: SIMPLER's WidowX tasks rebuilt from primitive geoms (issue 6).
+"""The tabletop suite: SIMPLER's WidowX tasks rebuilt from primitive geoms.
 
 scene.py (MJCF, kinematics, IK) -> tasks.py (the four tasks, success) -> render.py (pure-JAX
 ray caster; MuJoCo videos) -> rollout.py (env + jitted vmapped rollout on MJX; the backend
@@ -6,8 +6,9 @@ choice) and mujoco_rollout.py (the same rollout with C MuJoCo's physics, the CPU
 experts.py (scripted experts). `damvla_jax.evaluate` runs policies;
 `data_pipelines.record_mjx_demos` records the expert demonstrations as an RLDS dataset.
 
-The XLA:CPU scheduler flag MJX needs (ENV-NOTES: batched Cholesky hang) is set by the
-package root, `damvla_jax/__init__.py`, before any JAX backend starts.
+The XLA:CPU scheduler flag MJX needs (ENV-NOTES: batched Cholesky hang) is set by
+`distributed.set_xla_flags`: the entry points call it first, and `scene.mjx_model` does before
+it builds the MJX model. Importing the sim sets nothing.
 """
 
 import contextlib
