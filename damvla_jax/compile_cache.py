@@ -19,6 +19,17 @@ def default_dir() -> Path:
   return Path.home() / ".cache" / "damvla_jax" / "jax"
 
 
+def first_compile_note(what: str) -> str:
+  """One line for the log before a long first compile. XLA logs a "Very slow compile?" banner,
+  which reads like an error, for any compile over two minutes and has no switch to turn it
+  off; on a small CPU host the step's first compile can take that long."""
+  import jax
+  where = jax.config.jax_compilation_cache_dir
+  cached = f"; kept in {where} for re-runs" if where else ""
+  return (f"compiling {what}{cached}. If XLA prints 'Very slow compile?', that is its note on a "
+          f"compile over 2 minutes, not an error")
+
+
 def enable() -> str | None:
   """Turns the cache on for this process (before the first compile); returns its directory,
   or None when it is off."""

@@ -169,6 +169,8 @@ def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | Non
   # metrics, so the host queues steps ahead of the device. Non-finite values are caught at
   # the next step that reads them, and parameters are checked before every save.
   sync_every_step = jax.default_backend() == "cpu"
+  if start < config.num_steps:
+    log.info(compile_cache.first_compile_note("the train step"))
   finished, step = True, start
   try:
     for step in range(start + 1, config.num_steps + 1):
