@@ -10,11 +10,12 @@ from typing import Any
 
 import numpy as np
 
+from damvla_jax.convert import links
 from damvla_jax.convert.hf import convert_hf_llama
 from damvla_jax.convert.readers import ConversionError, Prefixed, TensorSource
 from damvla_jax.convert.resampling import grid_of, grid_of_or_none, resample_pos_embed
-from damvla_jax.convert.writer import (ParamWriter, check_depth, put_linear, put_patch_embed,
-                                       put_vector, tower_info)
+from damvla_jax.convert.writer import (ParamWriter, check_depth, put_vector, skip_layers_from,
+                                       tower_info)
 
 
 def convert_timm_vit(s: Prefixed, w: ParamWriter, config, tower: str, antialias: bool = True) -> None:
@@ -45,91 +46,73 @@ def convert_timm_vit(s: Prefixed, w: ParamWriter, config, tower: str, antialias:
     patch_pos = resample_pos_embed(np.asarray(patch_pos, np.float32).reshape(g, g, -1), (grid, grid),
                                    antialias)
   w.put(f"{prefix}/pos_embed", np.asarray(patch_pos).reshape(1, grid * grid, -1), s.full("pos_embed"))
-  put_patch_embed(w, s, "patch_embed.proj", f"{prefix}/patch_embed", t.patch_size)
   s.skip(lambda n: n.split(".")[0] in ("norm", "fc_norm", "head", "attn_pool", "mask_token"))
-  B = f"{prefix}/blocks/layers/block"
-  for l in range(t.depth):
-    p = f"blocks.{l}."
-    if l >= used:
-      s.skip(lambda n, p=p: n.startswith(p))
-      continue
-    for nm in ("norm1", "norm2"):
-      put_vector(w, s, p + nm + ".weight", f"{B}/{nm}/scale", l)
-      put_vector(w, s, p + nm + ".bias", f"{B}/{nm}/bias", l)
-    _put_fused_qkv(w, s, p + "attn.qkv", B, l)
-    put_linear(w, s, p + "attn.proj", f"{B}/attn/o", l, kind="heads_out")
-    if t.layerscale:
-      put_vector(w, s, p + "ls1.gamma", f"{B}/ls1", l)
-      put_vector(w, s, p + "ls2.gamma", f"{B}/ls2", l)
-    put_linear(w, s, p + "mlp.fc1", f"{B}/mlp/up", l)
-    put_linear(w, s, p + "mlp.fc2", f"{B}/mlp/down", l)
-
-
-def _put_fused_qkv(w: ParamWriter, s, name: str, block_path: str, layer: int | None) -> None:
-  """timm `attn.qkv` ([3 * heads * head_dim, D], rows q | k | v) -> our q, k, v."""
-  exp = w.expected(f"{block_path}/attn/q/dense/kernel")
-  n = exp[-2] * exp[-1]
-  for i, part in enumerate("qkv"):
-    put_linear(w, s, name, f"{block_path}/attn/{part}", layer, kind="heads_in",
-               rows=slice(i * n, (i + 1) * n))
+  skip_layers_from(s, r"blocks\.(\d+)\.", used)
+  links.put(links.timm_vit_links(t, used, prefix), w, s)
 
 
 def convert_projector(s: Prefixed, w: ParamWriter, config, prefix: str = "vision/projector") -> None:
   """Prismatic FusedMLPProjector: `projector.{0,2,4}` (or OpenVLA-HF `fc1/fc2/fc3`) -> fc1..fc3."""
-  n = len(config.model.projector_hidden) + 1
-  for i in range(n):
-    cand = [f"projector.{2 * i}", f"fc{i + 1}", f"{2 * i}"]
-    name = s.first_present([c + ".weight" for c in cand], f"{prefix}/fc{i + 1}")[:-len(".weight")]
-    put_linear(w, s, name, f"{prefix}/fc{i + 1}")
+  links.put(links.projector_links(len(config.model.projector_hidden) + 1, prefix), w, s)
 
 
 def dit_head_names(target: dict[str, Any]) -> list[str]:
   return sorted({k.split("/")[0] for k in target if k.split("/")[0].endswith("_head")})
 
 
-def convert_cogact_dit(s: Prefixed, w: ParamWriter, config, seed: int = 0) -> list[str]:
-  """CogACT `net.*` DiT -> every action head of the model (arm, gripper; or the single one).
+def convert_cogact_dit(sources: dict[str, Prefixed], w: ParamWriter, config, seed: int = 0) -> list[str]:
+  """CogACT `net.*` DiTs -> the model's action heads. sources: {head: its DiT's names}; a CogACT
+  release gives its one DiT to every head (arm, gripper; or the single one).
 
-  pos_embed rows: ours are [c, vis tokens..., actions]; CogACT's are [c, actions]. The rows
-  for our visual tokens and `vis_proj` have no CogACT counterpart: the rows get N(0, 0.02)
-  (our pos_embed init, seeded), `vis_proj` is not written (it keeps the model's fresh init).
+  pos_embed rows: ours are [c, vis tokens..., actions]; CogACT's are [c, actions]. The rows for
+  our visual tokens come from `net.v_positional_embedding` and `vis_proj` from
+  `net.v_embedder.linear` where the file has them (a DAM-VLA export); otherwise (CogACT) the
+  rows get N(0, 0.02) (our pos_embed init, seeded) and `vis_proj` is not written (it keeps the
+  model's fresh init).
   """
   m = config.model
-  heads = dit_head_names(w.target)
-  if not heads:
-    raise ConversionError("the configured model has no action head to receive the CogACT DiT")
-  check_depth(s, r"net\.blocks\.(\d+)\.", m.head.depth, "DiT")
-  s.skip(lambda n: n.startswith("net.history_embedder."))  # CogACT: "not used now"
   rng = np.random.default_rng(seed)
-  for h in heads:
-    put_linear(w, s, "net.x_embedder.linear", f"{h}/action_proj")
-    put_linear(w, s, "net.t_embedder.mlp.0", f"{h}/t_mlp1")
-    put_linear(w, s, "net.t_embedder.mlp.2", f"{h}/t_mlp2")
-    put_linear(w, s, "net.z_embedder.linear", f"{h}/cond_proj")
-    put_vector(w, s, "net.z_embedder.uncondition", f"{h}/null_cond")
-    put_linear(w, s, "net.final_layer.linear", f"{h}/final_proj")
+  for h, s in sources.items():
+    check_depth(s, r"net\.blocks\.(\d+)\.", m.head.depth, "DiT")
+    s.skip(lambda n: n.startswith("net.history_embedder."))  # CogACT: "not used now"
     pos_path = f"{h}/pos_embed"
     exp = w.expected(pos_path)  # [1, 1 + V + horizon, H]
-    pname = "net.positional_embedding"
-    s.require(pname, pos_path)
-    have = tuple(s.shape(pname))
     n_vis = exp[1] - 1 - m.horizon
+    has_vis = n_vis > 0 and s.has(links.DIT_VIS_EMBEDDER + ".weight")
+    links.put(links.dit_links(h, m.head.depth, m.llm.width, has_vis), w, s)
+    s.require(links.DIT_POS, pos_path)
+    have = tuple(s.shape(links.DIT_POS))
     if have != (1 + m.horizon, exp[2]):
-      raise ConversionError(f"{s.label}: tensor {s.full(pname)!r} has shape {have}, but {pos_path} "
-                            f"{exp} needs ({1 + m.horizon}, {exp[2]}) (1 condition + "
+      raise ConversionError(f"{s.label}: tensor {s.full(links.DIT_POS)!r} has shape {have}, but "
+                            f"{pos_path} {exp} needs ({1 + m.horizon}, {exp[2]}) (1 condition + "
                             f"{m.horizon} action rows)")
-    cpos = np.asarray(s.get(pname), np.float32)
+    cpos = s.get(links.DIT_POS)
+    how = f"+{n_vis} visual-token rows N(0, 0.02)"
     vis_rows = rng.normal(0.0, 0.02, (n_vis, exp[2])).astype(np.float32)
-    pos = np.concatenate([cpos[:1], vis_rows, cpos[1:]], axis=0)[None]
-    w.put(pos_path, pos, f"{s.full(pname)} (+{n_vis} visual-token rows N(0, 0.02))")
-    B = f"{h}/blocks/layers/block"
-    for l in range(m.head.depth):
-      p = f"net.blocks.{l}."
-      _put_fused_qkv(w, s, p + "attn.qkv", B, l)
-      put_linear(w, s, p + "attn.proj", f"{B}/attn/o", l, kind="heads_out")
-      put_linear(w, s, p + "mlp.fc1", f"{B}/mlp/up", l)
-      put_linear(w, s, p + "mlp.fc2", f"{B}/mlp/down", l)
-  return heads
+    if n_vis and s.has(links.DIT_VIS_POS):
+      if tuple(s.shape(links.DIT_VIS_POS)) != (n_vis, exp[2]):
+        raise ConversionError(f"{s.label}: tensor {s.full(links.DIT_VIS_POS)!r} has shape "
+                              f"{tuple(s.shape(links.DIT_VIS_POS))}, but {pos_path} {exp} needs "
+                              f"({n_vis}, {exp[2]}) ({n_vis} visual-token rows)")
+      vis_rows, how = s.get(links.DIT_VIS_POS), f"+ {s.full(links.DIT_VIS_POS)}"
+    dt = np.result_type(cpos.dtype, vis_rows.dtype)
+    pos = np.concatenate([cpos[:1].astype(dt), vis_rows.astype(dt), cpos[1:].astype(dt)], axis=0)[None]
+    w.put(pos_path, pos, f"{s.full(links.DIT_POS)} ({how})")
+  return list(sources)
+
+
+def dit_sources(src: TensorSource, root: str, heads: list[str]) -> dict[str, Prefixed]:
+  """{head: its DiT} of a CogACT-layout file: the arm / single head reads `action_model.`, the
+  gripper head `gripper_action_model.` where present (a DAM-VLA export), else `action_model.`
+  too (a CogACT release: its DiT starts both heads)."""
+  def present(key):
+    found = [r for r in (root + key + ".", key + ".", "model." + key + ".")
+             if any(n.startswith(r) for n in src.names())]
+    return found[0] if found else None
+  base = present(links.HEAD_KEYS["arm_head"])
+  if base is None:
+    raise ConversionError(f"{src.label}: no action_model.net.* tensors (the CogACT DiT)")
+  return {h: Prefixed(src, present(links.HEAD_KEYS[h]) or base) for h in heads}
 
 
 def _cogact_root(src: TensorSource) -> tuple[str, list[str]]:
@@ -158,12 +141,18 @@ def convert_cogact(src: TensorSource, w: ParamWriter, config, antialias: bool = 
   convert_timm_vit(Prefixed(src, vb + "featurizer."), w, config, "dino", antialias)
   convert_timm_vit(Prefixed(src, vb + "fused_featurizer."), w, config, "siglip", antialias)
   convert_projector(Prefixed(src, root + "projector."), w, config)
-  convert_hf_llama(Prefixed(src, root + "llm_backbone.llm."), w, config, eos_id=eos_id)
-  am = [r for r in (root + "action_model.", "action_model.", "model.action_model.")
-        if any(n.startswith(r) for n in src.names())]
-  if not am:
-    raise ConversionError(f"{src.label}: no action_model.net.* tensors (the CogACT DiT)")
-  notes["heads"] = convert_cogact_dit(Prefixed(src, am[0]), w, config)
+  lb = Prefixed(src, root + "llm_backbone.")
+  tokens = {k: path for k, path in links.LLM_TOKENS.items() if lb.has(k)}  # a DAM-VLA export
+  convert_hf_llama(Prefixed(src, root + "llm_backbone.llm."), w, config,
+                   eos_id=None if "cognition_token" in tokens else eos_id)
+  for k, path in tokens.items():
+    put_vector(w, lb, k, path)
+  heads = dit_head_names(w.target)
+  if not heads:
+    raise ConversionError("the configured model has no action head to receive the CogACT DiT")
+  notes["heads"] = convert_cogact_dit(dit_sources(src, root, heads), w, config)
+  if any(n.startswith(root + "router.") for n in src.names()):  # a DAM-VLA export
+    links.put(links.router_links(config.model.router_layernorm), w, Prefixed(src, root + "router."))
   src.skip(lambda n: ".ema_diffusion." in f".{n}")  # EMA copy of the DiT, if saved
   src.check_all_used("")
   return notes

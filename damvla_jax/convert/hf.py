@@ -20,10 +20,11 @@ from typing import Any
 
 import numpy as np
 
+from damvla_jax.convert import links
 from damvla_jax.convert.readers import ConversionError, Prefixed, SafetensorsSource, TensorSource
 from damvla_jax.convert.resampling import grid_of, resample_pos_embed
-from damvla_jax.convert.writer import (ParamWriter, check_depth, put_linear, put_patch_embed,
-                                       put_vector, tower_info)
+from damvla_jax.convert.writer import (ParamWriter, check_depth, put_vector, skip_layers_from,
+                                       tower_info)
 
 
 def _check_hf_config(cfg: dict, checks: dict[str, tuple[Any, str]], label: str) -> None:
@@ -78,28 +79,10 @@ def convert_hf_dinov2(src: TensorSource, w: ParamWriter, config, antialias: bool
   patch_pos = resample_pos_embed(pos[1:].reshape(g, g, -1), (grid, grid), antialias)
   w.put(f"{prefix}/pos_embed", patch_pos.reshape(1, grid * grid, -1),
         f"{s.full(pos_name)}[1:] ({g}x{g} -> {grid}x{grid})")
-  put_patch_embed(w, s, "embeddings.patch_embeddings.projection", f"{prefix}/patch_embed", t.patch_size)
   s.skip(lambda n: n in ("embeddings.mask_token", "layernorm.weight", "layernorm.bias"))
   # Blocks up to the feature layer; the rest are never run.
-  B = f"{prefix}/blocks/layers/block"
-  for l in range(t.depth):
-    p = f"encoder.layer.{l}."
-    if l >= used:
-      s.skip(lambda n, p=p: n.startswith(p))
-      continue
-    for ours, theirs in (("norm1", "norm1"), ("norm2", "norm2")):
-      put_vector(w, s, p + theirs + ".weight", f"{B}/{ours}/scale", l)
-      put_vector(w, s, p + theirs + ".bias", f"{B}/{ours}/bias", l)
-    for ours, names, kind in (("q", ("attention.attention.query", "attention.q_proj"), "heads_in"),
-                              ("k", ("attention.attention.key", "attention.k_proj"), "heads_in"),
-                              ("v", ("attention.attention.value", "attention.v_proj"), "heads_in"),
-                              ("o", ("attention.output.dense", "attention.o_proj"), "heads_out")):
-      name = s.first_present([p + n + ".weight" for n in names], f"{B}/attn/{ours}")[:-len(".weight")]
-      put_linear(w, s, name, f"{B}/attn/{ours}", l, kind=kind)
-    put_vector(w, s, p + "layer_scale1.lambda1", f"{B}/ls1", l)
-    put_vector(w, s, p + "layer_scale2.lambda1", f"{B}/ls2", l)
-    put_linear(w, s, p + "mlp.fc1", f"{B}/mlp/up", l)
-    put_linear(w, s, p + "mlp.fc2", f"{B}/mlp/down", l)
+  skip_layers_from(s, r"encoder\.layer\.(\d+)\.", used)
+  links.put(links.hf_dinov2_links(t, used, prefix), w, s)
   src.check_all_used(roots[0])
 
 
@@ -137,22 +120,9 @@ def convert_hf_siglip(src: TensorSource, w: ParamWriter, config, antialias: bool
   if g != grid:
     pos = resample_pos_embed(np.asarray(pos, np.float32).reshape(g, g, -1), (grid, grid), antialias)
   w.put(f"{prefix}/pos_embed", np.asarray(pos).reshape(1, grid * grid, -1), s.full(pname))
-  put_patch_embed(w, s, "embeddings.patch_embedding", f"{prefix}/patch_embed", t.patch_size)
   s.skip(lambda n: n.startswith("post_layernorm.") or n.startswith("head."))
-  B = f"{prefix}/blocks/layers/block"
-  for l in range(t.depth):
-    p = f"encoder.layers.{l}."
-    if l >= used:
-      s.skip(lambda n, p=p: n.startswith(p))
-      continue
-    for ours, theirs in (("norm1", "layer_norm1"), ("norm2", "layer_norm2")):
-      put_vector(w, s, p + theirs + ".weight", f"{B}/{ours}/scale", l)
-      put_vector(w, s, p + theirs + ".bias", f"{B}/{ours}/bias", l)
-    for ours, theirs, kind in (("q", "q_proj", "heads_in"), ("k", "k_proj", "heads_in"),
-                               ("v", "v_proj", "heads_in"), ("o", "out_proj", "heads_out")):
-      put_linear(w, s, p + "self_attn." + theirs, f"{B}/attn/{ours}", l, kind=kind)
-    put_linear(w, s, p + "mlp.fc1", f"{B}/mlp/up", l)
-    put_linear(w, s, p + "mlp.fc2", f"{B}/mlp/down", l)
+  skip_layers_from(s, r"encoder\.layers\.(\d+)\.", used)
+  links.put(links.hf_siglip_links(t, used, prefix), w, s)
   # A full SiglipModel also carries the text tower and the contrastive scalars: not ours.
   src.skip(lambda n: n.startswith("text_model.") or n in ("logit_scale", "logit_bias"))
   src.check_all_used("")
@@ -171,10 +141,11 @@ def pad_vocab(table: np.ndarray, rows: int, what: str) -> np.ndarray:
   return np.concatenate([np.asarray(table), np.repeat(mean, rows - v, axis=0)], axis=0)
 
 
-def convert_hf_llama(s, w: ParamWriter, config, eos_id: int = 2, hf_config: dict | None = None,
+def convert_hf_llama(s, w: ParamWriter, config, eos_id: int | None = 2, hf_config: dict | None = None,
                      prefix: str = "llm") -> None:
   """HF LlamaForCausalLM names (under `s`) -> llm. Vocab padded to model.llm.vocab_size with
-  the mean row; cognition_token := embed[eos_id]; lm_head only if the target has llm/head."""
+  the mean row; cognition_token := embed[eos_id] (eos_id None: not written); lm_head only if
+  the target has llm/head."""
   L = config.model.llm
   if hf_config:
     _check_hf_config(hf_config, {"hidden_size": (L.width, "model.llm.width"),
@@ -204,10 +175,10 @@ def convert_hf_llama(s, w: ParamWriter, config, eos_id: int = 2, hf_config: dict
                           f"model needs ({L.vocab_size}, {L.width})")
   emb = pad_vocab(s.get(ename), L.vocab_size, s.full(ename))
   w.put(f"{prefix}/embed/embedding", emb, s.full(ename))
-  if not 0 <= eos_id < have[0]:
-    raise ConversionError(f"eos_id={eos_id} is outside the checkpoint vocabulary {have[0]}")
-  w.put(f"{prefix}/cognition_token", np.asarray(emb[eos_id]), f"{s.full(ename)}[{eos_id}] (EOS)")
-  put_vector(w, s, "model.norm.weight", f"{prefix}/final_norm/scale")
+  if eos_id is not None:
+    if not 0 <= eos_id < have[0]:
+      raise ConversionError(f"eos_id={eos_id} is outside the checkpoint vocabulary {have[0]}")
+    w.put(f"{prefix}/cognition_token", np.asarray(emb[eos_id]), f"{s.full(ename)}[{eos_id}] (EOS)")
   if f"{prefix}/head/dense/kernel" in w.target:
     hname = "lm_head.weight" if s.has("lm_head.weight") else ename  # tied embeddings
     head = pad_vocab(s.get(hname), L.vocab_size, s.full(hname))
@@ -215,13 +186,4 @@ def convert_hf_llama(s, w: ParamWriter, config, eos_id: int = 2, hf_config: dict
   else:
     s.skip(lambda n: n == "lm_head.weight")
   s.skip(lambda n: n.endswith("rotary_emb.inv_freq"))
-  B = f"{prefix}/layers/layers/block"
-  for l in range(L.depth):
-    p = f"model.layers.{l}."
-    put_vector(w, s, p + "input_layernorm.weight", f"{B}/norm1/scale", l)
-    put_vector(w, s, p + "post_attention_layernorm.weight", f"{B}/norm2/scale", l)
-    for ours, theirs, kind in (("q", "q_proj", "heads_in"), ("k", "k_proj", "heads_in"),
-                               ("v", "v_proj", "heads_in"), ("o", "o_proj", "heads_out")):
-      put_linear(w, s, p + "self_attn." + theirs, f"{B}/attn/{ours}", l, bias=False, kind=kind)
-    for ours, theirs in (("gate", "gate_proj"), ("up", "up_proj"), ("down", "down_proj")):
-      put_linear(w, s, p + "mlp." + theirs, f"{B}/mlp/{ours}", l, bias=False)
+  links.put(links.hf_llama_links(L.depth, prefix), w, s)

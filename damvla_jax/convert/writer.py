@@ -209,6 +209,13 @@ def layer_indices(src, pattern: str) -> list[int]:
   return sorted(found)
 
 
+def skip_layers_from(src, pattern: str, first: int) -> None:
+  """Marks the tensors of layers N >= first (names matching `pattern`, a regex with one (\\d+)
+  group) as skipped: the blocks after a tower's feature layer, which our model does not run."""
+  rx = re.compile(pattern)
+  src.skip(lambda n: (m := rx.match(n)) is not None and int(m.group(1)) >= first)
+
+
 def check_depth(src, pattern: str, depth: int, what: str) -> None:
   found = layer_indices(src, pattern)
   if found != list(range(depth)):
