@@ -1,6 +1,8 @@
 """The CogACT release -> DAM-VLA params (SPEC §1.1 projector, §1.4 heads): one .pt state dict
 (vision_backbone / projector / llm_backbone / action_model, nested under "model" or flat with a
 `vlm.` prefix) -> vision (timm names), projector, llm and the DiT copied into every action head.
+The same layout written by `python -m damvla_jax.export` (plus gripper_action_model, router and
+the LLM's learned tokens) reads back into every leaf.
 """
 
 from __future__ import annotations
@@ -128,10 +130,13 @@ def _cogact_root(src: TensorSource) -> tuple[str, list[str]]:
 
 def convert_cogact(src: TensorSource, w: ParamWriter, config, antialias: bool = True,
                    eos_id: int = 2) -> dict:
-  """The CogACT release: vision (timm names), projector, LLaMA and the DiT into both heads."""
+  """The CogACT release: vision (timm names), projector, LLaMA and the DiT into both heads.
+  A DAM-VLA export (`python -m damvla_jax.export`; it has `router.*`) also gives each head its
+  own DiT, the router and the LLM's learned tokens: every leaf then comes from the file."""
   root, _ = _cogact_root(src)
   notes = {}
-  if config.model.siglip.act != "gelu":
+  own_export = any(n.startswith(root + "router.") for n in src.names())
+  if config.model.siglip.act != "gelu" and not own_export:
     msg = ("CogACT/Prismatic built SigLIP through timm `vit_so400m_patch14_siglip_224`, whose MLP "
            "uses exact GELU; the configured model.siglip.act="
            f"{config.model.siglip.act!r}. Set --config.model.siglip.act=gelu to reproduce CogACT.")
@@ -151,7 +156,7 @@ def convert_cogact(src: TensorSource, w: ParamWriter, config, antialias: bool = 
   if not heads:
     raise ConversionError("the configured model has no action head to receive the CogACT DiT")
   notes["heads"] = convert_cogact_dit(dit_sources(src, root, heads), w, config)
-  if any(n.startswith(root + "router.") for n in src.names()):  # a DAM-VLA export
+  if own_export:
     links.put(links.router_links(config.model.router_layernorm), w, Prefixed(src, root + "router."))
   src.skip(lambda n: ".ema_diffusion." in f".{n}")  # EMA copy of the DiT, if saved
   src.check_all_used("")

@@ -39,6 +39,7 @@ def _check_hf_config(cfg: dict, checks: dict[str, tuple[Any, str]], label: str) 
 
 _HF_ACT = {"gelu": "gelu", "gelu_pytorch_tanh": "gelu_tanh", "gelu_new": "gelu_tanh",
            "gelu_fast": "gelu_tanh"}
+HF_ACT_OF = {"gelu": "gelu", "gelu_tanh": "gelu_pytorch_tanh"}  # ours -> the HF name written
 
 
 def convert_hf_dinov2(src: TensorSource, w: ParamWriter, config, antialias: bool = True,

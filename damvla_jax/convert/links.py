@@ -95,15 +95,16 @@ def timm_vit_links(tower, used: int, prefix: str) -> list[Link]:
 
 
 def hf_dinov2_links(tower, used: int, prefix: str = "vision/dino") -> list[Link]:
-  """HF Dinov2WithRegisters layers [0, used) + patch embedding. Newer transformers name the
-  attention projections `attention.{q,k,v,o}_proj`, older ones `attention.attention.query`..."""
+  """HF Dinov2WithRegisters layers [0, used) + patch embedding. The hub's checkpoints (and
+  transformers 4) name the attention projections `attention.attention.query`...; transformers 5
+  saves `attention.{q,k,v,o}_proj` (and still loads the hub's names, which are written)."""
   B = f"{prefix}/blocks/layers/block"
   out = [link("embeddings.patch_embeddings.projection", f"{prefix}/patch_embed", kind="patch",
               patch=tower.patch_size)]
-  attn = {"q": ("attention.q_proj", "attention.attention.query"),
-          "k": ("attention.k_proj", "attention.attention.key"),
-          "v": ("attention.v_proj", "attention.attention.value"),
-          "o": ("attention.o_proj", "attention.output.dense")}
+  attn = {"q": ("attention.attention.query", "attention.q_proj"),
+          "k": ("attention.attention.key", "attention.k_proj"),
+          "v": ("attention.attention.value", "attention.v_proj"),
+          "o": ("attention.output.dense", "attention.o_proj")}
   for l in range(used):
     out += _vit_block(f"encoder.layer.{l}.", B, l, ("norm1", "norm2"), attn, None,
                       ("layer_scale1.lambda1", "layer_scale2.lambda1"))

@@ -32,6 +32,17 @@ def torch_to_numpy(t) -> np.ndarray:
   return t.numpy()
 
 
+def numpy_to_torch(x: np.ndarray):
+  """A numpy array as a contiguous torch tensor of the same dtype (ml_dtypes.bfloat16 too)."""
+  import torch
+  x = np.ascontiguousarray(x)
+  with warnings.catch_warnings():  # a read-only array (a JAX buffer) shares memory, unwritten
+    warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+    if x.dtype == ml_dtypes.bfloat16:
+      return torch.from_numpy(x.view(np.int16)).view(torch.bfloat16)
+    return torch.from_numpy(x)
+
+
 class TensorSource:
   """A checkpoint seen as a flat {name: tensor} map. `get` reads one tensor; every read and
   every explicitly skipped name is recorded so `check_all_used` can flag extra tensors."""
