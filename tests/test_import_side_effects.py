@@ -16,8 +16,9 @@ MODULES = (
     "damvla_jax.checkpoints", "damvla_jax.model.damvla", "damvla_jax.model.params",
     "damvla_jax.losses", "damvla_jax.step", "damvla_jax.data.pipeline",
     "damvla_jax.data.rlds_writer", "damvla_jax.data.stats", "damvla_jax.inference.policy",
-    "damvla_jax.convert.weights", "damvla_jax.convert.__main__", "damvla_jax.sim.rollout",
-    "damvla_jax.sim.mujoco_rollout", "damvla_jax.sim.demos", "damvla_jax.evaluate",
+    "damvla_jax.convert.weights", "damvla_jax.convert.__main__", "damvla_jax.export",
+    "damvla_jax.sim.rollout", "damvla_jax.sim.mujoco_rollout", "damvla_jax.sim.demos",
+    "damvla_jax.evaluate",
     "damvla_jax.train", "damvla_jax.serve", "damvla_jax.study", "damvla_jax.vision_pretrain",
     "damvla_jax.state_policy", "damvla_jax.simpler_env", "data_pipelines.record_mjx_demos",
 )

@@ -7,10 +7,13 @@ Sources (all local, nothing is downloaded):
     (single `model.safetensors` or sharded `model.safetensors.index.json`)
   * the CogACT release (.pt state dict)       -> vision, projector, llm and the DiT copied into
                                                  every action head  (--cogact FILE)
+  * a DAM-VLA export in that layout (`python -m damvla_jax.export`) -> every leaf, each head
+    from its own DiT, the router included (--cogact OUT/damvla.pt)
 
 The result is a partial params tree (only the converted leaves) written as `DIR/params` plus
 `DIR/convert.json`; training starts from it with `--config.init_from=DIR` (docs/weights.md).
 
+  links.py       the torch <-> params name tables, walked here and by damvla_jax.export
   readers.py     checkpoints as {name: tensor} maps, read one tensor at a time
   writer.py      the configured model's params as the target; ParamWriter checks every leaf
   resampling.py  position-embedding grids resampled (bicubic, torch semantics)
