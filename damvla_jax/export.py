@@ -16,10 +16,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
 import time
-import uuid
 from typing import Any, Sequence
 
 import numpy as np
@@ -210,34 +208,20 @@ def export_params(config, params, dtype: str = "stored") -> dict[str, Any]:
           "siglip": hf_siglip(config, flat, name), "llama": hf_llama(config, flat, name)}
 
 
-def _flat_names(tree: dict, prefix: str = "") -> dict[str, np.ndarray]:
-  out = {}
-  for k, v in tree.items():
-    if isinstance(v, dict):
-      out.update(_flat_names(v, f"{prefix}{k}."))
-    else:
-      out[prefix + k] = v
-  return out
-
-
 def write_export(exported: dict, out_dir: str, info: dict, overwrite: bool = False) -> str:
   """Writes export_params' result into out_dir, atomically (a temporary sibling, renamed)."""
   import torch
   from safetensors.torch import save_file
-  from damvla_jax.convert.readers import numpy_to_torch
-  out_dir = os.path.abspath(out_dir)
-  if os.path.exists(out_dir) and not overwrite:
-    raise FileExistsError(f"--out={out_dir} exists (pass --overwrite)")
-  parent = os.path.dirname(out_dir)
+  from damvla_jax.convert.readers import flatten_state_dict, numpy_to_torch
+  from damvla_jax.convert.store import atomic_dir
+  parent = os.path.dirname(os.path.abspath(out_dir))
   if not os.path.isdir(parent):
     raise FileNotFoundError(f"--out={out_dir}: the folder {parent} does not exist")
-  tmp = os.path.join(parent, f".{os.path.basename(out_dir)}.tmp-{uuid.uuid4().hex[:8]}")
-  os.makedirs(tmp)
-  try:
-    to_torch = lambda tree: {k: to_torch(v) if isinstance(v, dict) else numpy_to_torch(v)
-                             for k, v in tree.items()}
+  to_torch = lambda tree: {k: to_torch(v) if isinstance(v, dict) else numpy_to_torch(v)
+                           for k, v in tree.items()}
+  with atomic_dir(out_dir, overwrite) as tmp:
     torch.save(to_torch(exported["cogact"]), os.path.join(tmp, COGACT_FILE))
-    shapes = {COGACT_FILE: {k: list(v.shape) for k, v in _flat_names(exported["cogact"]).items()}}
+    shapes = {COGACT_FILE: {k: list(v.shape) for k, v in flatten_state_dict(exported["cogact"]).items()}}
     for name in HF_DIRS:
       tensors, cfg = exported[name]
       os.makedirs(os.path.join(tmp, name))
@@ -249,17 +233,7 @@ def write_export(exported: dict, out_dir: str, info: dict, overwrite: bool = Fal
     with open(os.path.join(tmp, EXPORT_JSON), "w") as f:
       json.dump({**info, "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "tensors": shapes}, f,
                 indent=1, default=str)
-    old = None
-    if os.path.exists(out_dir):
-      old = f"{tmp}.old"
-      os.rename(out_dir, old)
-    os.rename(tmp, out_dir)
-    if old:
-      shutil.rmtree(old, ignore_errors=True)
-  except BaseException:
-    shutil.rmtree(tmp, ignore_errors=True)
-    raise
-  return out_dir
+  return os.path.abspath(out_dir)
 
 
 def load_checkpoint(path: str, step: int | None = None, replica: int | None = None):

@@ -10,6 +10,7 @@ shapes and shardings and initialises every other leaf as the model's own init wo
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -48,25 +49,18 @@ def _checkpointer(save_concurrent_gb: int = 2):
                                                         restore_concurrent_gb=save_concurrent_gb))
 
 
-def save_params(flat: dict[str, np.ndarray], out_dir: str, info: dict | None = None,
-                overwrite: bool = False, tmp_dir: str | None = None) -> str:
-  """Writes `flat` as an orbax checkpoint OUT/params + OUT/convert.json, atomically: everything
-  goes to a temporary sibling folder that is renamed to OUT only when complete."""
-  import orbax.checkpoint as ocp
+@contextlib.contextmanager
+def atomic_dir(out_dir: str, overwrite: bool = False, tmp_dir: str | None = None):
+  """Yields a temporary sibling folder of `out_dir` (or `tmp_dir`) to write into; when the
+  block completes it is renamed to `out_dir` (replacing it with overwrite), on an error it is
+  removed: `out_dir` is whole or absent."""
   out_dir = os.path.abspath(out_dir)
   if os.path.exists(out_dir) and not overwrite:
     raise FileExistsError(f"{out_dir} exists (pass overwrite=True / --overwrite)")
   tmp = tmp_dir or os.path.join(os.path.dirname(out_dir), f".{os.path.basename(out_dir)}.tmp-{uuid.uuid4().hex[:8]}")
   os.makedirs(tmp, exist_ok=True)
   try:
-    ckptr = _checkpointer()
-    ckptr.save(os.path.join(tmp, PARAMS_SUBDIR), args=ocp.args.StandardSave(unflatten(flat)))
-    meta = dict(info or {})
-    meta["leaves"] = {k: [list(v.shape), str(v.dtype)] for k, v in sorted(flat.items())}
-    meta["created"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-    with open(os.path.join(tmp, CONVERT_JSON), "w") as f:
-      json.dump(meta, f, indent=1, default=str)
-    shutil.rmtree(os.path.join(tmp, "scratch"), ignore_errors=True)
+    yield tmp
     old = None
     if os.path.exists(out_dir):
       old = f"{tmp}.old"
@@ -77,7 +71,23 @@ def save_params(flat: dict[str, np.ndarray], out_dir: str, info: dict | None = N
   except BaseException:
     shutil.rmtree(tmp, ignore_errors=True)
     raise
-  return out_dir
+
+
+def save_params(flat: dict[str, np.ndarray], out_dir: str, info: dict | None = None,
+                overwrite: bool = False, tmp_dir: str | None = None) -> str:
+  """Writes `flat` as an orbax checkpoint OUT/params + OUT/convert.json, atomically: everything
+  goes to a temporary sibling folder that is renamed to OUT only when complete."""
+  import orbax.checkpoint as ocp
+  with atomic_dir(out_dir, overwrite, tmp_dir) as tmp:
+    ckptr = _checkpointer()
+    ckptr.save(os.path.join(tmp, PARAMS_SUBDIR), args=ocp.args.StandardSave(unflatten(flat)))
+    meta = dict(info or {})
+    meta["leaves"] = {k: [list(v.shape), str(v.dtype)] for k, v in sorted(flat.items())}
+    meta["created"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+    with open(os.path.join(tmp, CONVERT_JSON), "w") as f:
+      json.dump(meta, f, indent=1, default=str)
+    shutil.rmtree(os.path.join(tmp, "scratch"), ignore_errors=True)
+  return os.path.abspath(out_dir)
 
 
 def read_info(directory: str) -> dict:
