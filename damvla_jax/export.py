@@ -18,7 +18,7 @@ import json
 import os
 import sys
 import time
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -196,20 +196,26 @@ def _dtype_name(flat: dict) -> str:
   return names.pop() if len(names) == 1 else "float32"
 
 
-def export_params(config, params, dtype: str = "stored") -> dict[str, Any]:
-  """{"cogact": the CogACT-layout state dict, "dinov2" | "siglip" | "llama": (tensors,
-  config.json)}, all numpy, of one run's params (a nested dict of arrays)."""
+def _flat_params(params, dtype: str) -> dict[str, np.ndarray]:
   from damvla_jax.convert.store import flatten_tree
   if dtype not in DTYPES:
     raise ExportError(f"dtype={dtype!r}; expected one of {', '.join(DTYPES)}")
-  flat = _cast({k: np.asarray(v) for k, v in flatten_tree(params).items()}, dtype)
+  return _cast({k: np.asarray(v) for k, v in flatten_tree(params).items()}, dtype)
+
+
+def _parts(config, flat: dict):
+  """(name, builder) of each output: the CogACT-layout file, then the HF folders."""
   name = _dtype_name(flat)
-  return {"cogact": cogact_state_dict(config, flat), "dinov2": hf_dinov2(config, flat, name),
-          "siglip": hf_siglip(config, flat, name), "llama": hf_llama(config, flat, name)}
+  yield COGACT_FILE, lambda: cogact_state_dict(config, flat)
+  for d, fn in zip(HF_DIRS, (hf_dinov2, hf_siglip, hf_llama)):
+    yield d, lambda fn=fn: fn(config, flat, name)
 
 
-def write_export(exported: dict, out_dir: str, info: dict, overwrite: bool = False) -> str:
-  """Writes export_params' result into out_dir, atomically (a temporary sibling, renamed)."""
+def write_export(config, params, out_dir: str, info: dict, dtype: str = "stored",
+                 overwrite: bool = False) -> str:
+  """Writes the export of `params` into out_dir, atomically (a temporary sibling, renamed).
+  One output is built at a time and written before the next is built (host memory: the params
+  plus one output)."""
   import torch
   from safetensors.torch import save_file
   from damvla_jax.convert.readers import flatten_state_dict, numpy_to_torch
@@ -219,20 +225,25 @@ def write_export(exported: dict, out_dir: str, info: dict, overwrite: bool = Fal
     raise FileNotFoundError(f"--out={out_dir}: the folder {parent} does not exist")
   to_torch = lambda tree: {k: to_torch(v) if isinstance(v, dict) else numpy_to_torch(v)
                            for k, v in tree.items()}
+  flat = _flat_params(params, dtype)
+  shapes = {}
   with atomic_dir(out_dir, overwrite) as tmp:
-    torch.save(to_torch(exported["cogact"]), os.path.join(tmp, COGACT_FILE))
-    shapes = {COGACT_FILE: {k: list(v.shape) for k, v in flatten_state_dict(exported["cogact"]).items()}}
-    for name in HF_DIRS:
-      tensors, cfg = exported[name]
-      os.makedirs(os.path.join(tmp, name))
-      save_file(to_torch(tensors), os.path.join(tmp, name, "model.safetensors"),
-                metadata={"format": "pt"})
-      with open(os.path.join(tmp, name, "config.json"), "w") as f:
-        json.dump(cfg, f, indent=1)
-      shapes[name] = {k: list(v.shape) for k, v in sorted(tensors.items())}
+    for name, build in _parts(config, flat):
+      if name == COGACT_FILE:
+        state = build()
+        torch.save(to_torch(state), os.path.join(tmp, COGACT_FILE))
+        shapes[name] = {k: list(v.shape) for k, v in flatten_state_dict(state).items()}
+      else:
+        tensors, cfg = build()
+        os.makedirs(os.path.join(tmp, name))
+        save_file(to_torch(tensors), os.path.join(tmp, name, "model.safetensors"),
+                  metadata={"format": "pt"})
+        with open(os.path.join(tmp, name, "config.json"), "w") as f:
+          json.dump(cfg, f, indent=1)
+        shapes[name] = {k: list(v.shape) for k, v in sorted(tensors.items())}
     with open(os.path.join(tmp, EXPORT_JSON), "w") as f:
-      json.dump({**info, "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "tensors": shapes}, f,
-                indent=1, default=str)
+      json.dump({**info, "dtype": dtype, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                 "tensors": shapes}, f, indent=1, default=str)
   return os.path.abspath(out_dir)
 
 
@@ -276,10 +287,9 @@ def main(argv: Sequence[str] | None = None) -> int:
   except (FileNotFoundError, ValueError, KeyError) as e:
     fail(e)
   try:
-    exported = export_params(config, params, args.dtype)
     info = {"checkpoint": os.path.abspath(args.checkpoint), "step": step,
-            "replica": args.replica or 0, "dtype": args.dtype, "config": config.to_dict()}
-    out = write_export(exported, args.out, info, overwrite=args.overwrite)
+            "replica": args.replica or 0, "config": config.to_dict()}
+    out = write_export(config, params, args.out, info, args.dtype, overwrite=args.overwrite)
   except (FileNotFoundError, FileExistsError, ExportError) as e:
     fail(e)
   print(f"wrote {out} (step {step}{f', replica {args.replica}' if args.replica else ''}) in "

@@ -37,9 +37,8 @@ def random_params(cfg, seed=0) -> dict[str, np.ndarray]:
   return out
 
 
-def export_to(cfg, flat, out_dir, **kw) -> str:
-  return export.write_export(export.export_params(cfg, store.unflatten(flat), **kw), str(out_dir),
-                             {"test": True})
+def export_to(cfg, flat, out_dir, dtype="stored") -> str:
+  return export.write_export(cfg, store.unflatten(flat), str(out_dir), {"test": True}, dtype)
 
 
 def assert_same_leaves(got: dict, want: dict, keys) -> None:
@@ -84,6 +83,21 @@ def test_hf_dirs_round_trip_their_backbones(exported):
   assert sorted(keys) == sorted(k for k in flat if k.startswith(("vision/dino/", "vision/siglip/", "llm/"))
                                 and k not in links.LLM_TOKENS.values())
   assert_same_leaves(back, flat, keys)
+
+
+def test_dtype_casts_every_tensor(tmp_path):
+  import ml_dtypes
+  cfg = tiny_config()
+  flat = random_params(cfg, seed=5)
+  out = export_to(cfg, flat, tmp_path / "bf16", dtype="bfloat16")
+  sd = torch.load(os.path.join(out, export.COGACT_FILE), weights_only=True)["model"]
+  assert {v.dtype for part in sd.values() for v in part.values()} == {torch.bfloat16}
+  for d in export.HF_DIRS:
+    assert json.loads(open(os.path.join(out, d, "config.json")).read())["dtype"] == "bfloat16"
+  back, _ = weights.convert_params(cfg, cogact=os.path.join(out, export.COGACT_FILE))
+  for k, v in flat.items():
+    np.testing.assert_array_equal(back[k].astype(np.float32),
+                                  v.astype(ml_dtypes.bfloat16).astype(np.float32), err_msg=k)
 
 
 # ------------------------------------------------------------------------------------------
