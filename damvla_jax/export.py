@@ -211,6 +211,15 @@ def _parts(config, flat: dict):
     yield d, lambda fn=fn: fn(config, flat, name)
 
 
+def check_out(out_dir: str, overwrite: bool) -> None:
+  """What can be wrong with --out before anything is read: it exists, or its folder does not."""
+  if os.path.exists(out_dir) and not overwrite:
+    raise FileExistsError(f"--out={out_dir} exists (pass --overwrite)")
+  parent = os.path.dirname(os.path.abspath(out_dir))
+  if not os.path.isdir(parent):
+    raise FileNotFoundError(f"--out={out_dir}: the folder {parent} does not exist")
+
+
 def write_export(config, params, out_dir: str, info: dict, dtype: str = "stored",
                  overwrite: bool = False) -> str:
   """Writes the export of `params` into out_dir, atomically (a temporary sibling, renamed).
@@ -220,9 +229,7 @@ def write_export(config, params, out_dir: str, info: dict, dtype: str = "stored"
   from safetensors.torch import save_file
   from damvla_jax.convert.readers import flatten_state_dict, numpy_to_torch
   from damvla_jax.convert.store import atomic_dir
-  parent = os.path.dirname(os.path.abspath(out_dir))
-  if not os.path.isdir(parent):
-    raise FileNotFoundError(f"--out={out_dir}: the folder {parent} does not exist")
+  check_out(out_dir, overwrite)
   to_torch = lambda tree: {k: to_torch(v) if isinstance(v, dict) else numpy_to_torch(v)
                            for k, v in tree.items()}
   flat = _flat_params(params, dtype)
@@ -280,11 +287,10 @@ def main(argv: Sequence[str] | None = None) -> int:
   args = p.parse_args(sys.argv[1:] if argv is None else list(argv))
   t0 = time.time()
   fail = lambda e: p.exit(2, f"{p.prog}: error: {e.args[0] if isinstance(e, KeyError) and e.args else e}\n")
-  if os.path.exists(args.out) and not args.overwrite:
-    fail(FileExistsError(f"--out={args.out} exists (pass --overwrite)"))
-  try:  # the messages name the checkpoint path (and the leaf, for a shape mismatch)
+  try:  # the messages name --out, or the checkpoint path (and the leaf, for a shape mismatch)
+    check_out(args.out, args.overwrite)
     config, params, step = load_checkpoint(args.checkpoint, args.step, args.replica)
-  except (FileNotFoundError, ValueError, KeyError) as e:
+  except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:
     fail(e)
   try:
     info = {"checkpoint": os.path.abspath(args.checkpoint), "step": step,
