@@ -1,5 +1,5 @@
 """The simulation study (docs/results.md): a small DAM-VLA trained on the MJX demonstrations on
-one GPU, then evaluated on the four tasks; `python -m damvla_jax.study --config=sim_study`
+one GPU, then evaluated on the four tasks; `python -m damvla_jax.research.study --config=sim_study`
 runs the variants and seeds, resuming from its results file across calls.
 
 Differences from `sim` (the CPU-sized README job):
@@ -10,7 +10,7 @@ Differences from `sim` (the CPU-sized README job):
   labels) and the expert's re-grasps.
 - Wider towers / LLM / heads, bf16, an EMA of the params (what is evaluated).
 - The study pretrains the towers on the sim's renders first (--pretrain-vision, the stand-in
-  for pretrained DINOv2 / SigLIP weights: damvla_jax.vision_pretrain) and starts from them
+  for pretrained DINOv2 / SigLIP weights: damvla_jax.research.vision_pretrain) and starts from them
   through --config.init_from, the path real weights take.
 """
 

@@ -17,8 +17,10 @@ Above it:
   inference/     params + statistics + tokenizer -> actions (Policy)
   convert/       pretrained weights -> an init_from directory
   sim/           the MJX tabletop suite (scene, tasks, renderer, rollouts, experts)
-Entry points (`python -m damvla_jax.<name>`): train, evaluate, serve, convert, study,
-vision_pretrain, data.stats. Only their main() changes the process environment.
+  research/      drivers built on the library: the simulation study, tower pretraining on
+                 sim renders, the privileged-state policy
+Entry points (`python -m damvla_jax.<name>`): train, evaluate, serve, convert, data.stats,
+research.study, research.vision_pretrain. Only their main() changes the process environment.
 """
 
 __version__ = "0.1.0"

@@ -397,7 +397,7 @@ def summary(workdir: str, config, step: int, final: dict | None) -> str:
             f"    python -m damvla_jax.evaluate --checkpoint={workdir} --episodes=24 "
             f"--out={workdir}/eval/more.json",
             f"    python -m damvla_jax.serve --checkpoint={workdir}",
-            "    on a GPU, the study: python -m damvla_jax.study --config=sim_study "
+            "    on a GPU, the study: python -m damvla_jax.research.study --config=sim_study "
             "--workdir=runs/study --pretrain-vision (docs/results.md)"]
   return "\n".join(lines)
 

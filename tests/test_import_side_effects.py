@@ -18,8 +18,9 @@ MODULES = (
     "damvla_jax.data.rlds_writer", "damvla_jax.data.stats", "damvla_jax.inference.policy",
     "damvla_jax.convert.weights", "damvla_jax.convert.__main__", "damvla_jax.sim.rollout",
     "damvla_jax.sim.mujoco_rollout", "damvla_jax.sim.demos", "damvla_jax.evaluate",
-    "damvla_jax.train", "damvla_jax.serve", "damvla_jax.study", "damvla_jax.vision_pretrain",
-    "damvla_jax.state_policy", "damvla_jax.simpler_env", "data_pipelines.record_mjx_demos",
+    "damvla_jax.train", "damvla_jax.serve", "damvla_jax.simpler_env", "damvla_jax.research.study",
+    "damvla_jax.research.vision_pretrain", "damvla_jax.research.state_policy",
+    "data_pipelines.record_mjx_demos",
 )
 
 CODE = """

@@ -395,7 +395,7 @@ def test_bf16_policy_casts_bf16_heads_without_changing_a_bit(tokenizer_path):
 def test_study_sample_predictions_average_fresh_noise(setup):
   """study.sample_predictions: the first pass is one draw, the second output the mean of
   `samples` draws with fresh diffusion noise (a second Policy of the same seed replays them)."""
-  from damvla_jax import study
+  from damvla_jax.research import study
   cfg, params, pol = setup
   n, s = 3, cfg.model.image_size
   tokens, mask = pol.tokenize(INSTRUCTIONS[:n])

@@ -290,7 +290,8 @@ def test_privileged_sidecar_and_the_state_policy(rolled, recorded):
   """privileged-train.npz matches the rollout step for step; the state policy reads it beside
   the VLA's own chunk labels, trains, and acts in the rollout's policy interface; a later
   split written into the same directory keeps the sidecar."""
-  from damvla_jax import config as config_lib, state_policy
+  from damvla_jax import config as config_lib
+  from damvla_jax.research import state_policy
   from damvla_jax.data import rlds_writer
   from damvla_jax.sim import demos as rec
   tmp_path, path, eps, priv, ok = recorded

@@ -1,4 +1,4 @@
-"""The simulation study's bookkeeping (damvla_jax/study.py): variant configs, the router
+"""The simulation study's bookkeeping (damvla_jax/research/study.py): variant configs, the router
 diagnostics, the seed summary and its table. (Training and evaluation themselves are the
 code of tests/test_train.py and tests/test_in_loop_eval.py.)"""
 
@@ -7,7 +7,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from damvla_jax import study
+from damvla_jax.research import study
 
 
 def test_variant_configs_change_only_their_switch():
@@ -255,7 +255,7 @@ def test_slow_suite_variant_only_slows_the_expert():
 
 
 def test_consecutive_seeds_train_together_up_to_the_replica_count():
-  from damvla_jax import study
+  from damvla_jax.research import study
   assert study.seed_groups([0, 1, 2, 3], 4) == [[0, 1, 2, 3]]
   assert study.seed_groups([0, 1, 2, 3, 4], 2) == [[0, 1], [2, 3], [4]]
   assert study.seed_groups([0, 2, 3], 4) == [[0], [2, 3]]  # replica r is seed + r: gaps split

@@ -1,5 +1,5 @@
-"""Pretraining the towers on the sim's renders (damvla_jax/vision_pretrain.py): the scenes and
-their labels, the read-out scores, training, and the towers loaded by train's init_from path.
+"""Pretraining the towers on the sim's renders (damvla_jax/research/vision_pretrain.py): the
+scenes and their labels, the read-out scores, training, and the towers loaded by train's init_from path.
 Renders are the real MJX kinematics + JAX renderer at the debug model's 56 px."""
 
 import numpy as np
@@ -9,7 +9,7 @@ import jax
 
 from damvla_jax import config as C, sharding, step as step_lib, train as train_lib
 from damvla_jax.convert import store
-from damvla_jax import vision_pretrain as vp
+from damvla_jax.research import vision_pretrain as vp
 from damvla_jax.sim import scene, tasks
 
 

@@ -15,7 +15,7 @@ it once when it is missing. The CLI is `python -m data_pipelines.record_mjx_demo
 Beside the RLDS files: `recording.json` (the settings it was recorded with, checked before an
 existing dataset is reused) and `privileged-<split>.npz`, the simulator's state at every step
 of every episode in the split's order (object and target poses, task id), for the
-privileged-state policy that calibrates the suite (damvla_jax.state_policy).
+privileged-state policy that calibrates the suite (damvla_jax.research.state_policy).
 
 With `noise` > 0 the expert's executed translation is perturbed (DART) and the dataset's action
 is the expert's clean label for the state it was in. Episodes the expert did not finish within

@@ -1,6 +1,6 @@
 """Pretraining the vision towers on the simulator's own renders (docs/results.md).
 
-  python -m damvla_jax.vision_pretrain --config=sim_study --out=DIR [--frames N --steps S]
+  python -m damvla_jax.research.vision_pretrain --config=sim_study --out=DIR [--frames N --steps S]
   python -m damvla_jax.train --config=sim_study --config.init_from=DIR ...
 
 DAM-VLA starts from pretrained DINOv2 and SigLIP towers; no model hub is reachable here, so
@@ -313,7 +313,7 @@ def save_towers(towers: dict, out_dir: str, config, report: dict) -> str:
   """The towers as an init_from directory (the VLA's `vision/dino`, `vision/siglip` leaves)."""
   from damvla_jax.convert import store as convert
   flat = {f"vision/{k}": np.asarray(v) for k, v in convert.flatten_tree(towers).items()}
-  info = {"source": "damvla_jax.vision_pretrain", "report": report,
+  info = {"source": "damvla_jax.research.vision_pretrain", "report": report,
           "config": {"name": config.name, "model": config.model.to_dict(),
                      "ablation": config.ablation.to_dict()}}
   return convert.save_params(flat, out_dir, info, overwrite=True)
@@ -336,8 +336,8 @@ def load_towers(directory: str) -> dict:
 def main(argv=None) -> dict:
   from damvla_jax import config as config_lib
   name, overrides, rest = config_lib.split_argv(sys.argv[1:] if argv is None else argv)
-  p = argparse.ArgumentParser(prog="python -m damvla_jax.vision_pretrain", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(prog="python -m damvla_jax.research.vision_pretrain",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   config_lib.add_config_argument(p, required=False)
   p.add_argument("--out", required=True, help="the init_from directory to write (params + report.json)")
   p.add_argument("--frames", type=int, default=32768, help="training renders")
@@ -347,7 +347,8 @@ def main(argv=None) -> dict:
   p.add_argument("--lr", type=float, default=1e-3)
   p.add_argument("--seed", type=int, default=0)
   a = p.parse_args(rest)
-  config = config_lib.load_config_for_cli("damvla_jax.vision_pretrain", name or "sim_study", overrides)
+  config = config_lib.load_config_for_cli("damvla_jax.research.vision_pretrain",
+                                          name or "sim_study", overrides)
   s = config.model.image_size
   t0 = time.time()
   train = render_scenes(a.frames, s, seed=a.seed, verbose=True)

@@ -1,19 +1,19 @@
 """The simulation study (docs/results.md): DAM-VLA against the single-head baseline and the
 ablations on the MJX suite, with 95% confidence intervals.
 
-  python -m damvla_jax.study --config=sim_study --workdir=runs/study --pretrain-vision \
+  python -m damvla_jax.research.study --config=sim_study --workdir=runs/study --pretrain-vision \
       --variants=state,full,dam_off --seeds=0,1,2,3 --time-budget-s=540
 
 Once per study: the demonstrations (the config's train split, DART noise; a clean held-out
 "val" split) and, with --pretrain-vision, the towers pretrained on renders
-(damvla_jax.vision_pretrain, WORKDIR/vision_init), which every image variant but `scratch`
-starts from. Then for each seed, for each variant: `damvla_jax.train.train` (the real training
+(damvla_jax.research.vision_pretrain, WORKDIR/vision_init), which every image variant but
+`scratch` starts from. Then for each seed, for each variant: `damvla_jax.train.train` (the real training
 loop, same data, steps and seed across variants) -> `Policy.from_checkpoint` (the EMA params) ->
 `damvla_jax.evaluate.evaluate` on the same initial poses for every run (--eval-seed), with the
 adaptive ensemble and, for the first seed, without it -> the router's weight along the held-out
 demonstrations, the executed action's imitation R^2 on held-out and training frames, and a
 frozen read-out probe of the trained towers. `state` is the privileged-state policy
-(damvla_jax.state_policy), the suite's ceiling.
+(damvla_jax.research.state_policy), the suite's ceiling.
 
 Results are written atomically after every run; a rerun resumes (finished runs are reused when
 the setup matches). With --time-budget-s a run's training stops in time to be evaluated later:
@@ -435,7 +435,7 @@ PROBE_FRAMES = (4096, 1024)  # renders (fit, test) for the towers' frozen read-o
 
 
 def _probe_set(config) -> tuple[dict, dict]:
-  from damvla_jax import vision_pretrain
+  from damvla_jax.research import vision_pretrain
   n_fit, n_test = PROBE_FRAMES
   s = config.model.image_size
   return (vision_pretrain.render_scenes(n_fit, s, seed=PROBE_SEED),
@@ -443,9 +443,9 @@ def _probe_set(config) -> tuple[dict, dict]:
 
 
 def ensure_vision_init(config, directory: Path, *, frames: int, steps: int, log) -> dict:
-  """The pretrained towers (damvla_jax.vision_pretrain) in `directory`, made there first if
+  """The pretrained towers (damvla_jax.research.vision_pretrain) in `directory`, made there first if
   missing; returns their report."""
-  from damvla_jax import vision_pretrain
+  from damvla_jax.research import vision_pretrain
   report_file = directory / "report.json"
   if report_file.exists():
     return json.loads(report_file.read_text())
@@ -466,10 +466,10 @@ def ensure_vision_init(config, directory: Path, *, frames: int, steps: int, log)
 
 
 def run_state_variant(config, seed: int, episodes: int, eval_seed: int, batch: int | None) -> dict:
-  """The privileged-state policy (damvla_jax.state_policy) trained on the same demonstrations
-  and evaluated on the same poses, with the ensemble and without it."""
+  """The privileged-state policy (damvla_jax.research.state_policy) trained on the same
+  demonstrations and evaluated on the same poses, with the ensemble and without it."""
   from damvla_jax import evaluate as eval_lib
-  from damvla_jax import state_policy
+  from damvla_jax.research import state_policy
   t0 = time.time()
   run = state_policy.train_state_policy(config, seed=seed)
   t_train = time.time() - t0
@@ -492,7 +492,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
   from damvla_jax import evaluate as eval_lib
   from damvla_jax.inference import policy as policy_lib
   from damvla_jax import train as train_lib
-  from damvla_jax import vision_pretrain
+  from damvla_jax.research import vision_pretrain
 
   t_start = time.time()
   deadline = None if time_budget_s is None else t_start + time_budget_s
@@ -686,7 +686,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
 
 def main(argv: Sequence[str] | None = None) -> dict:
   name, overrides, rest = config_lib.split_argv(sys.argv[1:] if argv is None else argv)
-  p = argparse.ArgumentParser(prog="python -m damvla_jax.study", description=__doc__,
+  p = argparse.ArgumentParser(prog="python -m damvla_jax.research.study", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   config_lib.add_config_argument(p, required=False)
   p.add_argument("--workdir", required=True, help="one training workdir per run, the JAX cache")
@@ -718,7 +718,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
   p.add_argument("--pretrain-frames", type=int, default=32768)
   p.add_argument("--pretrain-steps", type=int, default=4000)
   a = p.parse_args(rest)
-  config_lib.load_config_for_cli("damvla_jax.study", name or "sim_study", overrides)  # checked first
+  # checked first
+  config_lib.load_config_for_cli("damvla_jax.research.study", name or "sim_study", overrides)
   variants = [v for v in a.variants.split(",") if v]
   for v in variants:
     if v not in VARIANTS:
