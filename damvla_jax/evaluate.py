@@ -33,7 +33,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-from damvla_jax import distributed
+from damvla_jax import distributed, fileio, plots
 from damvla_jax.sim import rollout as rollout_lib
 from damvla_jax.sim import tasks as tasks_lib
 
@@ -64,7 +64,9 @@ def evaluate(policy: rollout_lib.Policy, tasks: str | Sequence[str] = "all", epi
       (default: all of them in one call). The last call is padded to the same size, so the env
       program compiles once.
     video_dir: if set, writes the first `videos_per_task` episodes of each task as GIF/MP4
-      (MuJoCo's renderer when a GL backend works, else the in-loop JAX renderer).
+      (MuJoCo's renderer when a GL backend works, else the in-loop JAX renderer) and, for a
+      learned policy, <task>_router.svg: its router weight at each step of those episodes
+      over the phase labels of the executed trajectory (plots.router_trace).
     timings: optional dict that collects the rollout's timing breakdown (sim.rollout).
     render_images: False for policies that read no image (the scripted expert, the
       privileged-state policy): physics only, several times faster.
@@ -143,6 +145,13 @@ def _write_videos(video_dir: str, name: str, res: dict, cols: Sequence[int]) -> 
       frames = np.asarray(obs["image"][:, i])
     path = render_lib.write_video(os.path.join(video_dir, f"{name}_{j}.mp4"), frames)
     print(f"[evaluate] video {path}", file=sys.stderr)
+  if "router_weight" in res:  # a learned policy: what its router chose along each rollout
+    w, grip = np.asarray(res["router_weight"]), np.asarray(res["action"][..., -1])
+    traces = [plots.router_trace(j, w[:, i], grip[:, i]) for j, i in enumerate(cols)]
+    path = os.path.join(video_dir, f"{name}_router.svg")
+    fileio.atomic_write(path, plots.router_traces_svg(traces, f"{name}: router weight "
+                                                      f"along the rollout"))
+    print(f"[evaluate] router plot {path}", file=sys.stderr)
 
 
 def load_checkpoint_policy(checkpoint: str, *, step: int | None = None, replan_every: int = 1,

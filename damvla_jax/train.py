@@ -390,7 +390,7 @@ def summary(workdir: str, config, step: int, final: dict | None) -> str:
                      ("metrics.jsonl", "one JSON row per logged step"),
                      ("tensorboard", f"tensorboard --logdir {workdir}/tensorboard"),
                      ("eval", "the final evaluation (the evaluate --out schema)"),
-                     ("videos", "one rollout per task")):
+                     ("videos", "one rollout per task and its router plot (<task>_router.svg)")):
     if have(name):
       lines.append(f"    {name + ('/' if os.path.isdir(os.path.join(workdir, name)) else ''):16s}{what}")
   lines += ["  next:",

@@ -1,6 +1,6 @@
-"""The training loop's in-loop validation with a learned policy (issues 5, 6 and 38): the
-evaluator train.py builds runs the debug DAM-VLA in the suite's rollout (here on the CPU: the
-C MuJoCo backend, the policy jitted and vmapped) and returns per-task success rates."""
+"""The training loop's in-loop validation with a learned policy: the evaluator train.py builds
+runs the debug DAM-VLA in the suite's rollout (here on the CPU: the C MuJoCo backend, the
+policy jitted and vmapped) and returns per-task success rates."""
 
 import numpy as np
 
@@ -39,9 +39,15 @@ def test_in_loop_evaluator_runs_the_learned_policy_in_the_sim(tmp_path):
   assert set(written["tasks"]) == {t.name for t in sim_tasks.TASKS}
   assert sorted(written["episode_task"]) == sorted(t.name for t in sim_tasks.TASKS)  # one each
   assert all(len(v) == len(sim_tasks.TASKS) for v in written["episodes"].values())
-  videos = sorted(p.name for p in (tmp_path / "videos").iterdir())
+  videos = sorted(p.name for p in (tmp_path / "videos").iterdir() if p.suffix != ".svg")
   assert [v.split("_0.")[0] for v in videos] == sorted(t.name for t in sim_tasks.TASKS), videos
   assert all((tmp_path / "videos" / v).stat().st_size > 0 for v in videos)
+  # The router weight along each recorded rollout, over the executed trajectory's phase labels.
+  import xml.etree.ElementTree as ET
+  plots = sorted((tmp_path / "videos").glob("*_router.svg"))
+  assert [p.name[:-len("_router.svg")] for p in plots] == sorted(t.name for t in sim_tasks.TASKS)
+  lines = ET.parse(plots[0]).getroot().findall("{http://www.w3.org/2000/svg}polyline")
+  assert len(lines) == 2 and all(len(l.get("points").split()) == 3 for l in lines)  # 3 steps
   text = train.summary(str(tmp_path), config, 1, out)
   assert "average success 0.00" in text and "videos/" in text and "eval/" in text
   assert f"python -m damvla_jax.evaluate --checkpoint={tmp_path}" in text

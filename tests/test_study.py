@@ -7,6 +7,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
+from damvla_jax import plots
 from damvla_jax.research import study
 
 
@@ -40,7 +41,7 @@ def test_router_report_counts_against_labels():
   assert rep["mean_weight_gripper_frames"] == pytest.approx((0.9 + 0.4 + 0.8) / 3)
   (tr,) = rep["traces"]
   assert tr["episode"] == 0 and tr["label"] == [0, 0, 1, 1] and tr["router_weight"] == [0.1, 0.2, 0.9, 0.4]
-  svg = study.traces_svg(rep["traces"], "t")
+  svg = plots.router_traces_svg(rep["traces"], "t")
   root = ET.fromstring(svg)  # well-formed
   assert len(root.findall("{http://www.w3.org/2000/svg}polyline")) == 2
   assert len(root.findall("{http://www.w3.org/2000/svg}rect")) == 2  # one bar per gripper frame

@@ -196,26 +196,30 @@ class SimPolicy:
                ensemble_alpha=alpha, replan_every=replan)
 
   def init(self, num_envs: int) -> dict[str, jax.Array]:
+    """history: the last K chunks; router_weight float32[N]: the router's P(gripper head) of
+    the latest chunk (a rollout records it per step)."""
     k = self.ensemble_horizon or 1
     return dict(history=jnp.zeros((num_envs, k, self.horizon, self.action_dim), jnp.float32),
-                count=jnp.zeros((), jnp.int32))
+                count=jnp.zeros((), jnp.int32), router_weight=jnp.zeros((num_envs,), jnp.float32))
 
-  def _predict(self, obs, key):
+  def _predict(self, obs, key) -> tuple[jax.Array, jax.Array]:
     a = self.arrays
     tid = obs["task_id"]
     keys = jax.random.split(key, tid.shape[0])
     out = self.fn(a["params"], obs["image"], a["tokens"][tid], a["token_mask"][tid], keys, a["q01"],
                   a["q99"], a["identity"])
-    return out["actions"]
+    return out["actions"], jnp.asarray(out["router_weight"], jnp.float32).reshape(tid.shape[0])
 
   def step(self, state: dict, obs: dict, key: jax.Array) -> tuple[dict, jax.Array]:
     if self.ensemble_horizon is not None:
-      history = push_chunk(state["history"], self._predict(obs, key))
+      chunk, weight = self._predict(obs, key)
+      history = push_chunk(state["history"], chunk)
       count = jnp.minimum(state["count"] + 1, self.ensemble_horizon)
       action = ensembled_action(history, count, self.ensemble_alpha)
-      return dict(history=history, count=count), action
+      return dict(history=history, count=count, router_weight=weight), action
     t = jnp.asarray(obs["step"], jnp.int32)
     j = t % self.replan_every
-    chunk = jax.lax.cond(j == 0, lambda: self._predict(obs, key), lambda: state["history"][:, 0])
+    chunk, weight = jax.lax.cond(j == 0, lambda: self._predict(obs, key),
+                                 lambda: (state["history"][:, 0], state["router_weight"]))
     action = chunk[:, j]
-    return dict(history=chunk[:, None], count=state["count"] + 1), action
+    return dict(history=chunk[:, None], count=state["count"] + 1, router_weight=weight), action

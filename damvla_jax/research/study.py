@@ -37,7 +37,7 @@ import numpy as np
 import jax
 
 from damvla_jax import config as config_lib
-from damvla_jax import fileio
+from damvla_jax import fileio, plots
 
 VARIANTS: dict[str, dict[str, Any]] = {
     "full": {},
@@ -252,34 +252,6 @@ def action_report(pred: np.ndarray, frames: dict[str, np.ndarray], scale: np.nda
       out[f"arm_r2_step0_on_{name}_frames"] = float(r2(sel)[1])
       out[f"gripper_acc_step0_on_{name}_frames"] = float(grip_ok[sel].mean())
   return out
-
-
-def traces_svg(traces: Sequence[dict], title: str, width: int = 720, row_h: int = 120) -> str:
-  """A small SVG: per episode, the router weight (blue line) over the gripper label (grey
-  bars) and the trajectory weight w_t (orange line), against the step."""
-  h = row_h * len(traces) + 30
-  parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{h}" '
-           f'font-family="sans-serif" font-size="11">',
-           f'<text x="8" y="16" font-size="13">{title}</text>']
-  for r, tr in enumerate(traces):
-    y0, T = 30 + r * row_h, len(tr["label"])
-    x = lambda t: 50 + (width - 70) * t / max(T - 1, 1)
-    y = lambda v: y0 + (row_h - 25) * (1.0 - v)
-    bw = (width - 70) / max(T, 1)
-    parts.append(f'<text x="4" y="{y0 + 10}">ep {tr["episode"]}</text>')
-    parts.append(f'<line x1="50" y1="{y(0.5):.1f}" x2="{width - 20}" y2="{y(0.5):.1f}" '
-                 f'stroke="#999" stroke-dasharray="3,3"/>')
-    for t, lab in enumerate(tr["label"]):
-      if lab:
-        parts.append(f'<rect x="{x(t) - bw / 2:.1f}" y="{y(1):.1f}" width="{bw:.1f}" '
-                     f'height="{y(0) - y(1):.1f}" fill="#ddd"/>')
-    for key, color in (("traj_weight", "#e08000"), ("router_weight", "#1f5fbf")):
-      pts = " ".join(f"{x(t):.1f},{y(v):.1f}" for t, v in enumerate(tr[key]))
-      parts.append(f'<polyline points="{pts}" fill="none" stroke="{color}" stroke-width="1.6"/>')
-    parts.append(f'<text x="{width - 18}" y="{y(0) + 12:.1f}" text-anchor="end">step {T - 1}</text>')
-  parts.append(f'<text x="50" y="{h - 4}">grey: gripper label (w_t &gt; 0.5); orange: w_t; '
-               f'blue: router weight sigmoid(logit)</text></svg>')
-  return "\n".join(parts)
 
 
 def label_shares(config, split: str | None = None) -> dict[str, Any]:
@@ -678,7 +650,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
   full = [r for r in results["runs"] if r["variant"] == "full" and r.get("router")]
   if full:
     out_path.with_name(out_path.stem + "_router.svg").write_text(
-        traces_svg(full[0]["router"]["traces"], f"router weight along held-out demonstrations "
+        plots.router_traces_svg(full[0]["router"]["traces"], f"router weight along held-out demonstrations "
                    f"(full, seed {full[0]['seed']})"))
   print(table)
   return results

@@ -136,7 +136,7 @@ def rollout(policy: rollout_lib.Policy, task_id: jax.Array, key: jax.Array, *,
   envs = fns["start"](sims.view(), init, task_id)
   obs = fns["observe"](envs)
   pstate = policy.init(n)
-  rec_obs, rec_act, rec_label = [], [], []
+  rec_obs, rec_act, rec_state = [], [], []
   snapshot = lambda: dict(obs, qpos=envs.data.qpos, mocap_pos=envs.data.mocap_pos)
   clock = time.perf_counter()
 
@@ -157,8 +157,7 @@ def rollout(policy: rollout_lib.Policy, task_id: jax.Array, key: jax.Array, *,
                                               jax.random.fold_in(k_pol, t))
     if record:
       rec_act.append(action)
-      if isinstance(pstate, dict) and "label" in pstate:
-        rec_label.append(pstate["label"])
+      rec_state.append(rollout_lib.recorded_state(pstate))
     ee_target, q_cmd, ctrl, closing = fns["control"](envs, action)
     ctrl = np.asarray(ctrl, np.float64)  # waits for the policy and the IK
     t0 = time.perf_counter()
@@ -174,8 +173,5 @@ def rollout(policy: rollout_lib.Policy, task_id: jax.Array, key: jax.Array, *,
   result = {"metrics": fns["final"](envs), "policy_state": pstate}
   if record:
     rec_obs.append(snapshot())
-    result["obs"] = jax.tree.map(lambda *xs: jnp.stack(xs), *rec_obs)
-    result["action"] = jnp.stack(rec_act)
-    if rec_label:
-      result["label"] = jnp.stack(rec_label)
+    result.update(rollout_lib.stack_recording(rec_obs, rec_act, rec_state))
   return result

@@ -321,9 +321,8 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
 
   Returns {"metrics": {name: [N]}, "policy_state": the final one, and if record: "obs":
   {name: [T+1, N, ...]} (the observations of steps 0..T, image uint8[T+1, N, S, S, 3] when
-  rendering, plus qpos and mocap_pos for videos), "action" float32[T, N, 7] (executed) and,
-  for a policy whose state holds a "label" (the scripted expert's clean action under DART
-  noise), "label" float32[T, N, 7]}.
+  rendering, plus qpos and mocap_pos for videos), "action" float32[T, N, 7] (executed) and
+  [T, N, ...] of each RECORDED_STATE entry the policy's state holds}.
   """
   model = scene.mjx_model() if model is None else model
   reset_all, step_all, final_all = _batched_env_fns(int(image_size), bool(render_images))
@@ -334,7 +333,7 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
   k_pol = jax.random.fold_in(key, 1)
   envs, obs = reset_all(model, reset_key, task_id)
   pstate = policy.init(n)
-  rec_obs, rec_act, rec_label = [], [], []
+  rec_obs, rec_act, rec_state = [], [], []
   snapshot = lambda: dict(obs, qpos=envs.data.qpos, mocap_pos=envs.data.mocap_pos)
   clock = time.perf_counter()
 
@@ -354,8 +353,7 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
                                   jax.random.fold_in(k_pol, t))
     if record:
       rec_act.append(action)
-      if isinstance(pstate, dict) and "label" in pstate:  # DART: the clean action of this step
-        rec_label.append(pstate["label"])
+      rec_state.append(recorded_state(pstate))
     envs, obs = step_all(model, envs, action)
     if t == 0:
       lap("first_step_s")  # includes compiling the policy step (and the env step) if new
@@ -363,11 +361,27 @@ def rollout(policy: Policy, task_id: jax.Array, key: jax.Array, *, image_size: i
   result = {"metrics": final_all(envs), "policy_state": pstate}
   if record:
     rec_obs.append(snapshot())
-    result["obs"] = jax.tree.map(lambda *xs: jnp.stack(xs), *rec_obs)
-    result["action"] = jnp.stack(rec_act)
-    if rec_label:
-      result["label"] = jnp.stack(rec_label)
+    result.update(stack_recording(rec_obs, rec_act, rec_state))
   return result
+
+
+# Per-step entries of a policy's state that a recorded rollout keeps: "label", the scripted
+# expert's clean action under DART noise; "router_weight", a learned policy's P(gripper head).
+RECORDED_STATE = ("label", "router_weight")
+
+
+def recorded_state(pstate) -> dict:
+  """The RECORDED_STATE entries of one step's policy state (none for a state that is no dict)."""
+  return {k: pstate[k] for k in RECORDED_STATE if isinstance(pstate, dict) and k in pstate}
+
+
+def stack_recording(obs: list, actions: list, states: list) -> dict:
+  """A recording's per-step lists -> {"obs": {name: [T+1, N, ...]}, "action": [T, N, 7],
+  and each recorded state entry: [T, N, ...]} (both backends' result layout)."""
+  out = {"obs": jax.tree.map(lambda *xs: jnp.stack(xs), *obs), "action": jnp.stack(actions)}
+  if states and states[0]:
+    out.update(jax.tree.map(lambda *xs: jnp.stack(xs), *states))
+  return out
 
 
 BACKENDS = ("auto", "mjx", "mujoco")
