@@ -392,14 +392,14 @@ def summary(workdir: str, config, step: int, final: dict | None) -> str:
                      ("metrics.jsonl", "one JSON row per logged step"),
                      ("tensorboard", f"tensorboard --logdir {workdir}/tensorboard"),
                      ("eval", "the final evaluation (the evaluate --out schema)"),
-                     ("videos", "one rollout per task")):
+                     ("videos", "one rollout per task and its router plot (<task>_router.svg)")):
     if have(name):
       lines.append(f"    {name + ('/' if os.path.isdir(os.path.join(workdir, name)) else ''):16s}{what}")
   lines += ["  next:",
             f"    python -m damvla_jax.evaluate --checkpoint={workdir} --episodes=24 "
             f"--out={workdir}/eval/more.json",
             f"    python -m damvla_jax.serve --checkpoint={workdir}",
-            "    on a GPU, the study: python -m damvla_jax.study --config=sim_study "
+            "    on a GPU, the study: python -m damvla_jax.research.study --config=sim_study "
             "--workdir=runs/study --pretrain-vision (docs/results.md)"]
   return "\n".join(lines)
 

@@ -1,4 +1,4 @@
-"""The simulation study's bookkeeping (damvla_jax/study.py): variant configs, the router
+"""The simulation study's bookkeeping (damvla_jax/research/study.py): variant configs, the router
 diagnostics, the seed summary and its table. (Training and evaluation themselves are the
 code of tests/test_train.py and tests/test_in_loop_eval.py.)"""
 
@@ -7,7 +7,8 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from damvla_jax import study
+from damvla_jax import plots
+from damvla_jax.research import study
 
 
 def test_variant_configs_change_only_their_switch():
@@ -40,7 +41,7 @@ def test_router_report_counts_against_labels():
   assert rep["mean_weight_gripper_frames"] == pytest.approx((0.9 + 0.4 + 0.8) / 3)
   (tr,) = rep["traces"]
   assert tr["episode"] == 0 and tr["label"] == [0, 0, 1, 1] and tr["router_weight"] == [0.1, 0.2, 0.9, 0.4]
-  svg = study.traces_svg(rep["traces"], "t")
+  svg = plots.router_traces_svg(rep["traces"], "t")
   root = ET.fromstring(svg)  # well-formed
   assert len(root.findall("{http://www.w3.org/2000/svg}polyline")) == 2
   assert len(root.findall("{http://www.w3.org/2000/svg}rect")) == 2  # one bar per gripper frame
@@ -255,7 +256,7 @@ def test_slow_suite_variant_only_slows_the_expert():
 
 
 def test_consecutive_seeds_train_together_up_to_the_replica_count():
-  from damvla_jax import study
+  from damvla_jax.research import study
   assert study.seed_groups([0, 1, 2, 3], 4) == [[0, 1, 2, 3]]
   assert study.seed_groups([0, 1, 2, 3, 4], 2) == [[0, 1], [2, 3], [4]]
   assert study.seed_groups([0, 2, 3], 4) == [[0], [2, 3]]  # replica r is seed + r: gaps split

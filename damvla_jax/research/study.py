@@ -1,19 +1,19 @@
 """The simulation study (docs/results.md): DAM-VLA against the single-head baseline and the
 ablations on the MJX suite, with 95% confidence intervals.
 
-  python -m damvla_jax.study --config=sim_study --workdir=runs/study --pretrain-vision \
+  python -m damvla_jax.research.study --config=sim_study --workdir=runs/study --pretrain-vision \
       --variants=state,full,dam_off --seeds=0,1,2,3 --time-budget-s=540
 
 Once per study: the demonstrations (the config's train split, DART noise; a clean held-out
 "val" split) and, with --pretrain-vision, the towers pretrained on renders
-(damvla_jax.vision_pretrain, WORKDIR/vision_init), which every image variant but `scratch`
-starts from. Then for each seed, for each variant: `damvla_jax.train.train` (the real training
+(damvla_jax.research.vision_pretrain, WORKDIR/vision_init), which every image variant but
+`scratch` starts from. Then for each seed, for each variant: `damvla_jax.train.train` (the real training
 loop, same data, steps and seed across variants) -> `Policy.from_checkpoint` (the EMA params) ->
 `damvla_jax.evaluate.evaluate` on the same initial poses for every run (--eval-seed), with the
 adaptive ensemble and, for the first seed, without it -> the router's weight along the held-out
 demonstrations, the executed action's imitation R^2 on held-out and training frames, and a
 frozen read-out probe of the trained towers. `state` is the privileged-state policy
-(damvla_jax.state_policy), the suite's ceiling.
+(damvla_jax.research.state_policy), the suite's ceiling.
 
 Results are written atomically after every run; a rerun resumes (finished runs are reused when
 the setup matches). With --time-budget-s a run's training stops in time to be evaluated later:
@@ -37,7 +37,7 @@ import numpy as np
 import jax
 
 from damvla_jax import config as config_lib
-from damvla_jax import fileio
+from damvla_jax import fileio, plots
 
 VARIANTS: dict[str, dict[str, Any]] = {
     "full": {},
@@ -254,34 +254,6 @@ def action_report(pred: np.ndarray, frames: dict[str, np.ndarray], scale: np.nda
   return out
 
 
-def traces_svg(traces: Sequence[dict], title: str, width: int = 720, row_h: int = 120) -> str:
-  """A small SVG: per episode, the router weight (blue line) over the gripper label (grey
-  bars) and the trajectory weight w_t (orange line), against the step."""
-  h = row_h * len(traces) + 30
-  parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{h}" '
-           f'font-family="sans-serif" font-size="11">',
-           f'<text x="8" y="16" font-size="13">{title}</text>']
-  for r, tr in enumerate(traces):
-    y0, T = 30 + r * row_h, len(tr["label"])
-    x = lambda t: 50 + (width - 70) * t / max(T - 1, 1)
-    y = lambda v: y0 + (row_h - 25) * (1.0 - v)
-    bw = (width - 70) / max(T, 1)
-    parts.append(f'<text x="4" y="{y0 + 10}">ep {tr["episode"]}</text>')
-    parts.append(f'<line x1="50" y1="{y(0.5):.1f}" x2="{width - 20}" y2="{y(0.5):.1f}" '
-                 f'stroke="#999" stroke-dasharray="3,3"/>')
-    for t, lab in enumerate(tr["label"]):
-      if lab:
-        parts.append(f'<rect x="{x(t) - bw / 2:.1f}" y="{y(1):.1f}" width="{bw:.1f}" '
-                     f'height="{y(0) - y(1):.1f}" fill="#ddd"/>')
-    for key, color in (("traj_weight", "#e08000"), ("router_weight", "#1f5fbf")):
-      pts = " ".join(f"{x(t):.1f},{y(v):.1f}" for t, v in enumerate(tr[key]))
-      parts.append(f'<polyline points="{pts}" fill="none" stroke="{color}" stroke-width="1.6"/>')
-    parts.append(f'<text x="{width - 18}" y="{y(0) + 12:.1f}" text-anchor="end">step {T - 1}</text>')
-  parts.append(f'<text x="50" y="{h - 4}">grey: gripper label (w_t &gt; 0.5); orange: w_t; '
-               f'blue: router weight sigmoid(logit)</text></svg>')
-  return "\n".join(parts)
-
-
 def label_shares(config, split: str | None = None) -> dict[str, Any]:
   """How the paper's trajectory labeller (SPEC §1.5: sigma_l, sigma_r around the gripper
   flips, w_hat = w_t > 0.5) splits a dataset's frames: the share labelled "gripper" (the
@@ -435,7 +407,7 @@ PROBE_FRAMES = (4096, 1024)  # renders (fit, test) for the towers' frozen read-o
 
 
 def _probe_set(config) -> tuple[dict, dict]:
-  from damvla_jax import vision_pretrain
+  from damvla_jax.research import vision_pretrain
   n_fit, n_test = PROBE_FRAMES
   s = config.model.image_size
   return (vision_pretrain.render_scenes(n_fit, s, seed=PROBE_SEED),
@@ -443,9 +415,9 @@ def _probe_set(config) -> tuple[dict, dict]:
 
 
 def ensure_vision_init(config, directory: Path, *, frames: int, steps: int, log) -> dict:
-  """The pretrained towers (damvla_jax.vision_pretrain) in `directory`, made there first if
+  """The pretrained towers (damvla_jax.research.vision_pretrain) in `directory`, made there first if
   missing; returns their report."""
-  from damvla_jax import vision_pretrain
+  from damvla_jax.research import vision_pretrain
   report_file = directory / "report.json"
   if report_file.exists():
     return json.loads(report_file.read_text())
@@ -466,10 +438,10 @@ def ensure_vision_init(config, directory: Path, *, frames: int, steps: int, log)
 
 
 def run_state_variant(config, seed: int, episodes: int, eval_seed: int, batch: int | None) -> dict:
-  """The privileged-state policy (damvla_jax.state_policy) trained on the same demonstrations
-  and evaluated on the same poses, with the ensemble and without it."""
+  """The privileged-state policy (damvla_jax.research.state_policy) trained on the same
+  demonstrations and evaluated on the same poses, with the ensemble and without it."""
   from damvla_jax import evaluate as eval_lib
-  from damvla_jax import state_policy
+  from damvla_jax.research import state_policy
   t0 = time.time()
   run = state_policy.train_state_policy(config, seed=seed)
   t_train = time.time() - t0
@@ -492,7 +464,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
   from damvla_jax import evaluate as eval_lib
   from damvla_jax.inference import policy as policy_lib
   from damvla_jax import train as train_lib
-  from damvla_jax import vision_pretrain
+  from damvla_jax.research import vision_pretrain
 
   t_start = time.time()
   deadline = None if time_budget_s is None else t_start + time_budget_s
@@ -678,7 +650,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
   full = [r for r in results["runs"] if r["variant"] == "full" and r.get("router")]
   if full:
     out_path.with_name(out_path.stem + "_router.svg").write_text(
-        traces_svg(full[0]["router"]["traces"], f"router weight along held-out demonstrations "
+        plots.router_traces_svg(full[0]["router"]["traces"], f"router weight along held-out demonstrations "
                    f"(full, seed {full[0]['seed']})"))
   print(table)
   return results
@@ -686,7 +658,7 @@ def run_study(base_name: str, overrides: Sequence[str], *, variants: Sequence[st
 
 def main(argv: Sequence[str] | None = None) -> dict:
   name, overrides, rest = config_lib.split_argv(sys.argv[1:] if argv is None else argv)
-  p = argparse.ArgumentParser(prog="python -m damvla_jax.study", description=__doc__,
+  p = argparse.ArgumentParser(prog="python -m damvla_jax.research.study", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   config_lib.add_config_argument(p, required=False)
   p.add_argument("--workdir", required=True, help="one training workdir per run, the JAX cache")
@@ -718,7 +690,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
   p.add_argument("--pretrain-frames", type=int, default=32768)
   p.add_argument("--pretrain-steps", type=int, default=4000)
   a = p.parse_args(rest)
-  config_lib.load_config_for_cli("damvla_jax.study", name or "sim_study", overrides)  # checked first
+  # checked first
+  config_lib.load_config_for_cli("damvla_jax.research.study", name or "sim_study", overrides)
   variants = [v for v in a.variants.split(",") if v]
   for v in variants:
     if v not in VARIANTS:
