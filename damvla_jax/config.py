@@ -161,7 +161,7 @@ def base_config() -> ConfigDict:
   d.tokenizer = ""  # path to a SentencePiece model; "" = built from the corpus
   d.shuffle_buffer = 10000
   d.augment = True
-  d.num_workers = 0
+  d.num_workers = 0  # worker processes for decode + augment; -1 = one per available core
   d.in_memory = False  # decode every frame once into host RAM (small datasets: the MJX data)
   d.shift_pad = 0  # > 0: random shift of every image by up to +-shift_pad px in the train step
   d.stats_path = ""

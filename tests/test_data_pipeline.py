@@ -223,6 +223,64 @@ def test_in_memory_frames_match_streaming_and_state_round_trips(bridge, cache):
   assert half.batch_size == 4 and half.n == int(np.sum(lengths[1::2]))
 
 
+def _jitter_float32(image, rng):
+  """The colour jitter of images' module doc, step by step in float32 on [0, 1]: the
+  formulation `images.jitter_matrix` folds into one affine map."""
+  x = image.astype(np.float32) * (1.0 / 255.0)
+  x += rng.uniform(-0.2, 0.2)
+  c = rng.uniform(0.8, 1.2)
+  x = (x - x.mean()) * c + x.mean()
+  s = rng.uniform(0.8, 1.2)
+  theta = rng.uniform(-0.05, 0.05) * 2.0 * np.pi
+  yiq = np.array([[0.299, 0.587, 0.114], [0.595716, -0.274453, -0.321263],
+                  [0.211456, -0.522591, 0.311135]], np.float32)
+  chroma = np.array([[1, 0, 0], [0, s * np.cos(theta), -s * np.sin(theta)],
+                     [0, s * np.sin(theta), s * np.cos(theta)]], np.float32)
+  x = x @ (np.linalg.inv(yiq) @ chroma @ yiq).T
+  return (np.clip(x, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def test_color_jitter_is_the_float_formulation_to_one_level(bridge):
+  """images.color_jitter (one affine map per pixel in PIL) against the float32 step-by-step
+  formulation, on real frames resized to 224 and on noise (colours clipped at both ends):
+  the same random draws, the same rounding, values differ by at most 1 in a few pixels
+  (float32 rounding of the folded matrix)."""
+  from damvla_jax.data import images
+  ds = bridge[0]
+  rng = np.random.default_rng(0)
+  tests = [images.resize(images.decode_jpeg(j), 224, "lanczos")
+           for i in (0, 9, 18) for j in ds[i]["steps"]["observation"]["image_0"][::10]]
+  tests += [rng.integers(0, 256, (37, 53, 3), dtype=np.uint8) for _ in range(8)]
+  differ = total = 0
+  for k, im in enumerate(tests):
+    for strength in range(3):  # the same seed: the same draws on both sides
+      r1, r2 = np.random.default_rng((k, strength)), np.random.default_rng((k, strength))
+      ours, ref = images.color_jitter(im, r1), _jitter_float32(im, r2)
+      assert r1.bit_generator.state == r2.bit_generator.state  # four draws each, same order
+      assert ours.shape == im.shape and ours.dtype == np.uint8
+      d = np.abs(ours.astype(np.int16) - ref)
+      assert d.max() <= 1, (k, strength, d.max())
+      differ, total = differ + int((d > 0).sum()), total + d.size
+  assert differ / total < 1e-3, differ / total
+  assert any(np.any(images.color_jitter(im, np.random.default_rng(1)) != im) for im in tests)
+  # preprocess (augment) = random crop box -> lanczos resize -> jitter, one rng in that order
+  img = images.decode_jpeg(ds[3]["steps"]["observation"]["image_0"][5])
+  r1, r2 = np.random.default_rng(7), np.random.default_rng(7)
+  box = images.random_crop_box(64, 64, r2)
+  np.testing.assert_array_equal(images.preprocess_decoded(img, 224, r1, augment=True),
+                                images.color_jitter(images.resize(img, 224, "lanczos", box=box), r2))
+
+
+def test_resolve_num_workers_counts_available_cores(monkeypatch):
+  assert pipeline.resolve_num_workers(0) == 0 and pipeline.resolve_num_workers(3) == 3
+  monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 5, 7}, raising=False)
+  assert pipeline.resolve_num_workers(-1) == 3  # the cores this process may use, not cpu_count
+  monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {4}, raising=False)
+  assert pipeline.resolve_num_workers(-1) == 0  # one core: decode in process
+  with pytest.raises(ValueError, match="num_workers=-2"):
+    pipeline.resolve_num_workers(-2)
+
+
 def test_per_host_shards_are_disjoint_and_local_batch(bridge, cache):
   c = debug_config(OXE_DEBUG, cache, shuffle_buffer=0, augment=False)
   seen = []

@@ -232,10 +232,23 @@ def make_iter_dataset(config, *, split: str | None = None, process_index: int = 
   examples = mixed.random_map(DecodeImage(config.model.image_size, bool(d.augment)),
                               seed=seed + 15485863 * (process_index + 1))
   batches = examples.batch(local_batch, drop_remainder=True)
-  workers = d.num_workers if num_workers is None else num_workers
+  workers = resolve_num_workers(d.num_workers if num_workers is None else num_workers)
   if workers > 0:
     batches = batches.mp_prefetch(grain.MultiprocessingOptions(num_workers=int(workers)))
   return batches
+
+
+def resolve_num_workers(n: int) -> int:
+  """data.num_workers -> worker processes: n >= 0 as given; -1 = one per CPU core this process
+  may run on (`os.sched_getaffinity`: a container's or taskset's share, not the host's count),
+  and 0 (in process) when that is a single core."""
+  n = int(n)
+  if n >= 0:
+    return n
+  if n != -1:
+    raise ValueError(f"config.data.num_workers={n}: expected >= 0, or -1 for one per available core")
+  cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+  return cores if cores > 1 else 0
 
 
 def load_frames(handle: DatasetHandle, tokenizer: Tokenizer, config, episodes: Sequence[int]) -> dict[str, np.ndarray]:
