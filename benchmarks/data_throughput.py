@@ -303,7 +303,7 @@ def profile_stages(args) -> dict:
   # The in-process pipeline end to end, for the sum.
   it = make_ours(args, 0)
   measure(it, 5.0)
-  us["(in-process pipeline, measured)"] = 1e6 / measure(it, args.seconds)["samples_per_s"]
+  us["(in-process pipeline through Grain, CPU per sample)"] = 1e6 / measure(it, args.seconds)["samples_per_cpu_s"]
   return {"us_per_sample": us, "frames": n, "load": os.getloadavg()}
 
 
