@@ -94,22 +94,37 @@ def _with_router_bias(params, bias):
 def test_router_sends_w_below_half_to_arm_head(debug, batch_size):
   cfg, model, params = debug
   batch = B.fake_batch(cfg, batch_size=batch_size)
-  key = jax.random.key(5)
+  keys = jax.random.split(jax.random.key(5), batch_size)
   obs = (batch["image"], batch["tokens"], batch["token_mask"])
   for bias, head, expected in ((-2.0, damvla.ARM_HEAD, router.ARM), (2.0, damvla.GRIPPER_HEAD, router.GRIPPER)):
     p = _with_router_bias(params, bias)
     # Make the heads distinguishable: give each a different final projection bias.
     p["arm_head"]["final_proj"]["dense"]["bias"] = jnp.full((7,), 0.1)
     p["gripper_head"]["final_proj"]["dense"]["bias"] = jnp.full((7,), -0.1)
-    out = jax.jit(lambda p, k: damvla.predict(model, p, *obs, k, cfg))(p, key)
+    out = jax.jit(lambda p, k: damvla.predict(model, p, *obs, k, cfg))(p, keys)
     w = np.asarray(out["router_weight"])
     assert np.all((w < 0.5) == (bias < 0))
     np.testing.assert_array_equal(np.asarray(out["head"]), expected)
     lat = model.apply({"params": p}, *obs, method=damvla.DAMVLA.encode)
-    x_init = jax.random.normal(key, (batch_size, 16, 7))
-    ref = damvla.sample_head(model, p, head, lat, key, cfg, x_init=x_init)
+    x_init = jnp.concatenate([jax.random.normal(k, (1, 16, 7)) for k in keys])  # one key each
+    ref = damvla.sample_head(model, p, head, lat, None, cfg, x_init=x_init)
     np.testing.assert_allclose(np.asarray(out["actions"]), np.asarray(ref), atol=1e-5)
     assert np.all(np.abs(np.asarray(out["actions"])) <= 1.0)
+
+
+def test_route_groups_sort_by_head_and_pick_the_smallest_size_that_holds_each_group():
+  assert damvla.route_group_sizes(32) == (0, 8, 16, 24, 32)
+  assert damvla.route_group_sizes(6) == (0, 2, 3, 5, 6)
+  assert damvla.route_group_sizes(3) == (0, 1, 2, 3) and damvla.route_group_sizes(2) == (0, 1, 2)
+  route = jnp.asarray([1, 0, 0, 1, 0, 0], jnp.int32)  # 4 arm, 2 gripper
+  order, n_gripper, arm_index, gripper_index = jax.jit(damvla.route_groups)(route)
+  np.testing.assert_array_equal(order, [1, 2, 4, 5, 0, 3])  # arm first, each group in order
+  assert int(n_gripper) == 2
+  sizes = damvla.route_group_sizes(6)
+  assert sizes[int(arm_index)] == 5 and sizes[int(gripper_index)] == 2  # 7 rows, not 12
+  for route, arm, gripper in (([0] * 6, 6, 0), ([1] * 6, 0, 6), ([0] * 3 + [1] * 3, 3, 3)):
+    _, _, a, g = damvla.route_groups(jnp.asarray(route, jnp.int32))
+    assert (sizes[int(a)], sizes[int(g)]) == (arm, gripper)  # a head with no example: 0 rows
 
 
 def _loss(cfg, model, params, batch):
@@ -133,6 +148,16 @@ def test_ablation_dam_is_the_single_head_baseline():
   _, metrics = _loss(cfg, model, params, B.fake_batch(cfg))
   assert "loss_class" not in metrics and "loss_mani" not in metrics
   np.testing.assert_allclose(metrics["loss"], metrics["loss_move"], rtol=1e-6)
+  # inference: the one head for every example, each on noise from its own key
+  batch = B.fake_batch(cfg, batch_size=2)
+  obs = (batch["image"], batch["tokens"], batch["token_mask"])
+  keys = jax.random.split(jax.random.key(2), 2)
+  predict = jax.jit(lambda o, k: damvla.predict(model, params, *o, k, cfg))
+  out = predict(obs, keys)
+  np.testing.assert_array_equal(out["head"], [0, 0])
+  for i in range(2):
+    one = predict(jax.tree.map(lambda x: x[i:i + 1], obs), keys[i:i + 1])
+    np.testing.assert_allclose(out["actions"][i], one["actions"][0], atol=1e-6)
 
 
 def test_ablation_acw_and_tw_change_only_the_weights():

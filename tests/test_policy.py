@@ -111,18 +111,47 @@ def test_routing_follows_router_bias_without_recompiling(setup):
   assert pol.trace_count == compiles  # params are arguments; the config's program is shared
 
 
-def test_batched_equals_single(setup):
+def _with_random_router(params, seed=3):
+  """A router that reads f_rea (random kernel, zero bias): random images split between heads."""
+  p = jax.tree.map(lambda x: x, params)
+  fc = p["router"]["fc"]["dense"]
+  fc["kernel"] = jax.random.normal(jax.random.key(seed), fc["kernel"].shape, fc["kernel"].dtype)
+  return p
+
+
+ROUTERS = {"mixed": _with_random_router, "arm": lambda p: _with_router_bias(p, -4.0),
+           "gripper": lambda p: _with_router_bias(p, 4.0)}
+
+
+def test_batched_equals_single_for_mixed_all_arm_and_all_gripper_batches(setup):
+  """Each example of a batch runs only its routed head (the batch split by head into
+  static-size groups) on noise from its own key: chunk, router weight and head equal a batch
+  of one's, in float32, whatever the routes, with one program per batch size (routes are data)."""
   cfg, params, pol = setup
-  images = np.stack([_image(10 + i) for i in range(3)])
-  keys = jax.random.split(jax.random.key(7), 3)
-  instr = [INSTRUCTIONS[i] for i in (0, 3, 1)]
-  batched = pol.act_batch(images, instr, keys=keys)
-  assert batched["actions"].shape == (3, 16, 7) and len(batched["head"]) == 3
-  for i in range(3):
-    single = pol.act_batch(images[i:i + 1], [instr[i]], keys=keys[i:i + 1])
-    np.testing.assert_allclose(batched["normalized_actions"][i], single["normalized_actions"][0], atol=2e-5)
-    np.testing.assert_allclose(batched["router_weight"][i], single["router_weight"][0], atol=1e-6)
-    assert batched["head"][i] == single["head"][0]
+  b = 6  # group sizes 0, 2, 3, 5, 6: the mixed batch's groups are padded
+  images = np.stack([_image(10 + i) for i in range(b)])
+  keys = jax.random.split(jax.random.key(7), b)
+  instr = [INSTRUCTIONS[i % 2] for i in range(b)]  # two prompts of one text width
+  traces = None
+  for routes, make_params in ROUTERS.items():
+    p = P.Policy(cfg, make_params(params), STATS, pol.tokenizer)
+    batched = p.act_batch(images, instr, keys=keys)
+    assert batched["actions"].shape == (b, 16, 7) and len(batched["head"]) == b
+    heads = set(batched["head"])
+    assert heads == ({"arm", "gripper"} if routes == "mixed" else {routes}), batched["head"]
+    if routes == "mixed":
+      n_grip = batched["head"].count("gripper")
+      assert n_grip not in (0, 2, 3, 5, 6) or b - n_grip not in (0, 2, 3, 5, 6)  # a padded group
+    for i in range(b):
+      single = p.act_batch(images[i:i + 1], [instr[i]], keys=keys[i:i + 1])
+      np.testing.assert_allclose(batched["normalized_actions"][i], single["normalized_actions"][0],
+                                 rtol=0, atol=1e-6)
+      np.testing.assert_allclose(batched["actions"][i], single["actions"][0], rtol=1e-6, atol=1e-6)
+      np.testing.assert_allclose(batched["router_weight"][i], single["router_weight"][0], atol=1e-6)
+      assert batched["head"][i] == single["head"][0]
+    if traces is None:
+      traces = p.trace_count
+    assert p.trace_count == traces  # the second and third router reuse both programs
 
 
 def test_one_program_per_backend():

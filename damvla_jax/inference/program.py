@@ -71,10 +71,10 @@ class InferenceFn:
     (typed keys, or their raw uint32[B, 2] key data, which the host can make without JAX ops).
 
     Returns dict(actions float32[B, H, A] un-normalised, normalized_actions [B, H, A] in [-1, 1],
-    router_weight float32[B], head int32[B] (0 arm, 1 gripper)). At B = 1 damvla.predict's
-    lax.cond runs only the routed head; at B > 1 the heads' part is vmapped over examples so
-    each draws its noise from its own key (batched == single) and takes its own routed head's
-    output.
+    router_weight float32[B], head int32[B] (0 arm, 1 gripper)). Each example runs only its
+    routed head, on noise from its own key, so a batch gives each example the chunk a batch of
+    one gives it (damvla.predict_from_latents: a lax.cond at B = 1, the batch split between the
+    heads in static-size groups at B > 1).
     """
     params = self.model_params(params)
     lat = self.model.apply({"params": params}, resize_images(images, self.image_size), tokens,
@@ -86,12 +86,7 @@ class InferenceFn:
     self.trace_count += 1  # Python side effect: runs once per trace, never per call
     if not jnp.issubdtype(keys.dtype, jax.dtypes.prng_key):
       keys = jax.random.wrap_key_data(keys)
-    run = lambda l, k: damvla.predict_from_latents(self.model, params, l, k, self.config)
-    if keys.shape[0] == 1:
-      out = run(lat, keys[0])
-    else:  # vmapped: a cond over examples runs both heads
-      one = lambda l, k: jax.tree.map(lambda v: v[0], run(jax.tree.map(lambda v: v[None], l), k))
-      out = jax.vmap(one)(lat, keys)
+    out = damvla.predict_from_latents(self.model, params, lat, keys, self.config)
     return dict(actions=postprocess_actions(out["actions"], q01, q99, identity),
                 normalized_actions=out["actions"], router_weight=out["router_weight"], head=out["head"])
 

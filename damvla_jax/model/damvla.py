@@ -111,31 +111,95 @@ def sample_head(model: DAMVLA, params, head: str, latents: dict, key, config, x_
                                unroll=model.layout.ddim_unroll)
 
 
-def predict(model: DAMVLA, params, image, tokens, token_mask, key, config):
-  """Inference (SPEC §1.7): one VLM forward, then only the routed head's DDIM loop.
+def predict(model: DAMVLA, params, image, tokens, token_mask, keys, config):
+  """Inference (SPEC §1.7): one VLM forward, then only the routed head's DDIM loop for each
+  example. keys: PRNG keys [B], one per example (its noise depends on its key alone, so a batch
+  gives each example the chunk a batch of one gives it).
 
   Returns dict(actions [B, H, A] normalised in [-1, 1], router_weight [B], head int[B]
-  (0 arm, 1 gripper)). With batch 1 the unrouted head is never run: a lax.cond picks the
-  routed head's program. With larger batches both heads run and each example takes its routed
-  head's output (as a vmapped batch-1 cond does).
+  (0 arm, 1 gripper)). See predict_from_latents for how a batch is split between the heads.
   """
   lat = model.apply({"params": params}, image, tokens, token_mask, method=DAMVLA.encode)
-  return predict_from_latents(model, params, lat, key, config)
+  return predict_from_latents(model, params, lat, keys, config)
 
 
-def predict_from_latents(model: DAMVLA, params, lat: dict, key, config):
-  """`predict` after the VLM: the route and the routed head's DDIM loop from `encode`'s
-  latents (params: the heads' subtrees suffice)."""
+def initial_noise(keys, config) -> jax.Array:
+  """x_T per example, float32[B, H, A]: row i is what a batch of one draws from keys[i]
+  (jax.random.normal(keys[i], (1, H, A))[0])."""
+  shape = (1, config.model.horizon, config.model.action_dim)
+  return jax.vmap(lambda k: jax.random.normal(k, shape)[0])(keys)
+
+
+# A head runs on its examples padded to the next of these fractions of the batch (plus 0: not
+# at all), so a program holds ROUTE_BUCKETS + 1 static sizes per head whatever the routes.
+ROUTE_BUCKETS = 4
+
+
+def route_group_sizes(batch: int, buckets: int = ROUTE_BUCKETS) -> tuple[int, ...]:
+  """The row counts a head can run on in a batch of `batch`, ascending: 0, then batch * k /
+  buckets rounded up for k = 1..buckets (32: 0, 8, 16, 24, 32; 3: 0, 1, 2, 3)."""
+  return tuple(sorted({-(-batch * k // buckets) for k in range(buckets + 1)}))
+
+
+def route_groups(route: jax.Array, buckets: int = ROUTE_BUCKETS):
+  """How a batch of B examples with heads `route` int[B] (0 arm, 1 gripper) is split.
+
+  Returns (order int[B]: the examples sorted by head, stable, so arm examples come first;
+  n_gripper: how many route to the gripper head; arm_index, gripper_index: which of
+  route_group_sizes(B) each head runs on, the smallest that holds its examples). In sorted
+  order the arm head runs on the first sizes[arm_index] rows, the gripper head on the last
+  sizes[gripper_index]; together at most B + B / buckets rows (both heads on every row: 2 B).
+  """
+  b = route.shape[0]
+  sizes = jnp.asarray(route_group_sizes(b, buckets), jnp.int32)
+  order = jnp.argsort(route, stable=True)
+  n_gripper = jnp.sum(route == router.GRIPPER).astype(jnp.int32)
+  index = lambda n: jnp.sum(sizes < n).astype(jnp.int32)  # the first size >= n
+  return order, n_gripper, index(b - n_gripper), index(n_gripper)
+
+
+def predict_from_latents(model: DAMVLA, params, lat: dict, keys, config):
+  """`predict` after the VLM: the route and only the routed head's DDIM loop for each example,
+  from `encode`'s latents (params: the heads' subtrees suffice); keys [B] as predict's.
+
+  Batch 1: a lax.cond runs the routed head. Batch B > 1: the examples are sorted by head
+  (route_groups), each head runs once, under a lax.switch over route_group_sizes, on the rows
+  of its examples padded to a static size (a head no example routes to does not run), and the
+  chunks go back to the examples' order. All of it is on the device: no host round trip, one
+  program per batch size.
+  """
   w = jax.nn.sigmoid(lat["router_logit"])
   b = lat["f_cog"].shape[0]
+  x_init = initial_noise(keys, config)
   if not config.ablation.dam:
-    actions = sample_head(model, params, SINGLE_HEAD, lat, key, config)
+    actions = sample_head(model, params, SINGLE_HEAD, lat, None, config, x_init=x_init)
     return dict(actions=actions, router_weight=w, head=jnp.zeros((b,), jnp.int32))
   route = router.route(lat["router_logit"])
-  x_init = jax.random.normal(key, (b, config.model.horizon, config.model.action_dim))
-  run = lambda h: sample_head(model, params, h, lat, key, config, x_init=x_init)
   if b == 1:
+    run = lambda h: sample_head(model, params, h, lat, None, config, x_init=x_init)
     actions = jax.lax.cond(route[0] == router.GRIPPER, lambda: run(GRIPPER_HEAD), lambda: run(ARM_HEAD))
-  else:
-    actions = jnp.where((route == router.GRIPPER)[:, None, None], run(GRIPPER_HEAD), run(ARM_HEAD))
-  return dict(actions=actions, router_weight=w, head=route)
+    return dict(actions=actions, router_weight=w, head=route)
+  order, n_gripper, arm_index, gripper_index = route_groups(route)
+  keys_used = ("f_cog", "f_cls", "f_reg")
+  sorted_lat = {k: lat[k][order] for k in keys_used}
+  sorted_x = x_init[order]
+
+  def rows(head: str, size: int, from_end: bool):
+    """The head's chunks for `size` sorted rows (the first, or the last), zeros elsewhere."""
+    def branch():
+      if size == 0:
+        return jnp.zeros_like(sorted_x)
+      sl = slice(b - size, b) if from_end else slice(0, size)
+      part = sample_head(model, params, head, {k: v[sl] for k, v in sorted_lat.items()}, None,
+                         config, x_init=sorted_x[sl])
+      pad = ((b - size, 0) if from_end else (0, b - size),) + ((0, 0),) * (part.ndim - 1)
+      return jnp.pad(part, pad)
+    return branch
+
+  sizes = route_group_sizes(b)
+  arm = jax.lax.switch(arm_index, [rows(ARM_HEAD, s, False) for s in sizes])
+  gripper = jax.lax.switch(gripper_index, [rows(GRIPPER_HEAD, s, True) for s in sizes])
+  is_gripper = (jnp.arange(b) >= b - n_gripper)[:, None, None]
+  sorted_actions = jnp.where(is_gripper, gripper, arm)
+  inverse = jnp.zeros((b,), jnp.int32).at[order].set(jnp.arange(b, dtype=jnp.int32))
+  return dict(actions=sorted_actions[inverse], router_weight=w, head=route)
