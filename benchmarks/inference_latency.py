@@ -4,7 +4,12 @@ Per config and batch size: compile time, median and p99 milliseconds per call of
 inference program (resize -> vision -> LLM -> router -> routed head's 10 DDIM steps with CFG ->
 un-normalise), timed on device (inputs already on device, `block_until_ready`), plus at batch 1
 the end-to-end time of `Policy.act_tokens` (host image in, numpy actions out). Throughput =
-batch * 1000 / median ms (chunks per second). "same in" times the call again with one key
+batch * 1000 / median ms (chunks per second). The batch's examples are the first B of one
+pool, so every batch size sees the same images; `--gripper-share=S` gives the router a random
+kernel and the bias that sends round(S * B) of the largest batch's examples to the gripper head
+(the policy runs each head only on the examples routed to it, so the time depends on the
+split; random params otherwise route every example to the gripper head). Each row records its
+split (`gripper_routes`). "same in" times the call again with one key
 buffer every time instead of a new one per call: on a GPU the two agree within noise (XLA does
 not re-record its CUDA graph when an input buffer moves).
 
@@ -14,6 +19,7 @@ Imports neither damvla_jax.data nor grain / tfds; the prompt is random token ids
 
   python benchmarks/inference_latency.py --configs=debug --iters=20                 # CPU check
   python benchmarks/inference_latency.py --configs=debug,vla_1b,bridge --batch-sizes=1,32
+  python benchmarks/inference_latency.py --configs=bridge --batch-sizes=32 --gripper-share=0.5
   python benchmarks/inference_latency.py --configs=bridge --config.model.attention=cudnn
   python benchmarks/inference_latency.py --configs=bridge --vlm-only --profile=/tmp/prof
 
@@ -38,6 +44,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 
 from damvla_jax import config as config_lib  # noqa: E402
 from damvla_jax import fileio  # noqa: E402
@@ -92,31 +99,62 @@ def init(config, param_dtype: str | None):
   return params, init_s
 
 
+def routed_params(config, params, share: float, images, tokens, mask, **policy_kw):
+  """(params whose router sends round(share * B) of these B examples to the gripper head, that
+  count): the router kernel random, its bias between the two router logits around that rank
+  (computed by a probe Policy of the same program layout, then dropped)."""
+  p = jax.tree.map(lambda x: x, params)
+  fc = p["router"]["fc"]["dense"]
+  fc["kernel"] = jax.random.normal(jax.random.key(1), fc["kernel"].shape, fc["kernel"].dtype)
+  probe = policy_lib.Policy(config, p, None, None, **policy_kw)
+  logit_fn = jax.jit(lambda q, im, tok, m: probe.model.apply(
+      {"params": probe._fn.model_params(q)}, program_lib.resize_images(im, probe.image_size), tok,
+      m, method=damvla.DAMVLA.encode)["router_logit"])
+  z = np.sort(np.asarray(logit_fn(probe.params, images, *probe.trim_tokens(tokens, mask)),
+                         np.float64))[::-1]  # descending: the gripper head takes logit >= 0
+  del probe
+  b, k = len(z), int(round(share * len(z)))
+  if not 0 <= k <= b:
+    raise ValueError(f"--gripper-share={share}: expected a value in [0, 1]")
+  if 0 < k < b and not z[k - 1] > z[k]:
+    raise ValueError(f"--gripper-share={share}: examples {k - 1} and {k} tie on the router logit")
+  bias = -(z[0] + 1.0) if k == 0 else -(z[-1] - 1.0) if k == b else -(z[k - 1] + z[k]) / 2
+  fc["bias"] = jnp.full(fc["bias"].shape, bias, fc["bias"].dtype)
+  return p, k
+
+
 def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters: int, warmup: int,
                  param_dtype: str | None, image_hw: tuple[int, int] | None, profile_dir: str = "",
                  compiler_options: dict | None = None, vlm_only: bool = False,
                  on_row=None, params=None, label: str = "", policy_only: bool = False,
-                 init_s: float = 0.0, quantize: str | None = None) -> list[dict]:
+                 init_s: float = 0.0, quantize: str | None = None,
+                 gripper_share: float | None = None) -> list[dict]:
   """Rows per batch size. `vlm_only`: the router and whole-VLM programs alone (the policy
   program is not compiled), timed and, with `profile_dir`, profiled. `on_row(row)` after each
-  row. `params`: already initialised ones (a --variant run shares one init)."""
+  row. `params`: already initialised ones (a --variant run shares one init). `gripper_share`:
+  see routed_params (None: the params' router as it is)."""
   config = config_lib.load_config(name, overrides)
   tag = f"{name}/{label}" if label else name
   if params is None:
     params, init_s = init(config, param_dtype)
   n_params = sum(int(x.size) for x in jax.tree.leaves(params))
   n_bytes = sum(int(x.size) * x.dtype.itemsize for x in jax.tree.leaves(params))
-  pol = policy_lib.Policy(config, params, None, None, compiler_options=compiler_options,
-                          quantize=quantize)
-  del params
   s = int(config.model.image_size)
   h, w = image_hw or (s, s)
+  # one pool of examples: batch b takes its first b, so every batch size sees the same ones
+  pool_images = np.random.default_rng(0).integers(0, 256, (max(batch_sizes), h, w, 3), dtype=np.uint8)
+  pool_prompt = random_prompt(config, max(batch_sizes))  # the full text field, as act_tokens takes it
+  policy_kw = dict(compiler_options=compiler_options, quantize=quantize)
+  if gripper_share is not None:
+    params, k = routed_params(config, params, gripper_share, pool_images, *pool_prompt, **policy_kw)
+    log(f"{tag}: router set to send {k} of {max(batch_sizes)} examples to the gripper head")
+  pol = policy_lib.Policy(config, params, None, None, **policy_kw)
+  del params
   dev = pol.device
   rows = []
   for b in batch_sizes:
-    rng = np.random.default_rng(b)
-    images_host = rng.integers(0, 256, (b, h, w, 3), dtype=np.uint8)
-    prompt = random_prompt(config, b)  # the full text field, as act_tokens takes it
+    images_host = pool_images[:b]
+    prompt = tuple(x[:b] for x in pool_prompt)
     tokens_host, mask_host = pol.trim_tokens(*prompt)  # and as act_tokens runs it
     images, tokens, mask = (jax.device_put(x, dev) for x in (images_host, tokens_host, mask_host))
     keys = [jax.device_put(jax.random.key_data(jax.random.split(jax.random.key(i), b)), dev)
@@ -132,9 +170,11 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
                                                       else pol.program_params)),
                vlm_only=vlm_only, params=n_params,
                param_gb=n_bytes / 1e9, param_dtype=param_dtype or "float32", image=f"{h}x{w}",
-               text_len=int(tokens_host.shape[1]), init_s=init_s, iters=iters)
+               text_len=int(tokens_host.shape[1]), init_s=init_s, iters=iters,
+               gripper_share=gripper_share)
     if not vlm_only:
       row["compile_s"] = call_times(lambda i: run(keys[0]), 1)[0]
+      row["gripper_routes"] = int(np.sum(np.asarray(run(keys[0])["head"]) == 1))
       log(f"{tag} b{b}: policy program compiled and run once in {row['compile_s']:.1f}s")
       call_times(lambda i: run(keys[1 + i]), warmup - 1)
       times = call_times(lambda i: run(keys[warmup + i]), iters)
@@ -191,7 +231,7 @@ def bench_config(name: str, overrides: list[str], batch_sizes: list[int], iters:
 def table(rows: list[dict]) -> str:
   head = (f"{'config':<16} {'staged':>6} {'batch':>5} {'params':>8} {'dtype':>8} {'compile s':>9} "
           f"{'median ms':>9} {'p99 ms':>8} {'same in':>7} {'e2e ms':>7} {'router ms':>9} "
-          f"{'VLM ms':>7} {'chunks/s':>9}")
+          f"{'VLM ms':>7} {'chunks/s':>9} {'gripper':>7}")
   lines = [head, "-" * len(head)]
   nan = float("nan")
   ms = lambda r, k, w: f"{r[k]:>{w}.2f}" if r.get(k) is not None else f"{'-':>{w}}"
@@ -202,7 +242,7 @@ def table(rows: list[dict]) -> str:
                  f"{r['param_dtype']:>8} {compile_s:>9.1f} {r.get('median_ms', nan):>9.2f} "
                  f"{r.get('p99_ms', nan):>8.2f} {r.get('same_inputs_median_ms', nan):>7.2f} "
                  f"{ms(r, 'e2e_median_ms', 7)} {ms(r, 'router_ms', 9)} {ms(r, 'vlm_ms', 7)} "
-                 f"{r.get('chunks_per_s', nan):>9.1f}")
+                 f"{r.get('chunks_per_s', nan):>9.1f} {r.get('gripper_routes', '-'):>7}")
   return "\n".join(lines)
 
 
@@ -226,6 +266,10 @@ def parser() -> argparse.ArgumentParser:
   p.add_argument("--vlm-only", action="store_true",
                  help="time (and with --profile, profile) the router and whole-VLM programs "
                       "alone; the policy program is not compiled")
+  p.add_argument("--gripper-share", type=float, default=None, metavar="S",
+                 help="a random router sending round(S * B) of the largest batch's B examples to "
+                      "the gripper head, the rest to the arm head (default: the params' router; "
+                      "random params send every example to the gripper head)")
   p.add_argument("--policy-only", action="store_true", help="at batch 1, skip the router and "
                  "whole-VLM programs (their compiles and timings)")
   p.add_argument("--variant", action="append", default=[], metavar="LABEL=ARGS",
@@ -289,7 +333,7 @@ def main(argv=None) -> list[dict]:
                      compiler_options(va.compiler_option), vlm_only=va.vlm_only,
                      on_row=add, params=params, label=label,
                      policy_only=va.policy_only, init_s=0.0 if label else init_s,
-                     quantize=va.quantize)
+                     quantize=va.quantize, gripper_share=va.gripper_share)
       except Exception as e:  # noqa: BLE001  (a failed variant must not lose the others)
         if not label:
           raise

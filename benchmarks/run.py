@@ -3,7 +3,7 @@
 A row is a script and its arguments (`--list` prints them all):
   train:*  benchmarks/train_throughput.py, the real jitted train step (step.Trainer)
   torch:*  benchmarks/torch_reference.py, the same shapes in PyTorch + transformers
-  infer:*  benchmarks/inference_latency.py, the policy at batch 1 (rows of one config share
+  infer:*  benchmarks/inference_latency.py, the policy at batch 1 or 32 (rows of one config share
            one process and one params init: each row then costs only its compile)
   aot:*    the deviceless compile for a GPU target (benchmarks/gpu_aot.py; the gpu-aot extra)
 Each record (`OUT/<row>.json`, and all of them in `OUT/results.json`, rewritten after every
@@ -113,6 +113,8 @@ ROWS = {
                           "GEMMs through cuBLASLt (bias / GELU epilogues)"),
     "infer:exhaustive": Row("infer", "--compiler-option=xla_gpu_exhaustive_tiling_search=true",
                             "the Triton GEMM autotuner tries every tile (a longer compile)"),
+    "infer:batch32": Row("infer", "--batch-sizes=32 --gripper-share=0.5",
+                         "the 7B policy at batch 32, 16 examples routed to each head"),
     "infer:debug": Row("infer", "--configs=debug --batch-sizes=1 --iters={iters} --policy-only",
                        "the debug config's policy (tiny; any backend)", base=False),
     "aot:train_h100": Row("aot_train", "--gpu-target=h100", "the defaults' train step compiled for an H100"),
@@ -126,7 +128,8 @@ PRESETS = {
     "train": ["train:defaults", "torch:compile_regional", "torch:eager_ckpt",
               "train:defaults_nocmdbuf", "torch:compile_regional_ckpt", "train:rolled",
               "train:mu_fp32", "train:dots"],
-    "infer": ["infer:defaults", "infer:fp8", "infer:xla", "infer:cublaslt", "infer:exhaustive"],
+    "infer": ["infer:defaults", "infer:fp8", "infer:batch32", "infer:xla", "infer:cublaslt",
+              "infer:exhaustive"],
     "aot": ["aot:train_h100", "aot:infer_h100", "aot:infer_fp8_h100", "aot:train_h200_b64"],
     "cpu": ["train:debug", "infer:debug"],
 }
@@ -266,7 +269,8 @@ def headline(kind: str, r: dict) -> dict:
                 compile_s=r.get("compile_s") or r.get("first_step_s"))
   if kind == "infer":
     keys = ("median_ms", "p99_ms", "min_ms", "same_inputs_median_ms", "e2e_median_ms",
-            "chunks_per_s", "compile_s", "n_args", "first_program_args", "text_len", "quantize")
+            "chunks_per_s", "compile_s", "n_args", "first_program_args", "text_len", "quantize",
+            "batch", "gripper_routes")
     out = {k: r.get(k) for k in keys}
     prof = r.get("profile")
     if prof:
