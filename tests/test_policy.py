@@ -212,6 +212,25 @@ def test_accelerator_program_acts_like_the_cpu_program(setup, on_accelerator):
     assert list(got["head"]) == list(want["head"])
   traces = fast.trace_count
   fast.act(images[0], INSTRUCTIONS[0])
+  # a batch split between the heads (the staged head program's sorted groups: 2 rows padded to
+  # 2, 1 to 1) equals its examples' batch-1 calls. The router's bias is set between the
+  # examples' logits, read from the staged programs' latents.
+  instr = [INSTRUCTIONS[0]] * 3
+  toks, mask = fast.trim_tokens(*fast.tokenize(instr))
+  dino_fn, vision_fn, llm_fn, _ = fast._fn.staged_jitted
+  p_dino, p_vision, p_llm, _ = fast.program_params
+  x, dino = dino_fn(p_dino, images)
+  f_rea = np.asarray(llm_fn(p_llm, vision_fn(p_vision, x, dino), toks, mask)["f_rea"], np.float64)
+  routed = _with_random_router(params)
+  z = np.sort(f_rea @ np.asarray(routed["router"]["fc"]["dense"]["kernel"], np.float64)[:, 0])
+  routed["router"]["fc"]["dense"]["bias"] = jnp.full((1,), -(z[0] + z[1]) / 2, jnp.float32)
+  mixed = P.Policy(cfg, routed, STATS, pol.tokenizer)
+  got = mixed.act_batch(images, instr, keys=keys)
+  assert sorted(got["head"]) == ["arm", "gripper", "gripper"], got["head"]
+  for i in range(3):
+    one = mixed.act_batch(images[i:i + 1], instr[:1], keys=keys[i:i + 1])
+    np.testing.assert_allclose(got["normalized_actions"][i], one["normalized_actions"][0], atol=1e-6)
+    assert got["head"][i] == one["head"][0]
   assert fast.trace_count == traces
   toks, mask = fast.tokenize(list(INSTRUCTIONS[:1]))
   np.testing.assert_allclose(fast.router_weight(images[:1], toks, mask),

@@ -1,7 +1,8 @@
 """The Policy front end: `act(image, instruction)` -> an un-normalised action chunk (SPEC §1.7).
 
   images uint8[B, H, W, 3] --resize--> [B, S, S, 3] --vision, LLM--> f_rea, f_cog, f_cls, f_reg
-    --router--> w --(only the routed head; lax.cond at batch 1)--> DDIM 10 steps with CFG 1.5
+    --router--> w --(each example only its routed head: a lax.cond at batch 1, the batch
+    sorted into one static-size group per head above it)--> DDIM 10 steps with CFG 1.5
     --> a in [-1, 1]^{16x7} --gripper binarised (< 0.5 -> 0), arm dims un-normalised--> actions
 
 A Policy holds the params converted to its program's layout (layout.program_params), the
