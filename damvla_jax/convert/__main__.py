@@ -8,6 +8,8 @@ import time
 
 import numpy as np
 
+from damvla_jax import cli
+from damvla_jax.convert.readers import ConversionError
 from damvla_jax.convert.store import read_info
 from damvla_jax.convert.weights import convert_to_dir
 
@@ -35,11 +37,13 @@ def main(argv: list[str] | None = None) -> int:
   args = ap.parse_args(rest)
   if name is None:
     ap.error("--config=NAME is required (the model the weights are converted for)")
-  config = config_lib.load_config(name, overrides)
+  config = config_lib.load_config_for_cli(ap.prog, name, overrides)
   t0 = time.time()
-  out = convert_to_dir(config, args.out, overwrite=args.overwrite, dinov2=args.dinov2,
-                       siglip=args.siglip, llama=args.llama, cogact=args.cogact, dtype=args.dtype,
-                       antialias=args.pos_resample == "bicubic_aa", eos_id=args.eos_id)
+  with cli.one_line_errors(ap.prog, ConversionError, ValueError, KeyError, OSError):
+    out = convert_to_dir(config, args.out, overwrite=args.overwrite, dinov2=args.dinov2,
+                         siglip=args.siglip, llama=args.llama, cogact=args.cogact,
+                         dtype=args.dtype, antialias=args.pos_resample == "bicubic_aa",
+                         eos_id=args.eos_id)
   info = read_info(out)
   n = sum(int(np.prod(s)) for s, _ in info["leaves"].values())
   print(f"wrote {len(info['leaves'])} leaves ({n / 1e6:.1f}M values) to {out} in {time.time() - t0:.0f}s")

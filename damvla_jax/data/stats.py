@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from damvla_jax import cli
 from damvla_jax.data import rlds, transforms
 from damvla_jax.fileio import atomic_write
 
@@ -127,17 +128,19 @@ def validate_stats(stats: dict, where: str = "stats") -> None:
 
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(description="Compute action statistics of an RLDS dataset (SPEC §2).")
+  p = argparse.ArgumentParser(prog="python -m damvla_jax.data.stats",
+                              description="Compute action statistics of an RLDS dataset (SPEC §2).")
   p.add_argument("--data-dir", required=True, help="root holding <name>/<version>/")
   p.add_argument("--dataset", required=True, help=f"registered dataset: {sorted(transforms.REGISTRY)}")
   p.add_argument("--split", default="train")
   p.add_argument("--out", required=True, help="output JSON file")
   p.add_argument("--cache-dir", default=None, help="stats cache (default ~/.cache/damvla_jax or $DAMVLA_CACHE)")
   a = p.parse_args(argv)
-  spec = transforms.get_spec(a.dataset)
-  ds = rlds.open_rlds(a.data_dir, spec.name, a.split, version=spec.version,
-                      aliases=(a.dataset, *spec.aliases))
-  stats, _, _ = load_or_compute(ds, spec, a.cache_dir)
+  with cli.one_line_errors(p.prog, rlds.RLDSError, ValueError, KeyError, OSError):
+    spec = transforms.get_spec(a.dataset)
+    ds = rlds.open_rlds(a.data_dir, spec.name, a.split, version=spec.version,
+                        aliases=(a.dataset, *spec.aliases))
+    stats, _, _ = load_or_compute(ds, spec, a.cache_dir)
   atomic_write(Path(a.out), json.dumps(stats, indent=2))
   print(f"{spec.name} {ds.version} {a.split}: {stats['num_trajectories']} trajectories, "
         f"{stats['num_transitions']} transitions -> {a.out}")
