@@ -38,7 +38,8 @@ def test_ema_follows_its_recurrence_and_is_what_the_checkpoint_serves(tmp_path):
   assert any(np.abs(got[k] - _flat(state.params)[k]).max() > 1e-6 for k in got)  # not a copy
   assert state.eval_params is state.ema
   ckpt = checkpoints.Checkpointer(str(tmp_path), keep=1)
-  ckpt.save(3, state, data_state={"step": 3}, assets={})
+  ckpt.save(3, state, data_state={"step": 3},
+            assets=checkpoints.make_assets(trainer.config.to_dict(), None))  # as train.py does
   ckpt.close()
   served = _flat(checkpoints.load_inference_params(str(tmp_path)))
   for k in got:
@@ -54,7 +55,7 @@ def test_no_ema_by_default_and_bad_decay_is_refused():
   trainer = _trainer()
   state = trainer.init(jax.random.key(0))
   assert state.ema is None and state.eval_params is state.params
-  with pytest.raises(ValueError, match="optim.ema_decay must be in"):
+  with pytest.raises(ValueError, match=r"optim.ema_decay=1.0: expected a value in \[0, 1\)"):
     _trainer("--config.optim.ema_decay=1.0")
   d = step_lib.ema_decay(config_lib.load_config("debug", ["--config.optim.ema_decay=0.999"]),
                          jnp.asarray(10_000))
