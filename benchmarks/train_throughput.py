@@ -47,6 +47,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from damvla_jax import batch as batch_lib  # noqa: E402
 from damvla_jax import config as config_lib  # noqa: E402
 from damvla_jax import flops as flops_lib  # noqa: E402
+from damvla_jax import lora as lora_lib  # noqa: E402
 from damvla_jax import losses, sharding, step as step_lib  # noqa: E402
 from damvla_jax.model import attention  # noqa: E402
 
@@ -153,11 +154,15 @@ def run(name: str, overrides: list[str], args) -> dict:
     xla_cfg = config
   else:
     xla_cfg = config_lib.load_config(name, overrides + ["--config.model.attention=xla"])
-  model_x = step_lib.damvla.build_model(xla_cfg)
+  model_x = step_lib.damvla.build_model(xla_cfg, lora_lib.train_layout(xla_cfg))
   spec = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in batch_lib.batch_spec(config).items()}
+  whole = trainer.abstract_state.params  # a LoRA run's: the frozen base and what trains
+  if trainer.lora:
+    whole = lora_lib.combine(trainer.abstract_state.frozen, whole)
+    result["frozen_params"] = step_lib.count_params(trainer.abstract_state.frozen)
   traced = flops_lib.jaxpr_matmul_flops(
       lambda p, bt: losses.compute_loss(model_x, p, bt, jax.random.key(0), xla_cfg)[0],
-      trainer.abstract_state.params, spec)
+      whole, spec)
   causal_extra = flops_lib.forward_flops(config, causal_full=True)["total"] - fwd["total"]
   print(f"params {n_params / 1e9:.3f}B; traced forward dots {traced / 1e12:.3f} TFLOP vs analytic "
         f"{fwd['total'] / 1e12:.3f} (+{causal_extra / 1e12:.3f} masked causal half) "

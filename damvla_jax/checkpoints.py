@@ -1,9 +1,11 @@
 """Orbax checkpoints as separate items (openpi's layout), so a policy loads without the optimizer.
 
   WORKDIR/checkpoints/<step>/
-    state/    the full TrainState (step, params, optimizer state)      -> resume
+    state/    the TrainState (step, params, optimizer state; a LoRA run's frozen base is not
+              stored: its config's init_from names it)                 -> resume
     params/   the params a policy runs (fp32, state.params' tree; their EMA -> inference / init_from
-              when optim.ema_decay > 0)
+              when optim.ema_decay > 0; a LoRA run's: adapters and the fully trained params,
+              merged with the base at load, damvla_jax.lora.load_merged)
     assets/   config.json (resolved config), dataset_statistics.json,
               tokenizer.model (when config.data.tokenizer names a file) -> policy / serving
     data/     process_<i>-of-<n>.json: each process's data-iterator state -> exact resume
@@ -200,15 +202,17 @@ class Checkpointer:
   def save(self, step: int, state, *, data_state: Any, assets: Mapping[str, bytes]) -> None:
     """Starts an async save of step `step`; returns once device arrays are copied off device."""
     self.manager.save(step, args=ocp.args.Composite(**{
-        STATE: ocp.args.StandardSave(state),
+        STATE: ocp.args.StandardSave(state.stored),
         PARAMS: ocp.args.StandardSave(state.eval_params),
         ASSETS: FilesSave(assets),
         DATA: ProcessJsonSave(data_state),
     }), force=True)
 
   def restore(self, step: int, abstract_state):
-    """(state, data_state) of `step`, `abstract_state` = ShapeDtypeStructs with shardings. A
-    stored array whose shape differs from the model's is an error naming it and both shapes."""
+    """(state, data_state) of `step`, `abstract_state` = ShapeDtypeStructs with shardings (its
+    `stored` part is read: a LoRA state comes back without its frozen base). A stored array
+    whose shape differs from the model's is an error naming it and both shapes."""
+    abstract_state = abstract_state.stored
     item = os.path.join(self.directory, str(step), STATE)
     meta = ocp.StandardCheckpointer().metadata(item)
     check_shapes(getattr(meta, "item_metadata", meta), abstract_state, item)

@@ -16,6 +16,7 @@ import importlib
 import importlib.util
 import math
 import os
+import re
 import sys
 from typing import Any, Mapping, Sequence
 
@@ -151,6 +152,19 @@ def base_config() -> ConfigDict:
                             # warmed up: step.ema_decay); checkpoints' params/ item, which
                             # policies and init_from read, is then the EMA.
                             ema_decay=0.0))
+
+  # LoRA fine-tuning (damvla_jax/lora.py; configs/finetune_lora.py). rank > 0: low-rank adapters
+  # W + (alpha / rank) A B on the projections whose kernel paths match `targets` (a regex over
+  # '/'-joined param paths; the LLM's and the towers' attn/{q,k,v,o} and mlp/{gate,up,down}).
+  # They train, with the params matching `train` in full (heads, router, projector, the two
+  # latent tokens); every other param is frozen, held once in model.dtype and never
+  # checkpointed: checkpoints hold what trains, and init_from names the base ("" = the seed's
+  # random init).
+  c.lora = ConfigDict(dict(
+      rank=0, alpha=16.0,
+      targets=r"^llm/.*/(attn/(q|k|v|o)|mlp/(gate|up|down))/dense/kernel$",
+      train=r"^(router|arm_head|gripper_head|action_head|vision/projector)/"
+            r"|^llm/(reasoning|cognition)_token$"))
 
   # Data (SPEC §2).
   d = c.data = ConfigDict()
@@ -318,6 +332,19 @@ def validate(config: ConfigDict) -> ConfigDict:
     if config.model.image_size % patch:
       raise ValueError(f"config.model.image_size={config.model.image_size}: expected a multiple "
                        f"of model.{tower}.patch_size={patch}")
+  need("lora.rank", lambda v: v >= 0 and float(v).is_integer(), "an int >= 0 (0 = off)")
+  if config.lora.rank:
+    need("lora.alpha", lambda v: v > 0, "a finite scale numerator > 0 (the scale is alpha / rank)")
+    for key in ("lora.targets", "lora.train"):
+      try:
+        re.compile(get(key))
+      except (re.error, TypeError) as e:
+        raise ValueError(f"config.{key}={get(key)!r}: expected a regex over param paths ({e})") from None
+    if config.optim.freeze:
+      raise ValueError(f"config.optim.freeze={config.optim.freeze!r}: expected '' with "
+                       "lora.rank > 0 (lora.train names what trains besides the adapters)")
+    if config.replicas != 1:
+      raise ValueError(f"config.replicas={config.replicas}: expected 1 with lora.rank > 0")
   hidden = config.model.projector_hidden
   if not all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden):
     raise ValueError(f"config.model.projector_hidden={hidden!r}: expected a tuple of ints >= 1")

@@ -18,6 +18,7 @@ import flax.linen as nn
 import optax
 
 from damvla_jax import batch as batch_lib
+from damvla_jax import lora as lora_lib
 from damvla_jax import losses, sharding
 from damvla_jax.tree_paths import path_keys, path_str
 from damvla_jax.model import damvla, params as params_lib
@@ -31,11 +32,20 @@ class TrainState:
   params: Any
   opt_state: Any
   ema: Any = None  # exponential moving average of params (optim.ema_decay > 0), else None
+  # A LoRA run (config.lora): `params` holds what trains (adapters and the fully trained
+  # params), `frozen` the rest of the model in model.dtype; None otherwise.
+  frozen: Any = None
 
   @property
   def eval_params(self):
-    """The params a policy should run: the EMA when training keeps one."""
+    """The params a policy should run: the EMA when training keeps one (a LoRA run's: what
+    trains, which lora.load_merged merges with the base)."""
     return self.params if self.ema is None else self.ema
+
+  @property
+  def stored(self) -> "TrainState":
+    """What a checkpoint's state item holds: all but the frozen base (re-read on resume)."""
+    return self.replace(frozen=None)
 
 
 def ema_decay(config, step: jax.Array) -> jax.Array:
@@ -73,6 +83,12 @@ def learning_rate(config):
   if o.warmup_steps > 0:
     return optax.linear_schedule(0.0, o.lr, o.warmup_steps)
   return optax.constant_schedule(o.lr)
+
+
+def cast_floats(tree, dtype):
+  """Every float leaf of `tree` (boxed leaves stay boxed) in `dtype`."""
+  dt = jnp.dtype(dtype)
+  return jax.tree.map(lambda x: x.astype(dt) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
 
 
 def trainable_mask(params, freeze: str):
@@ -220,10 +236,13 @@ class Trainer:
   def __init__(self, config, mesh):
     self.config, self.mesh = config, mesh
     self.replicas = int(config.replicas)
-    self.model = damvla.build_model(config)
+    self.lora = lora_lib.uses_lora(config)
+    self.model = damvla.build_model(config, lora_lib.train_layout(config))
     # Init builds the same params with every scan rolled: unrolling only changes the lowering
     # (config.py, scan_unroll), and an unrolled init program is minutes of XLA fusion work.
-    self.init_model = damvla.build_model(rolled_config(config))
+    rolled = rolled_config(config)
+    self.init_model = damvla.build_model(rolled, lora_lib.train_layout(rolled))
+    self.adapted = ", ".join(self.model.layout.lora_targets)
     self._init_params = params_lib.model_init(self.init_model, config, boxed=True)
     self.tx = make_optimizer(config)
     with sharding.use_mesh(mesh):
@@ -240,6 +259,12 @@ class Trainer:
       self.abstract_state = jax.tree.map(
           lambda a: jax.ShapeDtypeStruct((self.replicas,) + a.shape, a.dtype), self.abstract_run_state)
     self.state_shardings = nn.logical_to_mesh_sharding(logical, mesh, sharding.RULES)
+    # The checkpoint layout's params of one run (what init_from is read onto) and shardings.
+    base_logical = lora_lib.split_adapters(nn.get_partition_spec(params))[1]
+    self.base_shardings = nn.logical_to_mesh_sharding(base_logical, mesh, sharding.RULES)
+    self.abstract_base_params = jax.tree.map(
+        lambda a, sh: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh),
+        lora_lib.split_adapters(nn.meta.unbox(params))[1], self.base_shardings)
     self.batch_sharding = sharding.batch_sharding(mesh)
     self.init = jax.jit(self._init, out_shardings=self.state_shardings)
     self.train_step = jax.jit(self._train_step,
@@ -249,9 +274,13 @@ class Trainer:
 
   # -- init -------------------------------------------------------------------------------
   def _new_state(self, params):
+    frozen = None
+    if self.lora:
+      params, frozen = lora_lib.split_params(params, self.config)
+      frozen = cast_floats(frozen, self.config.model.dtype)
     ema = jax.tree.map(lambda p: p, params) if uses_ema(self.config) else None
     return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=self.tx.init(params),
-                      ema=ema)
+                      ema=ema, frozen=frozen)
 
   def _init_boxed(self, rng):
     return self._new_state(self._init_params(rng))
@@ -271,17 +300,40 @@ class Trainer:
 
   def init_from_params(self, params):
     """A fresh state (step 0, new optimiser state) around given params (e.g. converted weights;
-    with replicas, stacked on a leading replica axis)."""
+    with replicas, stacked on a leading replica axis). A LoRA run's params are the checkpoint
+    layout's (abstract_base_params); its adapters are drawn from config.seed."""
+    if self.lora:
+      def new(p, rng):
+        with sharding.use_mesh(self.mesh):
+          adapters = lora_lib.split_adapters(nn.meta.unbox(self._init_params(rng)))[0]
+          return nn.meta.unbox(self._new_state(lora_lib.combine(p, adapters)))
+      return jax.jit(new, in_shardings=(self.base_shardings, None),
+                     out_shardings=self.state_shardings)(params, jax.random.key(self.config.seed))
     new = self._new_state if self.replicas == 1 else jax.vmap(self._new_state)
     return jax.jit(new, in_shardings=(self.state_shardings.params,),
                    out_shardings=self.state_shardings)(params)
 
+  def with_frozen(self, state, base=None):
+    """A LoRA run's restored `state` (checkpoints hold no frozen base) with its frozen params:
+    those of `base` (the checkpoint layout's params, init_from's), else the seed's init."""
+    cast = lambda f: cast_floats(f, self.config.model.dtype)
+    out = self.state_shardings.frozen
+    if base is None:
+      frozen = jax.jit(lambda k: cast(lora_lib.random_frozen(self.config, k)),
+                       out_shardings=out)(jax.random.key(self.config.seed))
+    else:
+      frozen = jax.jit(lambda p: cast(lora_lib.split_params(p, self.config)[1]),
+                       in_shardings=(self.base_shardings,), out_shardings=out)(base)
+    return state.replace(frozen=frozen)
+
   # -- step -------------------------------------------------------------------------------
-  def loss_and_grads(self, params, batch, rng, kernels=None):
+  def loss_and_grads(self, params, batch, rng, kernels=None, frozen=None):
     """(metrics, float32 grads of params). `kernels`: the optimizer state's stacked kernels in
     model.dtype (kernel_shadow), read by the forward in place of params' own; without them each
-    layer casts its float32 kernels where it uses them."""
-    loss = lambda p, *args: losses.compute_loss(self.model, p, *args)
+    layer casts its float32 kernels where it uses them. `frozen`: a LoRA run's frozen params,
+    joined to params for the forward (no gradient)."""
+    whole = (lambda p: p) if frozen is None else (lambda p: lora_lib.combine(frozen, p))
+    loss = lambda p, *args: losses.compute_loss(self.model, whole(p), *args)
     grad_fn = jax.value_and_grad(loss, has_aux=True)
     p = params if kernels is None else with_stacked_kernels(params, kernels)
     (_, metrics), grads = grad_fn(p, batch, rng, self.config)
@@ -304,13 +356,14 @@ class Trainer:
         batch = dict(batch, image=batch_lib.random_shift(
             batch["image"], jax.random.fold_in(rng, SHIFT_STREAM), self.config.data.shift_pad))
       kernels = state.opt_state.kernels if isinstance(state.opt_state, KernelShadowState) else None
-      metrics, grads = self.loss_and_grads(state.params, batch, rng, kernels)
+      metrics, grads = self.loss_and_grads(state.params, batch, rng, kernels, state.frozen)
       updates, opt_state = self.tx.update(grads, state.opt_state, state.params)
       params = optax.apply_updates(state.params, updates)
       metrics["grad_norm"] = optax.tree.norm(grads)
       metrics["lr"] = learning_rate(self.config)(state.step)
       ema = None if state.ema is None else update_ema(state.ema, params, ema_decay(self.config, state.step))
-      return TrainState(step=state.step + 1, params=params, opt_state=opt_state, ema=ema), metrics
+      return TrainState(step=state.step + 1, params=params, opt_state=opt_state, ema=ema,
+                        frozen=state.frozen), metrics
 
   def put_batch(self, batch: dict):
     """Single-process: places a host batch onto the mesh, batch axis over (data, fsdp)."""

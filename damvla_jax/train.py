@@ -27,6 +27,7 @@ from damvla_jax import checkpoints as ckpt_lib
 from damvla_jax import config as config_lib
 from damvla_jax import compile_cache, distributed, fileio, logging_utils, sharding
 from damvla_jax import step as step_lib
+from damvla_jax.convert.store import load_init_params
 
 # Fields that may change between runs in one workdir (loop length, logging, the mesh layout:
 # orbax restores onto any mesh; where the data and caches live; how the same params and math
@@ -143,6 +144,9 @@ def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | Non
            f"{distributed.describe()}")
   if start is not None:
     state, data_state = restore_state(ckpt, start, trainer, abstract_state)
+    if trainer.lora:  # checkpoints hold what trains: the frozen base is read again
+      state = trainer.with_frozen(state, init_params(config, trainer, abstract_state)
+                                  if config.init_from else None)
     data_iter.set_state(data_state)
     log.info(f"resumed from {ckpt.directory}/{start} (data iterator at {_short(data_state)})")
   elif config.init_from:
@@ -154,7 +158,9 @@ def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | Non
     record_config(workdir, config)
   start = start or 0
   runs = f" per run x {trainer.replicas} replicas (seeds {config.seed}..{config.seed + trainer.replicas - 1})"
-  log.info(f"params: {step_lib.count_params(state.params) // trainer.replicas:,}"
+  frozen = (f" trained ({trainer.adapted}), {step_lib.count_params(state.frozen):,} frozen"
+            if trainer.lora else "")
+  log.info(f"params: {step_lib.count_params(state.params) // trainer.replicas:,}{frozen}"
            f"{runs if trainer.replicas > 1 else ''}; training steps {start + 1}..{config.num_steps}")
   evaluator = make_evaluator(config, dataset_statistics, tokenizer_file, log)
 
@@ -323,7 +329,7 @@ def init_params(config, trainer, abstract_state):
   """--config.init_from's params on the state's shardings; with replicas, each replica's
   (the leaves init_from lacks are initialised from that replica's seed)."""
   if trainer.replicas == 1:
-    return load_init_params(config.init_from, abstract_state.params, config)
+    return load_init_params(config.init_from, trainer.abstract_base_params, config)
   runs = []
   for r in range(trainer.replicas):
     run_config = config.copy_and_resolve_references()
@@ -332,19 +338,6 @@ def init_params(config, trainer, abstract_state):
     runs.append(load_init_params(config.init_from, trainer.abstract_run_state.params, run_config))
   stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *runs)
   return jax.device_put(stacked, trainer.state_shardings.params)
-
-
-def load_init_params(path: str, abstract_params, config):
-  """Params for --config.init_from: a damvla-jax checkpoint, else converted weights (damvla_jax.convert)."""
-  if ckpt_lib.is_checkpoint(path):
-    return ckpt_lib.load_inference_params(path, abstract_params=abstract_params)
-  try:
-    from damvla_jax.convert import store as convert
-  except ImportError as e:
-    raise SystemExit(f"--config.init_from={path!r}: not a damvla-jax checkpoint, and "
-                     f"damvla_jax.convert (converted weights) is not available: {e}") from None
-  # Converted leaves onto our shardings; leaves the checkpoint lacks get the model's own init.
-  return convert.load_params(path, abstract_params, config=config, seed=config.seed)
 
 
 def make_evaluator(config, dataset_statistics, tokenizer_file, log):

@@ -192,6 +192,15 @@ def merge_params(base, loaded: dict):
   return out
 
 
+def load_init_params(path: str, abstract_params, config):
+  """Params for --config.init_from=PATH: a damvla-jax checkpoint's params item, else converted
+  weights (load_params: leaves the directory lacks get the model's own init from config.seed)."""
+  from damvla_jax import checkpoints as ckpt_lib
+  if ckpt_lib.is_checkpoint(path):
+    return ckpt_lib.load_inference_params(path, abstract_params=abstract_params)
+  return load_params(path, abstract_params, config=config, seed=config.seed)
+
+
 def init_state_from(trainer, directory: str):
   """Trainer state for `--config.init_from=DIR`: converted leaves + fresh init of the rest,
   a new optimiser state (Trainer.init_from_params)."""

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from damvla_jax import config as config_lib
+from damvla_jax import lora as lora_lib
 from damvla_jax.lru import LRUCache
 from damvla_jax.inference.actions import (ActionEnsembler, SimPolicy, ensemble_horizon_for,
                                           resolve_stats)
@@ -171,7 +172,9 @@ class Policy:
     checkpoint's config for inference, e.g. ["--config.model.attention=xla"]; kwargs go to
     Policy (quantize="fp8", unnorm_key, ensemble_horizon, ...). A config.json written before
     fields were removed loads without them (config.stored_config). `replica` picks one run
-    of a checkpoint that trained several side by side (config.replicas; default 0).
+    of a checkpoint that trained several side by side (config.replicas; default 0). A LoRA
+    run's checkpoint (config.lora.rank > 0) loads its adapters merged into the base its
+    config.init_from names (lora.load_merged); a merged one (lora.write_merged) loads as any.
     """
     from damvla_jax import checkpoints as ckpt_lib
     assets = ckpt_lib.load_assets(path, step=step)
@@ -183,8 +186,11 @@ class Policy:
     dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev), abstract)
     try:
-      params = ckpt_lib.load_inference_params(path, step=assets["step"], abstract_params=abstract,
-                                              replica=replica)
+      if lora_lib.uses_lora(config):  # adapters + what trained in full, merged with the base
+        params = lora_lib.load_merged(path, config, step=assets["step"])
+      else:
+        params = ckpt_lib.load_inference_params(path, step=assets["step"], abstract_params=abstract,
+                                                replica=replica)
     except (ValueError, KeyError) as e:
       raise ValueError(f"{path}: the params do not match the model its config.json describes "
                        f"(config {config.name!r}): {e}") from e

@@ -49,21 +49,39 @@ class Dense(nn.Module):
   dtype: Dtype = jnp.float32
   kernel_init: Callable = default_kernel_init
   matmul: str = ""  # "" (dtype's dot) | "fp8"
+  lora_rank: int = 0
+  lora_alpha: float = 0.0
 
   @nn.compact
   def __call__(self, x):
     features = (self.features,) if isinstance(self.features, int) else tuple(self.features)
     bias_axes = self.kernel_axes[-len(features):] if self.kernel_axes else ()
     if self.matmul == "fp8":
+      if self.lora_rank:
+        raise ValueError("Dense: a LoRA adapter on an fp8 matmul (merge it first: lora.merge_lora)")
       return self._fp8(x, features, bias_axes)
     if self.matmul:
       raise ValueError(f"Dense matmul={self.matmul!r}; expected '' or 'fp8'")
-    return nn.DenseGeneral(
+    y = nn.DenseGeneral(
         features=features, axis=self.axis, use_bias=self.use_bias, dtype=self.dtype,
         param_dtype=jnp.float32,
         kernel_init=partitioned(self.kernel_init, self.kernel_axes),
         bias_init=partitioned(nn.initializers.zeros_init(), bias_axes),
         name="dense")(x)
+    if not self.lora_rank:
+      return y
+    n_in = len(self.axis) if isinstance(self.axis, tuple) else 1
+    in_axes = tuple(self.kernel_axes[:n_in]) if self.kernel_axes else (None,) * n_in
+    out_axes = tuple(self.kernel_axes[n_in:]) if self.kernel_axes else (None,) * len(features)
+    low = nn.DenseGeneral(
+        features=self.lora_rank, axis=self.axis, use_bias=False, dtype=self.dtype,
+        param_dtype=jnp.float32, kernel_init=partitioned(default_kernel_init, in_axes + (None,)),
+        name="lora_a")(x)
+    up = nn.DenseGeneral(
+        features=features, axis=-1, use_bias=False, dtype=self.dtype, param_dtype=jnp.float32,
+        kernel_init=partitioned(nn.initializers.zeros_init(), (None,) + out_axes),
+        name="lora_b")(low)
+    return y + jnp.asarray(self.lora_alpha / self.lora_rank, y.dtype) * up
 
   def _fp8(self, x, features, bias_axes):
     axis = (self.axis,) if isinstance(self.axis, int) else tuple(self.axis)
@@ -165,6 +183,9 @@ class Attention(nn.Module):
   implementation: str = "xla"
   fused_qkv: bool = False  # one [embed, 3, heads, head_dim] projection (quant.fuse_qkv's layout)
   matmul: str = ""  # Dense.matmul of the four projections
+  lora: tuple[str, ...] = ()  # the projections ("q", "k", "v", "o") with a LoRA adapter
+  lora_rank: int = 0
+  lora_alpha: float = 0.0
   dtype: Dtype = jnp.float32
 
   @nn.compact
@@ -172,8 +193,10 @@ class Attention(nn.Module):
     """x [B, S, D] -> [B, S, D], or [B, R, D] with `rows` (int [B, R]): only those rows' queries
     (keys and values still cover all S positions; causal means key j <= row)."""
     d = x.shape[-1]
-    dense = functools.partial(Dense, use_bias=self.use_bias, dtype=self.dtype, matmul=self.matmul)
+    dense = _dense_factory(self, self.lora)
     take = lambda t: take_rows(t, rows)
+    if self.fused_qkv and self.lora:
+      raise ValueError("Attention: LoRA adapters on a fused q/k/v projection (inference's layout)")
     if self.fused_qkv:
       if self.num_kv_heads != self.num_heads:
         raise ValueError(f"fused_qkv needs as many kv heads as heads, got {self.num_kv_heads} "
@@ -198,18 +221,33 @@ class Attention(nn.Module):
     return checkpoint_name(out, "attn_out")
 
 
+def _dense_factory(module, lora: tuple[str, ...]):
+  """Dense(features, name=NAME, ...) with `module`'s bias, dtype and matmul, and a LoRA adapter
+  of module.lora_rank where NAME is in `lora`."""
+  def make(features, *, name, **kw):
+    rank = module.lora_rank if name in lora else 0
+    return Dense(features, use_bias=module.use_bias, dtype=module.dtype, matmul=module.matmul,
+                 lora_rank=rank, lora_alpha=module.lora_alpha if rank else 0.0, name=name, **kw)
+  return make
+
+
 class Mlp(nn.Module):
   hidden: int
   kind: str = "gelu"  # gelu | gelu_tanh | swiglu
   use_bias: bool = True
   matmul: str = ""  # Dense.matmul of the projections
   fused_gate_up: bool = False  # swiglu: one [embed, 2, hidden] projection (quant.fuse_gate_up)
+  lora: tuple[str, ...] = ()  # the projections ("gate", "up", "down") with a LoRA adapter
+  lora_rank: int = 0
+  lora_alpha: float = 0.0
   dtype: Dtype = jnp.float32
 
   @nn.compact
   def __call__(self, x):
     d = x.shape[-1]
-    dense = functools.partial(Dense, use_bias=self.use_bias, dtype=self.dtype, matmul=self.matmul)
+    dense = _dense_factory(self, self.lora)
+    if self.fused_gate_up and self.lora:
+      raise ValueError("Mlp: LoRA adapters on a fused gate/up projection (inference's layout)")
     if self.kind == "swiglu":
       if self.fused_gate_up:
         gu = dense((2, self.hidden), kernel_axes=("embed", None, "mlp"), name="gate_up")(x)
@@ -243,6 +281,10 @@ class Block(nn.Module):
   fused_qkv: bool = False
   fused_gate_up: bool = False  # Mlp.fused_gate_up
   matmul: str = ""  # Dense.matmul of every projection ("fp8": inference only)
+  # Projections with a LoRA adapter, "attn/q" ... "mlp/down" (Layout.adapters; train only)
+  lora: tuple[str, ...] = ()
+  lora_rank: int = 0
+  lora_alpha: float = 0.0
   dtype: Dtype = jnp.float32
 
   @nn.compact
@@ -255,18 +297,26 @@ class Block(nn.Module):
     h = Attention(num_heads=self.num_heads, num_kv_heads=self.num_kv_heads or self.num_heads,
                   head_dim=d // self.num_heads, use_bias=self.use_bias, use_rope=self.use_rope,
                   rope_theta=self.rope_theta, causal=self.causal, implementation=self.attention,
-                  fused_qkv=self.fused_qkv, matmul=self.matmul, dtype=self.dtype, name="attn")(
+                  fused_qkv=self.fused_qkv, matmul=self.matmul, dtype=self.dtype,
+                  lora=_local(self.lora, "attn"), lora_rank=self.lora_rank,
+                  lora_alpha=self.lora_alpha, name="attn")(
                       checkpoint_name(norm(name="norm1")(x), "norm_out"), positions, rows)
     x = take_rows(x, rows)
     if self.layerscale:
       h = h * self.param("ls1", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
     x = x + h
     h = Mlp(self.mlp_dim, kind=self.mlp, use_bias=self.use_bias, matmul=self.matmul,
-            fused_gate_up=self.fused_gate_up, dtype=self.dtype, name="mlp")(
+            fused_gate_up=self.fused_gate_up, dtype=self.dtype, lora=_local(self.lora, "mlp"),
+            lora_rank=self.lora_rank, lora_alpha=self.lora_alpha, name="mlp")(
                 checkpoint_name(norm(name="norm2")(x), "norm_out"))
     if self.layerscale:
       h = h * self.param("ls2", partitioned(nn.initializers.ones_init(), ("norm",)), (d,)).astype(h.dtype)
     return x + h
+
+
+def _local(names: tuple[str, ...], part: str) -> tuple[str, ...]:
+  """("attn/q", "mlp/up", ...) -> the names under `part` ("attn": ("q",))."""
+  return tuple(n.split("/", 1)[1] for n in names if n.startswith(part + "/"))
 
 
 def take_rows(t, rows):

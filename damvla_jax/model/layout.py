@@ -5,6 +5,10 @@ model.scan_unroll, every projection separate, float matmuls). The inference prog
 own from the trained config in one place (inference.layout.inference_layout): layer stacks
 unrolled into per-layer params, q / k / v fused, fp8 LLM projections. The params are converted
 to that layout at load (inference.layout.program_params); no user config field chooses it.
+
+A LoRA train program (damvla_jax/lora.py, config.lora) adds low-rank adapters to some
+projections (`lora_targets`): its param tree is the checkpoint layout's plus the adapters, and
+`lora.merge_lora` folds them back into the checkpoint layout's kernels.
 """
 
 from __future__ import annotations
@@ -29,10 +33,22 @@ class Layout:
   llm_matmul: str = ""
   # The DDIM sampler's loop unrolled (diffusion.ddim_sample).
   ddim_unroll: bool = False
+  # LoRA adapters of rank lora_rank (scale lora_alpha / lora_rank) on the projections named
+  # "TOWER/attn/q" ... "TOWER/mlp/down", TOWER one of llm, dino, siglip (lora.layout; training).
+  lora_targets: tuple[str, ...] = ()
+  lora_rank: int = 0
+  lora_alpha: float = 0.0
 
   def __post_init__(self):
     if self.llm_matmul not in ("", "fp8"):
       raise ValueError(f"Layout.llm_matmul={self.llm_matmul!r}; expected '' or 'fp8'")
+
+  def adapters(self, tower: str) -> dict:
+    """The Block fields (layers.Block: lora, lora_rank, lora_alpha) of `tower`'s adapters."""
+    names = tuple(t.split("/", 1)[1] for t in self.lora_targets if t.split("/", 1)[0] == tower)
+    if not names:
+      return {}
+    return dict(lora=names, lora_rank=self.lora_rank, lora_alpha=self.lora_alpha)
 
   @classmethod
   def of(cls, model_cfg) -> "Layout":

@@ -65,6 +65,7 @@ class Llama(nn.Module):
   fused_qkv: bool = False  # one q/k/v projection per layer (needs kv_heads == heads)
   fused_gate_up: bool = False  # one gate/up projection per layer (layers.Mlp.fused_gate_up)
   prune_last_layer: bool = True  # latents(): the last layer computes only the latent rows
+  adapters: Any = None  # the blocks' LoRA fields (Layout.adapters("llm")), or None
 
   def setup(self):
     self.embed = nn.Embed(self.vocab_size, self.width, dtype=self.dtype, param_dtype=jnp.float32,
@@ -73,7 +74,7 @@ class Llama(nn.Module):
                  norm="rmsnorm", norm_eps=self.norm_eps, mlp="swiglu", use_bias=False,
                  use_rope=True, rope_theta=self.rope_theta, causal=True,
                  attention=self.attention, matmul=self.matmul, fused_qkv=self.fused_qkv,
-                 fused_gate_up=self.fused_gate_up, dtype=self.dtype)
+                 fused_gate_up=self.fused_gate_up, dtype=self.dtype, **(self.adapters or {}))
     self.layers = Stack(self.depth, block, scan=self.scan, remat=self.remat, scan_unroll=self.scan_unroll)
     self.final_norm = Norm("rmsnorm", eps=self.norm_eps, dtype=self.dtype)
     if self.lm_head:
@@ -129,5 +130,5 @@ def make_llm(model_cfg, lm_head: bool = False, layout: Layout | None = None) -> 
                dtype=_dtype(m.dtype), scan=lay.scan_layers, remat=m.remat, attention=m.attention,
                scan_unroll=lay.scan_unroll, matmul=lay.llm_matmul, fused_qkv=fuses_qkv(m, lay),
                fused_gate_up=lay.fused_gate_up,
-               prune_last_layer=bool(l.prune_last_layer),
+               prune_last_layer=bool(l.prune_last_layer), adapters=lay.adapters("llm") or None,
                name="llm")

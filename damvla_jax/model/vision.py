@@ -53,6 +53,7 @@ class ViT(nn.Module):
   fused_qkv: bool = False  # one q/k/v projection per block (Layout.fused_qkv)
   remat: str = "none"
   attention: str = "xla"
+  adapters: Any = None  # the blocks' LoRA fields (Layout.adapters(tower name)), or None
 
   @nn.compact
   def __call__(self, x):  # x: float [B, S, S, 3], already normalised
@@ -76,7 +77,7 @@ class ViT(nn.Module):
       tokens = jnp.concatenate([prefix.astype(self.dtype), tokens], axis=1)
     block = dict(num_heads=self.heads, mlp_dim=self.mlp_dim, norm="layernorm", norm_eps=self.norm_eps,
                  mlp=self.act, use_bias=True, layerscale=self.layerscale, attention=self.attention,
-                 fused_qkv=self.fused_qkv, dtype=self.dtype)
+                 fused_qkv=self.fused_qkv, dtype=self.dtype, **(self.adapters or {}))
     tokens, _ = Stack(self.num_blocks, block, scan=self.scan, remat=self.remat,
                       scan_unroll=self.scan_unroll, name="blocks")(tokens)
     return dict(
@@ -102,7 +103,7 @@ def make_tower(tower_cfg, model_cfg, name: str, layout: Layout | None = None) ->
              layerscale=t.layerscale, act=t.act, norm_eps=t.norm_eps,
              dtype=_dtype(model_cfg.dtype), scan=lay.scan_layers, remat=model_cfg.remat,
              scan_unroll=lay.scan_unroll, attention=model_cfg.attention, fused_qkv=lay.fused_qkv,
-             name=name)
+             adapters=lay.adapters(name) or None, name=name)
 
 
 def normalize(image_u8: jax.Array, mean, std) -> jax.Array:
