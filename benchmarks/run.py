@@ -19,7 +19,7 @@ printed last.
   python benchmarks/run.py --rows=infer:debug --iters=3 --out=/tmp/bench   # CPU, under a minute
   python benchmarks/run.py --rows=train:defaults --row "remat_dots=train:--config.model.remat=dots"
 
-`--rows` takes row names and the presets train, infer, aot, cpu. `--row LABEL=KIND:ARGS` adds a
+`--rows` takes row names and the presets train, infer, aot, aot_lora, cpu. `--row LABEL=KIND:ARGS` adds a
 row of your own: KIND is a script key (train, torch, infer, aot_train, aot_infer) and ARGS are
 added to that script's base arguments (`KIND!:` leaves the base out). In ARGS, `NAME=value`
 sets an environment variable of that process and `NAME+=value` appends to it (XLA_FLAGS).
@@ -120,6 +120,16 @@ ROWS = {
                               "(an H100 cannot hold it)", batch=64),
     "aot:infer_h100": Row("aot_infer", "--gpu-target=h100", "the policy's program in one piece for an H100"),
     "aot:infer_fp8_h100": Row("aot_infer", "--gpu-target=h100 --quantize=fp8", "the same with FP8 LLM GEMMs"),
+    "aot:lora_h100": Row("aot_train", "--config=finetune_lora --config.model.llm.depth=8 --batch 8 "
+                         "--gpu-target=h100 " + NO_TRITON, "the finetune_lora train step (8 of 32 LLM "
+                         "layers, as it runs: unrolled) at batch 8 for an H100", base=False),
+    "aot:lora_h100_d4": Row("aot_train", "--config=finetune_lora --config.model.llm.depth=4 --batch 8 "
+                            "--gpu-target=h100 " + NO_TRITON, "the same with 4 LLM layers (with "
+                            "aot:lora_h100, the cost of one layer)", base=False),
+    "aot:lora_h100_rolled": Row("aot_train", "--config=finetune_lora --config.model.scan_unroll=false "
+                                "--batch 8 --gpu-target=h100 " + NO_TRITON, "the whole 32-layer "
+                                "finetune_lora step at batch 8, its scans rolled, for an H100",
+                                base=False),
 }
 # In order of value: a 10-minute device call fits the first few rows of train or infer.
 PRESETS = {
@@ -128,6 +138,7 @@ PRESETS = {
               "train:mu_fp32", "train:dots"],
     "infer": ["infer:defaults", "infer:fp8", "infer:xla", "infer:cublaslt", "infer:exhaustive"],
     "aot": ["aot:train_h100", "aot:infer_h100", "aot:infer_fp8_h100", "aot:train_h200_b64"],
+    "aot_lora": ["aot:lora_h100", "aot:lora_h100_d4", "aot:lora_h100_rolled"],
     "cpu": ["train:debug", "infer:debug"],
 }
 

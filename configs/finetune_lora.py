@@ -7,7 +7,7 @@ vision towers, the LLM's base weights and embedding) frozen and held once in bf1
       --config.init_from=CONVERTED_OR_CHECKPOINT_DIR \
       --config.data.data_dir=~/my_rlds --config.data.name=<registered dataset or mixture>
 
-The optimizer state covers only what trains (~0.5 B parameters of 7.6 B), and checkpoints hold
+The optimizer state covers only what trains (0.33 B parameters of 7.6 B), and checkpoints hold
 only that plus the config, whose init_from names the base: keep that directory. A policy loads
 the run directly (Policy.from_checkpoint merges the adapters into the base), or merge once:
   python -m damvla_jax.lora --checkpoint=DIR --out=MERGED_DIR
