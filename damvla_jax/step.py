@@ -326,6 +326,12 @@ class Trainer:
                        in_shardings=(self.base_shardings,), out_shardings=out)(base)
     return state.replace(frozen=frozen)
 
+  def policy_params(self, state):
+    """The ordinary params a policy of `state` runs (in-loop evaluation): its eval_params
+    (replica 0's where several train), a LoRA run's merged with its frozen base."""
+    params = state.eval_params if self.replicas == 1 else replica(state.eval_params, 0)
+    return lora_lib.merged_params(params, state.frozen, self.config) if self.lora else params
+
   # -- step -------------------------------------------------------------------------------
   def loss_and_grads(self, params, batch, rng, kernels=None, frozen=None):
     """(metrics, float32 grads of params). `kernels`: the optimizer state's stacked kernels in

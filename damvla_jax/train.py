@@ -197,8 +197,7 @@ def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | Non
       if is_log:
         log.log(step, {**last, **speed.rate()})
       if is_eval and evaluator is not None:  # replica 0's policy where several train
-        params = state.eval_params if trainer.replicas == 1 else step_lib.replica(state.eval_params, 0)
-        log.log(step, {f"eval/{k}": v for k, v in evaluator(params, step).items()})
+        log.log(step, {f"eval/{k}": v for k, v in evaluator(trainer.policy_params(state), step).items()})
       if is_save:
         if not bool(host(all_finite((state.params, state.ema)))):
           raise NonFiniteError(f"step {step}: parameters contain NaN/Inf; not checkpointed "
@@ -211,9 +210,8 @@ def train(config, workdir: str, *, overwrite: bool = False, stop_at: float | Non
         break
     final = None
     if finished and config.eval_final and evaluator is not None and step == config.num_steps:
-      params = state.eval_params if trainer.replicas == 1 else step_lib.replica(state.eval_params, 0)
       log.info(f"final evaluation: {config.eval_episodes} episodes per task")
-      final = evaluator(params, step, out=os.path.join(workdir, "eval", f"{step}.json"),
+      final = evaluator(trainer.policy_params(state), step, out=os.path.join(workdir, "eval", f"{step}.json"),
                         video_dir=os.path.join(workdir, "videos"))
       log.log(step, {f"eval/{k}": v for k, v in final.items()})
   finally:
@@ -239,9 +237,12 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 
 def config_differences(old: dict, new: dict) -> list[str]:
-  """Dotted keys whose values differ, ignoring MAY_DIFFER."""
+  """Dotted keys whose values differ, ignoring MAY_DIFFER (but init_from in a LoRA run: it
+  names the frozen base its checkpoints lack)."""
   a, b = _flat(old), _flat(new)
-  keep = lambda k: not any(k == p or k.startswith(p + ".") for p in MAY_DIFFER)
+  lora = bool(b.get("lora.rank"))
+  may = tuple(k for k in MAY_DIFFER if not (lora and k == "init_from"))
+  keep = lambda k: not any(k == p or k.startswith(p + ".") for p in may)
   return sorted(k for k in set(a) | set(b) if keep(k) and a.get(k, "<absent>") != b.get(k, "<absent>"))
 
 

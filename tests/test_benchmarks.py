@@ -34,7 +34,7 @@ def test_a_cpu_row_runs_through_the_driver_and_lands_in_a_record(tmp_path):
 
 def test_presets_expand_to_rows_and_base_infer_rows_share_one_process():
   values = dict(batch=32, steps=2, warmup=1, iters=3)
-  rows = run.select("train,infer,aot,cpu", ["mine=train:--config.model.remat=dots",
+  rows = run.select("train,infer,aot,aot_lora,cpu", ["mine=train:--config.model.remat=dots",
                                             "tiny=train!:--config=debug --batch 4 X_FLAG+=b"])
   assert [n for n, _ in rows][-2:] == ["mine", "tiny"] and len(rows) == len(run.ROWS) + 2
   procs = run.plan(rows, values)
@@ -46,6 +46,9 @@ def test_presets_expand_to_rows_and_base_infer_rows_share_one_process():
   by_name = {g[0][0]: g for g in procs}
   argv, env, _ = run.process_argv(by_name["aot:train_h200_b64"], values, "/o", profile=False)
   assert argv[argv.index("--batch") + 1] == "64" and "--gpu-target=h200" in argv
+  argv, env, _ = run.process_argv(by_name["aot:lora_h100_rolled"], values, "/o", profile=False)
+  assert "--config=finetune_lora" in argv and argv[argv.index("--batch") + 1] == "8"
+  assert "--config=bridge" not in argv and "--config.model.scan_unroll=false" in argv
   assert run.resolve_env(env)["XLA_FLAGS"].endswith("--xla_gpu_enable_triton_gemm=false")
   argv, env, _ = run.process_argv(by_name["tiny"], values, "/o", profile=True)
   assert argv[2:5] == ["--config=debug", "--batch", "4"] and "--config.model.llm.depth=8" not in argv

@@ -115,6 +115,19 @@ def test_state_trains_adapters_heads_and_router_only():
   assert moved("arm_head/final_proj/dense/kernel") and moved("router/fc/dense/kernel")
   same = jax.tree.map(lambda x, y: bool(np.array_equal(np.asarray(x), y)), state.frozen, before[1])
   assert all(jax.tree.leaves(same))
+  # In-loop evaluation runs the merged params: the checkpoint layout's tree, float32 kernels.
+  merged = leaves(trainer.policy_params(state))
+  assert set(merged) == set(leaves(params_lib.abstract_params(cfg)))
+  assert merged["llm/layers/layers/block/attn/q/dense/kernel"].dtype == jnp.float32
+
+
+def test_a_lora_run_refuses_another_base_on_resume():
+  from damvla_jax import train as train_lib
+  old = lora_config("--config.init_from=/weights/a").to_dict()
+  new = lora_config("--config.init_from=/weights/b").to_dict()
+  assert train_lib.config_differences(old, new) == ["init_from"]
+  full = lambda path: C.load_config("debug", [f"--config.init_from={path}"]).to_dict()
+  assert train_lib.config_differences(full("/weights/a"), full("/weights/b")) == []
 
 
 @pytest.fixture(scope="module")
