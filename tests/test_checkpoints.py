@@ -1,4 +1,4 @@
-"""issue 5: checkpoints survive kill -9 mid-save; the item codecs round-trip.
+"""Checkpoints survive kill -9 mid-save; the item codecs round-trip.
 
 The kill test is real: a training subprocess saves every step (async), we kill -9 it the
 moment an orbax temp directory (a save in progress) exists, then restore and re-run.

@@ -1,4 +1,4 @@
-"""Weight import (issue 4; SPEC §1.1, §1.2, §1.4): tiny random HF / CogACT models converted and
+"""Weight import (SPEC §1.1, §1.2, §1.4): tiny random HF / CogACT models converted and
 compared with our forward pass in float32 (max abs error <= 1e-4)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The LLaMA-2 tokenizer path (issue 4 item 3; SPEC §1.2 prompt): a tiny SentencePiece model
+"""The LLaMA-2 tokenizer path (SPEC §1.2 prompt): a tiny SentencePiece model
 trained here with LLaMA-2's trainer options gives the same ids through our Tokenizer as through
 SentencePiece itself (what the slow, sentencepiece-based LlamaTokenizer did: BOS + sp.encode)
 and through transformers' LlamaTokenizer loaded from the same `tokenizer.model`."""

@@ -1,4 +1,4 @@
-"""The analytic FLOP counter (damvla_jax/flops.py, issue 8) against a hand count and the
+"""The analytic FLOP counter (damvla_jax/flops.py) against a hand count and the
 dot_general FLOPs of the traced debug-config train forward / backward."""
 
 import jax

@@ -1,4 +1,4 @@
-"""issue 5: 2 processes x 4 CPU devices (jax.distributed over gloo, launched by
+"""2 processes x 4 CPU devices (jax.distributed over gloo, launched by
 launch/local_multiprocess.sh) train the same losses as 1 process x 8 devices."""
 
 import os

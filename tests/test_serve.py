@@ -1,4 +1,4 @@
-"""The policy server (issue 7 §3): msgpack-numpy wire format, handshake, health, malformed
+"""The policy server: msgpack-numpy wire format, handshake, health, malformed
 requests, concurrent clients batched, and the real CLI in a subprocess. Servers listen on
 localhost on free ports."""
 

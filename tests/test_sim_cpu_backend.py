@@ -1,4 +1,4 @@
-"""The C MuJoCo backend (sim.mujoco_rollout) against MJX (sim.rollout), issue 38.
+"""The C MuJoCo backend (sim.mujoco_rollout) against MJX (sim.rollout).
 
 Both backends run the scripted expert from the same reset keys: 8 envs x 40 steps at 56 px,
 env i on task i % 4 with failure mode MODES[i] (0 = the expert; 1 never closes, 2 drops after

@@ -1,4 +1,4 @@
-"""The tabletop suite (issue 6): scene vs SPEC §4, FK, renderer, scripted experts, success
+"""The tabletop suite: scene vs SPEC §4, FK, renderer, scripted experts, success
 checks, and the recorded dataset read back through the data pipeline.
 
 One rollout (16 envs: 4 tasks x {expert, never closes, drops after lifting, closes on

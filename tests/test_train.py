@@ -1,4 +1,4 @@
-"""issue 5: the train command on CPU (8 fake devices, debug config, synthetic data).
+"""The train command on CPU (8 fake devices, debug config, synthetic data).
 
 Every run is a real `python -m damvla_jax.train` subprocess (train_harness.py).
 """
