@@ -19,11 +19,6 @@ if "xla_force_host_platform_device_count" not in _flags:
   _flags += " --xla_force_host_platform_device_count=8"
 if "xla_cpu_enable_concurrency_optimized_scheduler" not in _flags:
   _flags += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
-# LLVM's optimisation level for the CPU programs the tests compile (the HLO passes still run):
-# at 0 the suite's compiles take ~40% less CPU and the longest-running test (300 train steps)
-# ~15% less in all, so the whole suite is faster; numerics tests compare programs built alike.
-if "xla_backend_optimization_level" not in _flags:
-  _flags += " --xla_backend_optimization_level=0"
 os.environ["XLA_FLAGS"] = _flags.strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 if "DAMVLA_TEST_JAX_CACHE" not in os.environ:
