@@ -502,12 +502,16 @@ def test_cli_writes_atomically(dirs, tmp_path, capsys):
   assert rc == 0 and (out / "params").is_dir()
   assert "init_from" in capsys.readouterr().out
   assert not [p for p in os.listdir(tmp_path) if ".tmp-" in p]
-  with pytest.raises(FileExistsError):
+  # Bad input is one line naming it, exit 2: an existing output, a source of another shape.
+  with pytest.raises(SystemExit) as e:
     convert_cli.main(["--config=debug", *over, f"--out={out}", f"--dinov2={d['dinov2']}"])
+  assert e.value.code == 2 and "exists (pass --overwrite)" in capsys.readouterr().err
   # A failed conversion leaves neither the output nor a temp folder behind.
   bad = tmp_path / "bad"
-  with pytest.raises(readers.ConversionError):
+  with pytest.raises(SystemExit) as e:
     convert_cli.main(["--config=debug", f"--out={bad}", f"--dinov2={d['dinov2']}"])
+  err = capsys.readouterr().err
+  assert e.value.code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
   assert not bad.exists() and not [p for p in os.listdir(tmp_path) if ".tmp-" in p]
   info = json.loads((out / "convert.json").read_text())
   assert info["leaves"]["vision/dino/pos_embed"] == [[1, 9, 40], "float32"]

@@ -101,7 +101,7 @@ def test_stats_cli_writes_issue_layout_and_caches(bridge, cache, tmp_path):
   assert stats_lib.dataset_hash(ds, transforms.FRACTAL) != stats_lib.dataset_hash(ds, transforms.BRIDGE)
 
 
-def test_stats_cache_is_keyed_by_the_shard_files(tmp_path):
+def test_stats_cache_is_keyed_by_the_shard_files(tmp_path, capsys):
   """A shard changed after its statistics were cached is read again (here: one flipped byte
   in a record's payload, same size, fails its checksum), not answered from the cache."""
   import os
@@ -120,8 +120,11 @@ def test_stats_cache_is_keyed_by_the_shard_files(tmp_path):
   data = bytearray(shard.read_bytes())
   data[len(data) // 2] ^= 0xFF
   shard.write_bytes(bytes(data))
-  with pytest.raises(Exception, match="checksum|crc|CRC"):
+  with pytest.raises(SystemExit) as e:  # one line naming the shard and the record, exit 2
     stats_lib.main(args)
+  assert e.value.code == 2
+  err = capsys.readouterr().err
+  assert "checksum mismatch in record" in err and shard.name in err and len(err.splitlines()) == 1
 
 
 def test_frames_chunks_pad_weights_and_instruction(bridge, cache):

@@ -163,8 +163,12 @@ def test_cogact_dit_loads_an_exported_head_and_matches_our_denoiser(tmp_path):
 # ------------------------------------------------------------------------------------------
 @struct.dataclass
 class Saved:
-  """What Checkpointer.save reads of a TrainState: a tree (the state item) and eval_params."""
+  """What Checkpointer.save reads of a TrainState: `stored` (the state item) and eval_params."""
   eval_params: dict
+
+  @property
+  def stored(self):
+    return self
 
 
 @pytest.fixture(scope="module")

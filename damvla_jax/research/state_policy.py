@@ -129,7 +129,9 @@ class StateSimPolicy(policy_lib.SimPolicy):
   """SimPolicy whose chunks come from the privileged state (obs state, object, target, task)."""
 
   def _predict(self, obs, key):
-    return self.fn(self.arrays, state_features(obs))
+    """(chunk, router weight): a state policy has no router, so the weight is 0 (arm head)."""
+    chunk = self.fn(self.arrays, state_features(obs))
+    return chunk, jnp.zeros(chunk.shape[:1], jnp.float32)
 
 
 def train_state_policy(config, *, steps: int = 3000, batch: int = 256, lr: float = 1e-3,
