@@ -10,6 +10,7 @@ import subprocess
 import time
 
 import numpy as np
+import pytest
 
 import jax
 
@@ -45,6 +46,7 @@ def _kill_during_save(workdir, timeout=240) -> tuple[list[str], list[int]]:
   return [n for n in os.listdir(ckpt_dir) if TMP_MARK in n], _complete_steps(ckpt_dir)
 
 
+@pytest.mark.slow
 def test_kill9_during_save_restores_last_complete(tmp_path):
   for _ in range(3):  # the rename may win the race with the kill; then try again
     wd = tmp_path / f"run{_}"

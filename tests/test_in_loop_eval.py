@@ -3,6 +3,7 @@ runs the debug DAM-VLA in the suite's rollout (here on the CPU: the C MuJoCo bac
 policy jitted and vmapped) and returns per-task success rates."""
 
 import numpy as np
+import pytest
 
 import jax
 
@@ -10,6 +11,8 @@ from damvla_jax import config as config_lib, logging_utils, train
 from damvla_jax import tokenizer as tok_lib
 from damvla_jax.inference import policy as policy_lib
 from damvla_jax.sim import tasks as sim_tasks
+
+pytestmark = pytest.mark.slow  # whole rollouts of a learned policy
 
 
 def test_in_loop_evaluator_runs_the_learned_policy_in_the_sim(tmp_path):

@@ -17,6 +17,8 @@ import jax.numpy as jnp
 from damvla_jax import batch as batch_lib
 from damvla_jax import checkpoints, config as config_lib, sharding, step as step_lib
 
+pytestmark = pytest.mark.slow  # several compiled train steps
+
 BASE = ["--config.model.dtype=bfloat16", "--config.model.remat=dots_attention_norms", "--config.batch_size=2"]
 
 

@@ -6,8 +6,11 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from train_harness import DEBUG, REPO, env, free_port, losses, metrics, run_train
+
+pytestmark = pytest.mark.slow  # two training processes
 
 STEPS = ["--config.num_steps=3", "--config.checkpoint_every=3"]
 

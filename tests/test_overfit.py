@@ -1,10 +1,13 @@
 """A few hundred steps on a fixed synthetic batch drive the loss well down."""
 
 import numpy as np
+import pytest
 
 import jax
 
 from damvla_jax import batch as B, config as C, sharding, step
+
+pytestmark = pytest.mark.slow  # 300 train steps
 
 
 def test_loss_falls_on_a_fixed_batch():

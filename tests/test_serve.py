@@ -175,6 +175,7 @@ def _free_port():
     return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_cli_serves_random_init_debug_model():
   """The CLI with its one opt-in, fp8 LLM GEMMs (--quantize=fp8), and a config override; the
   handshake names the program this backend runs and the text widths prompts are cut to."""
@@ -204,6 +205,7 @@ def test_cli_serves_random_init_debug_model():
     proc.wait(30)
 
 
+@pytest.mark.slow
 def test_warmup_compiles_every_batch_and_text_width(tmp_path):
   """serve.warmup compiles each batch bucket times each text width prompts are cut to
   (Policy.text_widths), so no request pays a compile."""

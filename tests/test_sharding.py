@@ -50,6 +50,7 @@ def test_same_loss_and_grads_on_every_mesh(reference, shape):
     np.testing.assert_allclose(g, r, rtol=1e-3, atol=1e-5, err_msg=jax.tree_util.keystr(path[0]))
 
 
+@pytest.mark.slow
 def test_train_step_on_mesh_matches_single_device(reference):
   """Two full optimizer steps (donated state) agree between (data=2, fsdp=4) and one device."""
   cfg, params, batch, _ = reference

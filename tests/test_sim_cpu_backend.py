@@ -38,6 +38,8 @@ import jax.numpy as jnp
 
 from damvla_jax.sim import experts, mujoco_rollout, rollout
 
+pytestmark = pytest.mark.slow  # MJX and C MuJoCo rollouts
+
 MODES = (0, 0, 0, 0, 1, 2, 3, 0)  # env i: task i % 4
 T, S, KEY = 40, 56, 2
 CHAOTIC = np.array([i % 4 == 0 and m == 0 or m == 3 for i, m in enumerate(MODES)])  # spoon, mode 3

@@ -22,6 +22,8 @@ import mujoco
 
 from damvla_jax.sim import experts, render, rollout, scene, tasks
 
+pytestmark = pytest.mark.slow  # MJX rollouts
+
 N_TASKS = len(tasks.TASKS)
 MODES = (0,) * N_TASKS + (1,) * N_TASKS + (2,) * N_TASKS + (3,) * N_TASKS  # env i: task i % 4, mode MODES[i]
 T = 40

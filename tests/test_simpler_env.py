@@ -118,6 +118,7 @@ def _mjx_frames_loop(policy, closed_loop: bool):
     assert int(env.step) == 3
 
 
+@pytest.mark.slow
 def test_wrapper_on_mjx_frames(policy):
   """Frames rendered from the MJX tabletop suite go through reset/step."""
   _mjx_frames_loop(policy, closed_loop=False)

@@ -14,6 +14,8 @@ import jax
 
 from train_harness import losses, metrics, run_train
 
+pytestmark = pytest.mark.slow  # every test runs the train command in a subprocess
+
 
 @pytest.fixture(scope="module")
 def two_step_run(tmp_path_factory):

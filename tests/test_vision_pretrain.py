@@ -12,6 +12,8 @@ from damvla_jax.convert import store
 from damvla_jax.research import vision_pretrain as vp
 from damvla_jax.sim import scene, tasks
 
+pytestmark = pytest.mark.slow  # renders and trains the towers
+
 
 @pytest.fixture(scope="module")
 def renders():
