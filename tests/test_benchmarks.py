@@ -7,11 +7,14 @@ import re
 import subprocess
 import sys
 
+import pytest
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(REPO, "benchmarks"))
 import run  # noqa: E402  (benchmarks/run.py)
 
 
+@pytest.mark.slow
 def test_a_cpu_row_runs_through_the_driver_and_lands_in_a_record(tmp_path):
   out = tmp_path / "bench"
   proc = subprocess.run([sys.executable, "benchmarks/run.py", "--rows=infer:debug", "--iters=2",

@@ -21,6 +21,7 @@ def _flat(tree):
   return {step_lib.path_str(p): np.asarray(x) for p, x in jax.tree_util.tree_leaves_with_path(tree)}
 
 
+@pytest.mark.slow
 def test_ema_follows_its_recurrence_and_is_what_the_checkpoint_serves(tmp_path):
   trainer = _trainer("--config.optim.ema_decay=0.5")
   state = trainer.init(jax.random.key(0))

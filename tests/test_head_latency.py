@@ -5,6 +5,7 @@ import os
 import sys
 
 import numpy as np
+import pytest
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +31,7 @@ def test_launch_count_grows_by_the_loop_body_per_iteration():
   assert any(op == "while" for op, _ in comps[entry])
 
 
+@pytest.mark.slow
 def test_head_bench_scanned_and_unrolled_agree():
   rows = [H.bench_head("debug", [], unroll=u, param_dtype="float32", batch=1, iters=1) for u in (False, True)]
   a, b = rows[0]["actions"], rows[1]["actions"]

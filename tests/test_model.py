@@ -141,6 +141,7 @@ def test_ablation_vt_removes_visual_tokens():
   assert jax.tree.structure(params["llm"]) == jax.tree.structure(full["llm"])
 
 
+@pytest.mark.slow
 def test_ablation_dam_is_the_single_head_baseline():
   cfg, model, params = make(["--config.ablation.dam=false"])
   assert "action_head" in params and "arm_head" not in params and "gripper_head" not in params

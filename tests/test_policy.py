@@ -346,6 +346,7 @@ def test_sim_policy_step_matches_act_and_ensembles(setup):
   np.testing.assert_array_equal(a1[:, 6], (want[:, 6] >= 0.5).astype(np.float32))  # re-binarised
 
 
+@pytest.mark.slow
 def test_from_checkpoint_round_trip(setup, tokenizer_path, tmp_path):
   """A real orbax checkpoint written by the training code's save path (Trainer init +
   Checkpointer.save with make_assets, as train.py does), loaded without the optimizer."""
@@ -531,6 +532,7 @@ def test_router_program_computes_only_the_llm_layers_up_to_f_rea(setup, on_accel
   assert missing == {1: (depth - 1) * per_layer, 2: (depth - 2) * per_layer}
 
 
+@pytest.mark.slow
 def test_text_field_is_cut_to_a_multiple_of_16_llm_positions(setup):
   """act_tokens cuts (or pads) the text field to the width that makes the LLM's sequence the
   next multiple of 16 holding the batch's longest prompt (debug: 16 vision tokens + 2 latents).

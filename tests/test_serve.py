@@ -88,6 +88,7 @@ def test_bucket_sizes():
   assert [serve.bucket_size(n, (1, 2, 4, 8)) for n in (1, 2, 3, 5, 8)] == [1, 2, 4, 8, 8]
 
 
+@pytest.mark.slow
 def test_handshake_act_and_health(server):
   with client_lib.PolicyClient("127.0.0.1", server.port) as c:
     meta = c.metadata

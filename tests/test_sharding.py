@@ -32,6 +32,7 @@ def reference():
   return cfg, params, batch, _loss_and_grads(trainer, params, batch)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shape", MESHES, ids=lambda s: "x".join(f"{k}{v}" for k, v in s.items()))
 def test_same_loss_and_grads_on_every_mesh(reference, shape):
   cfg, params, batch, (ref_metrics, ref_grads) = reference
@@ -68,6 +69,7 @@ def test_train_step_on_mesh_matches_single_device(reference):
   np.testing.assert_allclose(losses["mesh"], losses["one"], rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_fast_settings_give_the_reference_loss_and_grads_on_a_mesh(reference):
   """The bridge config's train-step settings (docs/training.md: bf16 with the automatic kernel
   shadow, remat dots_attention_norms, every scan unrolled, bf16 first moments), sharded over
