@@ -42,6 +42,13 @@ _HF_ACT = {"gelu": "gelu", "gelu_pytorch_tanh": "gelu_tanh", "gelu_new": "gelu_t
 HF_ACT_OF = {"gelu": "gelu", "gelu_tanh": "gelu_pytorch_tanh"}  # ours -> the HF name written
 
 
+def _check_hf_act(cfg: dict, ours: str, name: str, label: str) -> None:
+  """config.json's hidden_act (when given) must be the activation the configured tower runs."""
+  act = cfg.get("hidden_act")
+  if act is not None and _HF_ACT.get(act) != ours:
+    raise ConversionError(f"{label}/config.json: hidden_act={act!r} but {name}={ours!r}")
+
+
 def convert_hf_dinov2(src: TensorSource, w: ParamWriter, config, antialias: bool = True,
                       prefix: str = "vision/dino") -> None:
   """HF Dinov2WithRegistersModel -> vision/dino. CLS gets position row 0 folded in."""
@@ -61,9 +68,7 @@ def convert_hf_dinov2(src: TensorSource, w: ParamWriter, config, antialias: bool
                          "num_register_tokens": (t.num_registers, "model.dino.num_registers"),
                          "layer_norm_eps": (t.norm_eps, "model.dino.norm_eps"),
                          "use_swiglu_ffn": (False, "(SwiGLU FFN unsupported)")}, src.label)
-    act = c.get("hidden_act")
-    if act is not None and _HF_ACT.get(act) != t.act:
-      raise ConversionError(f"{src.label}/config.json: hidden_act={act!r} but model.dino.act={t.act!r}")
+    _check_hf_act(c, t.act, "model.dino.act", src.label)
   check_depth(s, r"encoder\.layer\.(\d+)\.", t.depth, "DINOv2")
   # Embeddings: CLS (+ its position row), registers, patch positions resampled to our grid.
   pos_name = "embeddings.position_embeddings"
@@ -106,9 +111,7 @@ def convert_hf_siglip(src: TensorSource, w: ParamWriter, config, antialias: bool
                          "num_attention_heads": (t.heads, "model.siglip.heads"),
                          "patch_size": (t.patch_size, "model.siglip.patch_size"),
                          "layer_norm_eps": (t.norm_eps, "model.siglip.norm_eps")}, src.label)
-    act = c.get("hidden_act")
-    if act is not None and _HF_ACT.get(act) != t.act:
-      raise ConversionError(f"{src.label}/config.json: hidden_act={act!r} but model.siglip.act={t.act!r}")
+    _check_hf_act(c, t.act, "model.siglip.act", src.label)
   check_depth(s, r"encoder\.layers\.(\d+)\.", t.depth, "SigLIP")
   pname = "embeddings.position_embedding.weight"
   s.require(pname, f"{prefix}/pos_embed")
