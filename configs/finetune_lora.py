@@ -22,21 +22,12 @@ from damvla_jax import config as cfg
 
 
 def get_config():
-  c = cfg.base_config()  # the paper's 7B model
+  c = cfg.get_config("finetune")  # the paper's 7B model, its data and checkpoint cadence
+  c.unlock()
   c.name = "finetune_lora"
-  c.init_from = ""  # the base: orbax params from `python -m damvla_jax.convert`, or a workdir
-  c.num_steps = 20_000
   c.batch_size = 8
-  c.log_every = 50
-  c.checkpoint_every = 2000
-  c.keep_checkpoints = 3
-  c.mesh.update(data=1, fsdp=-1, tensor=1)
   c.model.remat = "dots_attention_norms"
   c.model.scan_unroll = True
   c.lora.update(rank=32, alpha=16.0)
-  c.optim.update(lr=1e-4, weight_decay=0.0, grad_clip=1.0, warmup_steps=100, freeze="",
-                 mu_dtype="bfloat16")
-  c.data.name = "bridge"  # override with your dataset's registered name
-  c.data.data_dir = ""    # required: the directory holding <dataset>/<version>/
-  c.data.shuffle_buffer = 10_000
+  c.optim.update(lr=1e-4, warmup_steps=100, mu_dtype="bfloat16")
   return c
